@@ -1,0 +1,41 @@
+"""The `hil` command line: one sub-command per module in tools/.
+
+Each command module exposes ``register(subparsers)`` which adds its parser and
+sets ``func`` (called with the parsed namespace, returns the exit code).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Modules under tools/ that contribute a sub-command, in help order.
+COMMAND_MODULES = [
+    "tools.cmd_demo",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hil",
+        description="HIL emulation of redundantly actuated, backlash-free geared machines on CAN.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
