@@ -1,0 +1,176 @@
+"""Plant dynamics: motor rotors -> meshes with backlash -> mechanism (the "mjData" side).
+
+Equations (per transmission line i, structure matrix A(q) = (dh/dq)^T):
+
+    delta_i  = phi_i - h_i(q)                      mesh deflection, motor-side rad
+    f_i      = deadzone(delta_i, b_i) k_i + c_i d(delta_i)/dt   (0 while |delta_i| < b_i / 2)
+    J_m,i phi_i'' = xi_i - f_i - v_i phi_i' - F_c,i tanh(phi_i' / w_i)
+    M(q) q'' + c(q, q') + g(q) = A(q) f + tau_ext
+
+The contact force is one-sided (teeth push, they never pull): in contact on the
+positive flank f >= 0, on the negative flank f <= 0.
+
+Integrator: fixed-step velocity Verlet (kick-drift-kick) at ``Mechanism.substep_s``.
+Why: the stiff part of this system is the conservative mesh spring; Verlet is
+symplectic, second order and explicit, so energy does not drift (it oscillates
+at O((w dt)^2)) and stiff contact stays stable for w dt < 2 on the stiffest
+mesh mode, which the built-in step keeps below 0.1. Velocity-dependent terms
+(damping, friction, Coriolis) are evaluated with the latest velocity. It is
+deterministic: pure float arithmetic in a fixed order, no adaptive steps, no
+random numbers (sensor noise lives in plant.sensors with its own seed).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mechanism import Mechanism
+
+
+@dataclass
+class PlantState:
+    """Mutable simulation state of one plant (separate from the frozen Mechanism)."""
+
+    t_s: float
+    q: np.ndarray
+    qd: np.ndarray
+    phi: np.ndarray
+    phid: np.ndarray
+    mesh_torque_nm: np.ndarray
+    contact_side: np.ndarray  # +1 / -1 flank in contact, 0 inside the gap
+    contact_losses: np.ndarray
+    contact_regains: np.ndarray
+    mesh_reversals: np.ndarray  # flank changes +1 <-> -1 (the backlash events)
+    time_out_of_contact_s: np.ndarray
+    last_flank: np.ndarray  # flank of the most recent contact, for counting reversals
+
+    def copy(self) -> "PlantState":
+        return PlantState(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()})
+
+    @property
+    def in_contact(self) -> np.ndarray:
+        return self.contact_side != 0
+
+
+class Plant:
+    """Integrates a :class:`mechanism.Mechanism` with gear clearances.
+
+    Inputs: motor torques xi (k, N m), external joint load tau_ext (n, N m).
+    Outputs: the state (q, phi, velocities), mesh torques and contact statistics.
+    """
+
+    def __init__(self, mechanism: Mechanism, substep_s: float | None = None):
+        self.mechanism = mechanism
+        self.substep_s = float(substep_s or mechanism.substep_s)
+        m = mechanism
+        self.n, self.k = m.n, m.k
+        self._half_gap = m.array("clearance_rad") / 2.0
+        self._stiffness = m.array("stiffness_nm_per_rad")
+        self._damping = m.array("damping_nms_per_rad")
+        self._inv_rotor = 1.0 / m.array("rotor_inertia_kgm2")
+        self._viscous = m.array("viscous_friction_nms_per_rad")
+        self._coulomb = m.array("coulomb_friction_nm")
+        # Coulomb friction is regularised as F_c tanh(w / w_eps); w_eps is kept large
+        # enough that its slope F_c / w_eps stays explicit-stable at this step.
+        self._coulomb_vel = np.maximum(1e-3, 4.0 * self._coulomb * self.substep_s * self._inv_rotor)
+        self._zero_k = np.zeros(self.k)
+
+    # -- state -----------------------------------------------------------------
+    def initial_state(self, q0=None, xi_preload_nm=None) -> PlantState:
+        """Rest state at q0. Without preload each mesh sits centred in its gap; with a
+        preload xi each mesh is placed at its static deflection b/2 + xi/k (no transient)."""
+        q = np.zeros(self.n) if q0 is None else np.array(q0, dtype=float)
+        if q.shape != (self.n,):
+            raise ValueError(f"q0: expected {self.n} joint angles, got shape {q.shape}")
+        phi = self.mechanism.phi(q).copy()
+        xi = np.zeros(self.k) if xi_preload_nm is None else np.asarray(xi_preload_nm, dtype=float)
+        phi += self.static_deflection(xi)
+        side = np.sign(xi)
+        return PlantState(
+            t_s=0.0, q=q, qd=np.zeros(self.n), phi=phi, phid=np.zeros(self.k), mesh_torque_nm=xi.copy(),
+            contact_side=side.astype(int), contact_losses=np.zeros(self.k, int),
+            contact_regains=np.zeros(self.k, int), mesh_reversals=np.zeros(self.k, int),
+            time_out_of_contact_s=np.zeros(self.k), last_flank=side.astype(int),
+        )  # fmt: skip
+
+    def static_deflection(self, xi_nm) -> np.ndarray:
+        """Deflection at which a constant motor torque xi is balanced by its mesh: sign(xi) (b/2 + |xi|/k)."""
+        xi = np.asarray(xi_nm, dtype=float)
+        return np.sign(xi) * (self._half_gap + np.abs(xi) / self._stiffness)
+
+    # -- physics ---------------------------------------------------------------
+    def deflection(self, state: PlantState) -> np.ndarray:
+        return state.phi - self.mechanism.phi(state.q)
+
+    def mesh_torque(self, delta: np.ndarray, delta_rate: np.ndarray) -> np.ndarray:
+        """Dead-zone spring-damper, one-sided: no torque inside |delta| < b/2."""
+        over = np.abs(delta) - self._half_gap
+        contact = over > 0.0
+        f = np.sign(delta) * over * self._stiffness + self._damping * delta_rate
+        # Teeth only push: clip to the flank's sign, zero inside the gap.
+        f = np.where(delta > 0.0, np.maximum(f, 0.0), np.minimum(f, 0.0))
+        return np.where(contact, f, 0.0)
+
+    def accelerations(self, q, qd, phi, phid, xi, tau_ext):
+        """(q'', phi'', mesh torque f) at one state."""
+        mech = self.mechanism
+        a = mech.transmission.structure_matrix(q)
+        delta = phi - mech.transmission.phi(q)
+        delta_rate = phid - a.T @ qd
+        f = self.mesh_torque(delta, delta_rate)
+        friction = self._viscous * phid + self._coulomb * np.tanh(phid / self._coulomb_vel)
+        phidd = (xi - f - friction) * self._inv_rotor
+        rhs = a @ f - mech.body.bias_nm(q, qd) + tau_ext
+        qdd = np.linalg.solve(mech.body.mass_matrix(q), rhs)
+        return qdd, phidd, f
+
+    def step(self, state: PlantState, xi_nm, tau_ext_nm=None, n_substeps: int = 1) -> PlantState:
+        """Advance ``n_substeps`` fixed steps with constant inputs (in place; returns state)."""
+        xi = np.asarray(xi_nm, dtype=float)
+        tau_ext = np.zeros(self.n) if tau_ext_nm is None else np.asarray(tau_ext_nm, dtype=float)
+        dt = self.substep_s
+        half = 0.5 * dt
+        q, qd, phi, phid = state.q, state.qd, state.phi, state.phid
+        for _ in range(n_substeps):
+            qdd, phidd, _ = self.accelerations(q, qd, phi, phid, xi, tau_ext)
+            qd = qd + half * qdd
+            phid = phid + half * phidd
+            q = q + dt * qd
+            phi = phi + dt * phid
+            qdd, phidd, f = self.accelerations(q, qd, phi, phid, xi, tau_ext)
+            qd = qd + half * qdd
+            phid = phid + half * phidd
+            state.t_s += dt
+            self._track_contact(state, phi - self.mechanism.phi(q), f, dt)
+        state.q, state.qd, state.phi, state.phid = q, qd, phi, phid
+        return state
+
+    def _track_contact(self, state: PlantState, delta: np.ndarray, f: np.ndarray, dt: float) -> None:
+        side = np.where(np.abs(delta) >= self._half_gap, np.sign(delta), 0.0).astype(int)
+        if self._half_gap.any():
+            was = state.contact_side != 0
+            now = side != 0
+            state.contact_losses += was & ~now
+            state.contact_regains += ~was & now
+            flipped = now & (state.last_flank != 0) & (side != state.last_flank)
+            state.mesh_reversals += flipped
+            state.time_out_of_contact_s += np.where(now, 0.0, dt)
+        state.last_flank = np.where(side != 0, side, state.last_flank)
+        state.contact_side = side
+        state.mesh_torque_nm = f
+
+    # -- energy ----------------------------------------------------------------
+    def energy_j(self, state: PlantState, xi_nm=None, tau_ext_nm=None) -> float:
+        """Total energy; constant motor torques and loads enter as potentials (-xi phi, -tau q)."""
+        mech = self.mechanism
+        delta = self.deflection(state)
+        over = np.maximum(np.abs(delta) - self._half_gap, 0.0)
+        kinetic = 0.5 * state.qd @ mech.mass_matrix(state.q) @ state.qd
+        kinetic += 0.5 * np.sum(state.phid**2 / self._inv_rotor)
+        potential = 0.5 * np.sum(self._stiffness * over**2) + mech.body.potential_energy_j(state.q)
+        if xi_nm is not None:
+            potential -= float(np.dot(xi_nm, state.phi))
+        if tau_ext_nm is not None:
+            potential -= float(np.dot(tau_ext_nm, state.q))
+        return float(kinetic + potential)
