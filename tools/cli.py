@@ -12,6 +12,8 @@ import sys
 # Modules under tools/ that contribute a sub-command, in help order.
 COMMAND_MODULES = [
     "tools.cmd_demo",
+    "tools.cmd_analyze",
+    "tools.cmd_enumerate",
 ]
 
 
