@@ -1,0 +1,572 @@
+"""A userspace CAN hub speaking the socketcand text protocol over TCP.
+
+Any python-can program joins it with::
+
+    can.Bus(interface="socketcand", host="127.0.0.1", port=PORT, channel="vcan0")
+
+and every frame one client sends is forwarded to every *other* client that is
+in raw mode on the same channel -- a CAN bus in userspace, for hosts without
+SocketCAN (no vcan).  The sender does not get its own frame back: socketcand
+serves each client from a CAN_RAW socket, which by default does not receive
+its own transmissions (``CAN_RAW_RECV_OWN_MSGS`` off), and python-can's
+socketcand client has no ``receive_own_messages`` option.
+
+The protocol subset, as spoken by python-can's client
+(can/interfaces/socketcand/socketcand.py) and linux-can/socketcand::
+
+    hub -> client   < hi >                              on connect
+    client -> hub   < open vcan0 >        hub -> < ok >  (or < error ... >)
+    client -> hub   < rawmode >           hub -> < ok >
+    client -> hub   < send 123 3 1 a ff > (id hex, length hex, bytes hex)
+    hub -> client   < frame 123 1712345678.123456 010AFF >
+    client -> hub   < echo >              hub -> < echo >
+    client -> hub   < bcmmode >           hub -> < ok >  (stops frame delivery)
+
+Standard identifiers are written with 3 hex digits and extended ones with 8:
+python-can tells them apart by that length only.  Frame data goes out as one
+run of hex digits (python-can parses it with ``bytearray.fromhex``).
+
+python-can reads each handshake reply with a single ``recv`` and compares it
+exactly, so a frame arriving right behind the rawmode ``< ok >`` would break
+its handshake.  A new raw-mode client therefore starts *receiving* frames only
+``join_settle`` seconds (default 50 ms) after its ``< ok >``; it can send at
+once.  Frames on the bus before that are, for it, frames sent before it joined.
+
+Robustness: malformed commands are logged, counted and ignored (before raw
+mode they are answered with ``< error ... >``, which python-can's handshake
+turns into an exception on its side); a client that sends an over-long
+command without ``>`` is dropped.  Each client has its own bounded send
+queue: a slow or stalled client loses frames (counted as drops), it never
+blocks the hub or the other clients.
+
+One thread, one ``selectors`` loop, non-blocking sockets, TCP_NODELAY (and
+TCP_QUICKACK after every read, on Linux) for latency.  Use it in-process
+(``SocketcandHub(port=0).start()`` ... ``.stop()``) or as ``hil bus``.
+"""
+from __future__ import annotations
+
+import logging
+import selectors
+import socket
+import threading
+import time
+from dataclasses import dataclass, asdict
+
+log = logging.getLogger(__name__)
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 29536  # socketcand's default port
+DEFAULT_CHANNEL = "vcan0"
+
+_READ = selectors.EVENT_READ
+_WRITE = selectors.EVENT_WRITE
+_QUICKACK = getattr(socket, "TCP_QUICKACK", None)
+_MAX_LOGGED_BAD = 10  # per client, then only debug-level logging
+
+
+class CommandError(ValueError):
+    """A client command the hub cannot understand."""
+
+
+# --------------------------------------------------------------------------- codec
+
+def parse_send(tokens: list[str]) -> tuple[int, bool, bytes]:
+    """Parse the arguments of ``< send ID LEN B0 B1 ... >`` (all hex).
+
+    Returns (arbitration_id, is_extended_id, data).  An id written with 8 hex
+    digits, or larger than 0x7FF, is extended (socketcand's rule).
+    """
+    if len(tokens) < 2:
+        raise CommandError("send needs an id and a length")
+    id_text, len_text, byte_texts = tokens[0], tokens[1], tokens[2:]
+    try:
+        can_id = int(id_text, 16)
+        length = int(len_text, 16)
+        data = bytes(int(b, 16) for b in byte_texts)
+    except ValueError as exc:  # also bytes() of a value > 255
+        raise CommandError(f"bad hex in send: {exc}") from None
+    if not 0 <= length <= 8:
+        raise CommandError(f"length {length} not in 0..8")
+    if len(data) != length:
+        raise CommandError(f"length {length} but {len(data)} data bytes")
+    extended = len(id_text) >= 8 or can_id > 0x7FF
+    if can_id < 0 or can_id > (0x1FFFFFFF if extended else 0x7FF):
+        raise CommandError(f"id {id_text} out of range")
+    return can_id, extended, data
+
+
+def format_frame(can_id: int, extended: bool, data: bytes, timestamp: float) -> bytes:
+    """The ``< frame ... >`` line the hub sends (socketcand raw-mode format)."""
+    id_text = f"{can_id:08X}" if extended else f"{can_id:03X}"
+    # Empty data still gets its separating space: python-can splits on " " and
+    # needs the (empty) third field.
+    return f"< frame {id_text} {timestamp:.6f} {data.hex().upper()} >".encode("ascii")
+
+
+# --------------------------------------------------------------------------- state
+
+@dataclass
+class ClientStats:
+    name: str
+    channel: str | None = None
+    mode: str = "new"          # new -> bcm (after open) -> raw (after rawmode)
+    frames_in: int = 0         # frames this client sent to the bus
+    frames_out: int = 0        # frames delivered (queued) to this client
+    drops: int = 0             # frames lost because its send queue was full
+    bad_commands: int = 0
+
+
+class _Client:
+    def __init__(self, sock: socket.socket, name: str):
+        self.sock = sock
+        self.stats = ClientStats(name=name)
+        self.inbuf = bytearray()
+        self.outbuf = bytearray()
+        self.events = _READ
+        self.receive_from = float("inf")  # monotonic time it starts receiving frames
+        self.closed = False
+
+
+class SocketcandHub:
+    """A socketcand-protocol CAN hub: one TCP listener, any number of clients.
+
+    ``channels`` lists the channel names clients may open (``None``: any name).
+    ``max_queue_bytes`` bounds each client's pending output (about 40 bytes a
+    frame); beyond it frames for that client are dropped and counted.
+    """
+
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = 0,
+        channels: tuple[str, ...] | list[str] | None = (DEFAULT_CHANNEL,),
+        max_queue_bytes: int = 1 << 20,
+        join_settle: float = 0.05,
+        max_command_bytes: int = 4096,
+    ):
+        self.host = host
+        self.requested_port = port
+        self.channels = None if channels is None else tuple(channels)
+        self.max_queue_bytes = max_queue_bytes
+        self.join_settle = join_settle
+        self.max_command_bytes = max_command_bytes
+
+        self._listener: socket.socket | None = None
+        self._sel: selectors.BaseSelector | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._clients: dict[int, _Client] = {}  # fileno -> client
+        self._dirty: set[_Client] = set()
+        self._lock = threading.Lock()  # guards _clients and counters for stats()
+        self._stop_requested = False
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+
+        self.frames_received = 0   # frames sent by clients
+        self.frames_forwarded = 0  # deliveries (one frame to 3 others = 3)
+        self.frames_dropped = 0
+        self.bad_commands = 0
+        self.clients_total = 0
+        self.clients_dropped = 0   # disconnected by the hub for protocol abuse
+        self.past_clients: list[ClientStats] = []
+
+    # ------------------------------------------------------------- lifecycle
+
+    def bind(self) -> "SocketcandHub":
+        """Create the listening socket (idempotent); ``.port`` is valid after."""
+        if self._listener is not None:
+            return self
+        lst = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        lst.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            lst.bind((self.host, self.requested_port))
+        except OSError:
+            lst.close()
+            raise
+        lst.listen(64)
+        lst.setblocking(False)
+        self._listener = lst
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(lst, _READ, "listener")
+        self._sel.register(self._wake_r, _READ, "wake")
+        return self
+
+    @property
+    def port(self) -> int:
+        self.bind()
+        return self._listener.getsockname()[1]
+
+    @property
+    def address(self) -> tuple[str, int]:
+        self.bind()
+        return self._listener.getsockname()[:2]
+
+    def start(self) -> "SocketcandHub":
+        """Serve in a background (daemon) thread; returns self."""
+        self.bind()
+        self._thread = threading.Thread(target=self.serve_forever, name="socketcand-hub", daemon=True)
+        self._thread.start()
+        self._running.wait(5)
+        return self
+
+    def request_stop(self) -> None:
+        """Ask the loop to end (safe from other threads and signal handlers)."""
+        self._stop_requested = True
+        if self._wake_w is not None:
+            try:
+                self._wake_w.send(b"x")
+            except OSError:
+                pass
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop serving, close every connection, join the thread."""
+        self.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def __enter__(self) -> "SocketcandHub":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def serve_forever(self) -> None:
+        """Run the event loop in the calling thread until ``request_stop()``."""
+        self.bind()
+        self._running.set()
+        log.info("socketcand hub listening on %s:%d", *self.address)
+        try:
+            while not self._stop_requested:
+                for key, mask in self._sel.select(timeout=1.0):
+                    if key.data == "listener":
+                        self._accept()
+                    elif key.data == "wake":
+                        self._drain_wake()
+                    else:
+                        client = key.data
+                        if mask & _READ and not client.closed:
+                            self._on_readable(client)
+                        if mask & _WRITE and not client.closed:
+                            self._flush(client)
+                while self._dirty:
+                    client = self._dirty.pop()
+                    if not client.closed:
+                        self._flush(client)
+        finally:
+            self._shutdown()
+
+    def _shutdown(self) -> None:
+        for client in list(self._clients.values()):
+            self._close(client, "hub stopping")
+        for sock in (self._listener, self._wake_r, self._wake_w):
+            if sock is not None:
+                sock.close()
+        if self._sel is not None:
+            self._sel.close()
+        self._listener = self._wake_r = self._wake_w = self._sel = None
+        self._running.clear()
+        log.info("socketcand hub stopped: %s", self._totals())
+
+    # ------------------------------------------------------------- statistics
+
+    def _totals(self) -> dict:
+        return {
+            "frames_received": self.frames_received,
+            "frames_forwarded": self.frames_forwarded,
+            "frames_dropped": self.frames_dropped,
+            "bad_commands": self.bad_commands,
+            "clients_total": self.clients_total,
+            "clients_dropped": self.clients_dropped,
+        }
+
+    def stats(self) -> dict:
+        """Snapshot: hub totals, ``clients`` (connected) and ``past_clients``."""
+        with self._lock:
+            out = self._totals()
+            out["clients"] = [asdict(c.stats) for c in self._clients.values()]
+            out["past_clients"] = [asdict(s) for s in self.past_clients]
+        return out
+
+    def receiving_clients(self, channel: str | None = None) -> int:
+        """Number of clients currently receiving frames (raw mode, settled)."""
+        now = time.monotonic()
+        with self._lock:
+            return sum(
+                1 for c in self._clients.values()
+                if c.stats.mode == "raw" and c.receive_from <= now
+                and (channel is None or c.stats.channel == channel)
+            )
+
+    def wait_for_clients(self, n: int, timeout: float = 5.0, channel: str | None = None) -> bool:
+        """Wait until at least ``n`` clients receive frames (for tests/tools)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.receiving_clients(channel) >= n:
+                return True
+            time.sleep(0.005)
+        return False
+
+    # ------------------------------------------------------------- connections
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                sock, addr = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. EMFILE: log, keep serving
+                log.warning("accept failed: %s", exc)
+                return
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            client = _Client(sock, f"{addr[0]}:{addr[1]}")
+            with self._lock:
+                self._clients[sock.fileno()] = client
+                self.clients_total += 1
+            self._sel.register(sock, _READ, client)
+            log.info("client %s connected", client.stats.name)
+            self._reply(client, b"< hi >")
+
+    def _close(self, client: _Client, reason: str) -> None:
+        if client.closed:
+            return
+        client.closed = True
+        self._dirty.discard(client)
+        try:
+            self._sel.unregister(client.sock)
+        except (KeyError, ValueError):
+            pass
+        with self._lock:
+            self._clients.pop(client.sock.fileno(), None)
+            self.past_clients.append(client.stats)
+            del self.past_clients[:-100]  # keep the last 100
+        client.sock.close()
+        s = client.stats
+        log.info("client %s closed (%s): in=%d out=%d drops=%d bad=%d",
+                 s.name, reason, s.frames_in, s.frames_out, s.drops, s.bad_commands)
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except (BlockingIOError, InterruptedError):
+            pass
+
+    # ------------------------------------------------------------- input
+
+    def _on_readable(self, client: _Client) -> None:
+        try:
+            data = client.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            self._close(client, f"recv failed: {exc}")
+            return
+        if not data:
+            self._close(client, "disconnected")
+            return
+        if _QUICKACK is not None:
+            try:
+                client.sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
+            except OSError:
+                pass
+        buf = client.inbuf
+        buf += data
+        while not client.closed:
+            start = buf.find(b"<")
+            if start < 0:
+                if buf.strip():
+                    self._bad(client, f"text outside < >: {bytes(buf[:60])!r}")
+                buf.clear()
+                return
+            if buf[:start].strip():
+                self._bad(client, f"text outside < >: {bytes(buf[:min(start, 60)])!r}")
+            end = buf.find(b">", start)
+            if end < 0:
+                del buf[:start]
+                if len(buf) > self.max_command_bytes:
+                    self.clients_dropped += 1
+                    self._close(client, f"command longer than {self.max_command_bytes} bytes")
+                return
+            command = bytes(buf[start + 1:end])
+            del buf[:end + 1]
+            self._on_command(client, command)
+
+    def _bad(self, client: _Client, what: str) -> None:
+        client.stats.bad_commands += 1
+        self.bad_commands += 1
+        level = logging.WARNING if client.stats.bad_commands <= _MAX_LOGGED_BAD else logging.DEBUG
+        log.log(level, "client %s: %s (ignored)", client.stats.name, what)
+
+    def _on_command(self, client: _Client, command: bytes) -> None:
+        try:
+            tokens = command.decode("ascii").split()
+        except UnicodeDecodeError:
+            self._bad(client, f"non-ASCII command {command[:60]!r}")
+            return
+        if not tokens:
+            self._bad(client, "empty command")
+            return
+        verb, args = tokens[0], tokens[1:]
+        mode = client.stats.mode
+
+        if verb == "send" and mode in ("bcm", "raw"):
+            try:
+                can_id, extended, data = parse_send(args)
+            except CommandError as exc:
+                self._bad(client, f"{exc} in {command[:60]!r}")
+                return
+            self._forward(client, can_id, extended, data)
+        elif verb == "echo":
+            self._reply(client, b"< echo >")
+        elif verb == "open" and mode == "new":
+            if len(args) != 1:
+                self._reply(client, b"< error open needs one channel name >")
+                self._bad(client, f"bad open {command[:60]!r}")
+            elif self.channels is not None and args[0] not in self.channels:
+                self._reply(client, b"< error could not open bus >")
+                self._bad(client, f"unknown channel {args[0]!r} (serving {', '.join(self.channels)})")
+            else:
+                client.stats.channel = args[0]
+                client.stats.mode = "bcm"
+                self._reply(client, b"< ok >")
+        elif verb == "rawmode" and mode in ("bcm", "raw"):
+            if mode != "raw":
+                client.stats.mode = "raw"
+                client.receive_from = time.monotonic() + self.join_settle
+            self._reply(client, b"< ok >")
+        elif verb == "bcmmode" and mode in ("bcm", "raw"):
+            client.stats.mode = "bcm"
+            client.receive_from = float("inf")
+            self._reply(client, b"< ok >")
+        else:
+            # In raw mode an "< error ... >" line would be misparsed by python-can
+            # as an error frame, so there the bad command is only logged.
+            if mode != "raw":
+                self._reply(client, b"< error unknown or unsupported command >")
+            self._bad(client, f"unsupported command in {mode} mode: {command[:60]!r}")
+
+    # ------------------------------------------------------------- output
+
+    def _forward(self, sender: _Client, can_id: int, extended: bool, data: bytes) -> None:
+        sender.stats.frames_in += 1
+        self.frames_received += 1
+        line = format_frame(can_id, extended, data, time.time())
+        now = time.monotonic()
+        for client in self._clients.values():
+            if (client is sender or client.stats.mode != "raw"
+                    or client.stats.channel != sender.stats.channel
+                    or client.receive_from > now):
+                continue
+            if len(client.outbuf) + len(line) > self.max_queue_bytes:
+                client.stats.drops += 1
+                self.frames_dropped += 1
+                if client.stats.drops == 1 or client.stats.drops % 1000 == 0:
+                    log.warning("client %s is not reading: %d frames dropped",
+                                client.stats.name, client.stats.drops)
+                continue
+            client.outbuf += line
+            client.stats.frames_out += 1
+            self.frames_forwarded += 1
+            self._dirty.add(client)
+
+    def _reply(self, client: _Client, line: bytes) -> None:
+        client.outbuf += line
+        self._flush(client)
+
+    def _flush(self, client: _Client) -> None:
+        if client.outbuf:
+            try:
+                sent = client.sock.send(client.outbuf)
+            except (BlockingIOError, InterruptedError):
+                sent = 0
+            except OSError as exc:
+                self._close(client, f"send failed: {exc}")
+                return
+            del client.outbuf[:sent]
+        wanted = _READ | _WRITE if client.outbuf else _READ
+        if wanted != client.events:
+            self._sel.modify(client.sock, wanted, client)
+            client.events = wanted
+
+
+# --------------------------------------------------------------------------- latency
+
+def measure_latency(host: str, port: int, channel: str = DEFAULT_CHANNEL, *,
+                    cycles: int = 1000, period: float = 0.001, tcp_tune: bool = True) -> dict:
+    """One-way latency between two python-can socketcand clients through a hub.
+
+    Client A plays the master (SYNC 0x080 + three RPDOs 0x201..0x203 per
+    cycle), client B the drives (three TPDOs 0x181..0x183 per cycle); every
+    frame carries its ``perf_counter_ns`` send time and the receiving side (a
+    thread of this process: same clock) computes the one-way latency.
+    Returns p50/p99/max in microseconds, frame counts and overruns.
+    """
+    import statistics
+    import struct
+
+    import can
+
+    def bus() -> can.BusABC:
+        return can.Bus(interface="socketcand", host=host, port=port, channel=channel, tcp_tune=tcp_tune)
+
+    a, b = bus(), bus()
+    expected = {"a": 4 * cycles, "b": 3 * cycles}
+    lat: dict[str, list[float]] = {"a": [], "b": []}  # by receiver... "a" = received by A
+
+    def receiver(name: str, rx_bus: can.BusABC) -> None:
+        want = expected["b" if name == "a" else "a"]
+        got = lat[name]
+        deadline = time.monotonic() + cycles * period + 10.0
+        while len(got) < want and time.monotonic() < deadline:
+            msg = rx_bus.recv(0.1)
+            if msg is not None:
+                (t_sent,) = struct.unpack("<Q", msg.data)
+                got.append((time.perf_counter_ns() - t_sent) / 1000.0)
+
+    try:
+        time.sleep(0.1)  # both clients settled (join_settle)
+        threads = [threading.Thread(target=receiver, args=("a", a)), threading.Thread(target=receiver, args=("b", b))]
+        for t in threads:
+            t.start()
+        overruns = 0
+        start = time.perf_counter()
+        for k in range(cycles):
+            target = start + k * period
+            delay = target - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)  # sleep, not spin: the receivers need the GIL
+            if time.perf_counter() - target > period:
+                overruns += 1
+            for arb in (0x080, 0x201, 0x202, 0x203):
+                a.send(can.Message(arbitration_id=arb, is_extended_id=False,
+                                   data=struct.pack("<Q", time.perf_counter_ns())))
+            for arb in (0x181, 0x182, 0x183):
+                b.send(can.Message(arbitration_id=arb, is_extended_id=False,
+                                   data=struct.pack("<Q", time.perf_counter_ns())))
+        for t in threads:
+            t.join()
+    finally:
+        a.shutdown()
+        b.shutdown()
+    samples = sorted(lat["a"] + lat["b"])
+    if not samples:
+        return {"frames_sent": 7 * cycles, "frames_received": 0}
+
+    def pct(p: float) -> float:
+        return samples[min(len(samples) - 1, int(p / 100.0 * len(samples)))]
+
+    return {
+        "frames_sent": 7 * cycles,
+        "frames_received": len(samples),
+        "p50_us": pct(50),
+        "p99_us": pct(99),
+        "max_us": samples[-1],
+        "mean_us": statistics.fmean(samples),
+        "send_overruns": overruns,
+        "tcp_tune": tcp_tune,
+    }
