@@ -69,6 +69,8 @@ def as_matrix(a: Any, name: str = "structure matrix", n: int | None = None, k: i
     """Validate and convert ``a`` to a finite 2-D float array (ValueError otherwise)."""
     if isinstance(a, np.ndarray):
         arr = a
+    elif isinstance(a, (str, bytes)):
+        raise ValueError(f"{name}: expected a list of rows, got a string {a!r}")
     else:
         try:
             rows = list(a)
