@@ -286,7 +286,8 @@ def check_rules(
             worst.append(float(s[n - 1]) if s.size >= n else 0.0)
             if r < n:
                 bad.append((j, r))
-        title = "every column-deleted submatrix is non-singular (single-failure tolerant)"
+        title = ("every column-deleted submatrix is non-singular (single-failure tolerant)" if k == n + 1
+                 else "every column-deleted submatrix keeps rank n (single-failure tolerant)")
         if bad:
             reason = "; ".join(
                 f"deleting column {j + 1} ({cols[j]}) leaves rank {r} < {n}: joints lose control if that actuator fails"
@@ -878,7 +879,8 @@ def analyze(
 
     if senses is None:
         senses = default_senses(A)
-        sense_source = "default (sign of the null vector)" if k > n else "default (bidirectional, k = n)"
+        sense_source = ("default (sign of the null vector)" if k == n + 1 else
+                        "default (signs of a generic null vector)" if k > n else "default (bidirectional, k = n)")
     else:
         sense_source = "given"
     senses = [int(x) for x in senses]
