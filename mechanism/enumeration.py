@@ -42,6 +42,7 @@ consistent with this order).
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -52,6 +53,7 @@ import numpy as np
 __all__ = [
     "Pattern",
     "enumerate_patterns",
+    "family_patterns",
     "family_counts",
     "family_label",
     "axis_letter",
@@ -199,6 +201,43 @@ def _admissible(n: int, k: int, m: np.ndarray) -> bool:
     return True
 
 
+def _inner_key(cols):
+    lengths = tuple(b - a + 1 for a, b in cols)
+    return (-sum(lengths), tuple(-x for x in lengths), cols)
+
+
+def _family_key(cols):  # more actuators near the base first: g3 before g2s before gs2 ...
+    return tuple(sorted(a for a, _ in cols))
+
+
+def _number(found, n: int) -> list[Pattern]:
+    found = sorted(found, key=lambda c: (_family_key(c), _inner_key(c)))
+    out: list[Pattern] = []
+    counter: dict[str, int] = {}
+    for cols in found:
+        fam = family_label(a for a, _ in cols)
+        counter[fam] = counter.get(fam, 0) + 1
+        out.append(Pattern(n=n, columns=cols, family=fam, index=counter[fam]))
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _enumerate_cached(n: int, k: int) -> tuple[Pattern, ...]:
+    intervals = [(a, b) for a in range(n) for b in range(a, n)]
+    total = math.comb(len(intervals) + k - 1, k)
+    if total > MAX_COMBINATIONS:
+        raise ValueError(
+            f"N = {n}, K = {k} has {total} column multisets to check (limit {MAX_COMBINATIONS}); "
+            "choose a smaller N or K"
+        )
+    found = []
+    for combo in itertools.combinations_with_replacement(intervals, k):
+        cols = _display_order(combo)
+        if _admissible(n, k, _columns_to_matrix(n, cols)):
+            found.append(cols)
+    return tuple(_number(found, n))
+
+
 def enumerate_patterns(n: int, k: int) -> list[Pattern]:
     """All admissible patterns of an n-DOF mechanism with k transmission lines.
 
@@ -209,34 +248,34 @@ def enumerate_patterns(n: int, k: int) -> list[Pattern]:
     the actuator axes, e.g. g3 < g2s < g2e < gs2 < gse) and numbered within it.
     """
     _check_sizes(n, k)
-    intervals = [(a, b) for a in range(n) for b in range(a, n)]
-    total = math.comb(len(intervals) + k - 1, k)
+    return list(_enumerate_cached(int(n), int(k)))
+
+
+def family_patterns(n: int, actuator_axes: Sequence[int]) -> list[Pattern]:
+    """The admissible patterns of one family, given the actuator axis (0-based first
+    row) of every line.  Same numbering as :func:`enumerate_patterns`, but only the
+    family's column multisets are generated, so it stays cheap for large n."""
+    k = len(actuator_axes)
+    _check_sizes(n, k)
+    axes = sorted(int(a) for a in actuator_axes)
+    if axes and (axes[0] < 0 or axes[-1] >= n):
+        raise ValueError(f"actuator axes must be in 0..{n - 1}, got {axes}")
+    per_axis: dict[int, int] = {}
+    for a in axes:
+        per_axis[a] = per_axis.get(a, 0) + 1
+    choices = [
+        list(itertools.combinations_with_replacement([(a, b) for b in range(a, n)], c))
+        for a, c in sorted(per_axis.items())
+    ]
+    total = math.prod(len(c) for c in choices)
     if total > MAX_COMBINATIONS:
-        raise ValueError(
-            f"N = {n}, K = {k} has {total} column multisets to check (limit {MAX_COMBINATIONS}); "
-            "choose a smaller N or K"
-        )
-    found: list[tuple[tuple[int, int], ...]] = []
-    for combo in itertools.combinations_with_replacement(intervals, k):
-        cols = _display_order(combo)
+        raise ValueError(f"family has {total} column multisets to check (limit {MAX_COMBINATIONS})")
+    found = []
+    for parts in itertools.product(*choices):
+        cols = _display_order(c for part in parts for c in part)
         if _admissible(n, k, _columns_to_matrix(n, cols)):
             found.append(cols)
-
-    def family_key(cols):  # more actuators near the base first: g3 before g2s before gs2 ...
-        return tuple(sorted(a for a, _ in cols))
-
-    def inner_key(cols):
-        lengths = tuple(b - a + 1 for a, b in cols)
-        return (-sum(lengths), tuple(-x for x in lengths), cols)
-
-    found.sort(key=lambda c: (family_key(c), inner_key(c)))
-    out: list[Pattern] = []
-    counter: dict[str, int] = {}
-    for cols in found:
-        fam = family_label(a for a, _ in cols)
-        counter[fam] = counter.get(fam, 0) + 1
-        out.append(Pattern(n=n, columns=cols, family=fam, index=counter[fam]))
-    return out
+    return _number(found, n)
 
 
 def family_counts(patterns: Sequence[Pattern]) -> dict[str, int]:
@@ -273,8 +312,10 @@ def identify(matrix: np.ndarray, tol: float = 1e-9) -> Pattern | None:
             return None
         cols.append((int(rows[0]), int(rows[-1])))
     key = _display_order(cols)
+    if not _admissible(n, k, _columns_to_matrix(n, key)):
+        return None
     try:
-        candidates = enumerate_patterns(n, k)
+        candidates = family_patterns(n, [a for a, _ in key])
     except ValueError:
         return None
     for pat in candidates:

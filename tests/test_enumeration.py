@@ -207,3 +207,31 @@ def test_chen_table1_omission_is_really_realisable():
     A = np.array([[a, 0, 0], [b, c, e], [0, d, f]])
     assert en.identify(A).label == "gs2-3"
     assert isotropy(M, A)["condition_number"] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_identify_round_trip_and_family_patterns():
+    for n, k in [(2, 3), (3, 3), (3, 4), (4, 5)]:
+        pats = en.enumerate_patterns(n, k)
+        for p in pats:
+            assert en.identify(p.matrix.astype(float)) == p
+        for fam in en.family_counts(pats):
+            axes = [a for a, _ in next(p for p in pats if p.family == fam).columns]
+            assert en.family_patterns(n, axes) == [p for p in pats if p.family == fam]
+
+
+def test_identify_is_cheap_for_large_mechanisms():
+    t0 = time.perf_counter()
+    p = en.identify(np.triu(np.ones((7, 8))))
+    assert p is not None and p.family == "g8"
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_hil_cli_registers_the_commands():
+    cli = pytest.importorskip("tools.cli")
+    assert "tools.cmd_analyze" in cli.COMMAND_MODULES and "tools.cmd_enumerate" in cli.COMMAND_MODULES
+    try:
+        parser = cli.build_parser()
+    except ImportError as exc:  # another team's command module is not there yet
+        pytest.skip(f"hil parser cannot be built yet: {exc}")
+    args = parser.parse_args(["enumerate", "--dof", "2", "--actuators", "3"])
+    assert callable(args.func)
