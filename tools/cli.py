@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "tools.cmd_bus",
     "tools.cmd_analyze",
     "tools.cmd_enumerate",
+    "tools.cmd_export",
 ]
 
 
