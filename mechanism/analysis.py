@@ -686,9 +686,16 @@ def size_actuators(
         obj[j] = 1.0
         res = _sizing_lp(A, P, s, m, failed, obj)
         if res.status != 0:
-            why = "infeasible" if res.status == 2 else res.message
-            return {"feasible": False, "ranges": None, "componentwise": False,
-                    "message": f"no actuator torques reach every required point with these senses ({why})"}
+            cols = np.delete(A, failed, axis=1) if failed is not None else A
+            r = matrix_rank(cols) if cols.size else 0
+            if r < n:
+                msg = (f"with actuator {failed + 1} failed the remaining columns have rank {r} < {n}: "
+                       "some joint torques are unreachable" if failed is not None else f"A has rank {r} < {n}")
+            elif res.status == 2:
+                msg = "no actuator torques within the sense constraints reach every required point"
+            else:
+                msg = f"linear programme failed: {res.message}"
+            return {"feasible": False, "ranges": None, "componentwise": False, "message": msg}
         mins[j] = max(res.fun, 0.0)
     # Is the vector of minima feasible?  Fix R to it (plus a hair) and check.
     P_ok = _check_ranges(A, P, s, m, failed, mins * (1 + 1e-9) + 1e-12)
@@ -859,7 +866,8 @@ def analyze(
             "dimension": int(N.shape[1]),
             "basis": N.T.tolist(),
             "convention": ("unit 2-norm, first non-zero element positive" if N.shape[1] == 1
-                           else "reduced row-echelon form (leading +1 at each pivot)"),
+                           else "reduced row-echelon form (leading +1 at each pivot)" if N.shape[1] > 1
+                           else "none (trivial null space)"),
         },
     }
     if N.shape[1] == 1:
@@ -892,7 +900,8 @@ def analyze(
         "source": sense_source,
         "feasible": ok,
         "preload_null_vector": None if mu_s is None else mu_s.tolist(),
-        "note": ("a null vector with s_j mu_j > 0 exists: every unidirectional line can stay preloaded"
+        "note": ("all lines bidirectional (sense 0): no preload is held" if not any(senses) else
+                 "a null vector with s_j mu_j > 0 exists: every unidirectional line can stay preloaded"
                  if ok else "no null vector matches these senses: the lines cannot all stay preloaded"),
     }
     T = _vector(max_torque, k, "max torque")

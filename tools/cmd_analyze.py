@@ -274,6 +274,9 @@ def format_report(r: dict) -> str:
     if "null_vector" in ns:
         extra = f"  ~ {ns['null_vector_integer']}" if ns.get("null_vector_integer") else ""
         L.append(f"  null vector mu = {_vec(ns['null_vector'])}{extra}")
+        if not ns.get("all_nonzero", True):
+            zero = [r["lines"][j] for j, x in enumerate(ns["null_vector"]) if abs(x) <= 1e-9]
+            L.append(f"  mu has zero element(s) at {', '.join(zero)}: those lines cannot be kept preloaded")
     else:
         for b in ns["basis"]:
             L.append(f"  basis vector {_vec(b)}")
@@ -297,7 +300,8 @@ def format_report(r: dict) -> str:
     dom = r["domain"]
     L.append("")
     red = dom["redundant"]
-    L.append("available joint-torque domain, redundant mode (xi in [lo, hi]):")
+    mode = "redundant mode" if r["k"] > r["n"] else "non-redundant"
+    L.append(f"available joint-torque domain, all actuators working ({mode}; xi in [lo, hi]):")
     L.append(f"  lo = {_vec(red['lo'])}, hi = {_vec(red['hi'])}  (T = {_vec(dom['max_torque'])}, preload margin {_vec(dom['preload_margin'])})")
     L.extend(_domain_lines(red))
     L.append("")
@@ -309,13 +313,13 @@ def format_report(r: dict) -> str:
         s = r["sizing"]
         L.append("")
         L.append(f"actuator sizing for {len(s['required_points'])} required joint-torque point(s):")
-        L.append(f"  redundant (senses {_signs(r['preload']['senses'])}): {_size(s['redundant'], r['lines'])}")
+        L.append(f"  all working (senses {_signs(r['preload']['senses'])}): {_size(s['redundant'], r['lines'])}")
         for f in s["failures"]:
             L.append(f"  actuator {f['failed']} ({f['line']}) failed: {_size(f, r['lines'])}")
         if s.get("envelope") is not None:
             L.append(f"  fail-operational envelope (max over all cases): {_vec(s['envelope'])}")
         if s.get("eq25") is not None:
-            L.append(f"  Chang & Tsai eq. (25) cross-check (redundant): {_vec(s['eq25'])}")
+            L.append(f"  Chang & Tsai eq. (25) cross-check (all working): {_vec(s['eq25'])}")
     if "isotropy" in r:
         iso = r["isotropy"]
         L.append("")
