@@ -277,11 +277,7 @@ class RunRecorder:
         """One line of events.jsonl, flushed at once (signals and CAN log are flushed with it)."""
         if self.closed:
             raise ValueError(f"event {kind!r}: recorder for {self.folder} is closed")
-        record = {"kind": str(kind), "t_s": float(t_s)}
-        for key in fields:
-            if key in record:
-                raise ValueError(f"event {kind!r}: field name {key!r} is reserved")
-        record.update(fields)
+        record = {"kind": str(kind), "t_s": float(t_s), **fields}
         line = json.dumps(_clean_floats(record), default=_json_default, allow_nan=False)
         self._events.write(line + "\n")
         self._events.flush()
