@@ -1,0 +1,109 @@
+"""Joint-space trajectories and the tracking law (PD with model feed-forward).
+
+Every trajectory returns (q_ref, qd_ref, qdd_ref) at time t (s, rad, rad/s, rad/s^2).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
+import numpy as np
+
+
+class Trajectory(Protocol):
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+@dataclass(frozen=True)
+class Hold:
+    q_rad: tuple[float, ...]
+
+    def sample(self, t_s: float):
+        q = np.array(self.q_rad, dtype=float)
+        return q, np.zeros_like(q), np.zeros_like(q)
+
+
+@dataclass(frozen=True)
+class Sine:
+    """q = offset + amplitude sin(2 pi f t + phase), per joint. ``ramp_s`` fades the
+    amplitude in with a smooth step so the start is jerk-free."""
+
+    offset_rad: tuple[float, ...]
+    amplitude_rad: tuple[float, ...]
+    frequency_hz: tuple[float, ...]
+    phase_rad: tuple[float, ...] | None = None
+    ramp_s: float = 0.5
+
+    def sample(self, t_s: float):
+        off = np.array(self.offset_rad, float)
+        amp = np.array(self.amplitude_rad, float)
+        w = 2 * math.pi * np.array(self.frequency_hz, float)
+        ph = np.zeros_like(off) if self.phase_rad is None else np.array(self.phase_rad, float)
+        # Smooth amplitude envelope e(t) (quintic step), and its derivatives.
+        e, de, dde = _quintic_step(t_s, 0.0, self.ramp_s)
+        s, c = np.sin(w * t_s + ph), np.cos(w * t_s + ph)
+        q = off + amp * e * s
+        qd = amp * (de * s + e * w * c)
+        qdd = amp * (dde * s + 2 * de * w * c - e * w * w * s)
+        return q, qd, qdd
+
+
+def _quintic_step(t: float, t0: float, duration: float) -> tuple[float, float, float]:
+    """Smooth 0 -> 1 step with zero velocity and acceleration at both ends."""
+    if duration <= 0.0 or t >= t0 + duration:
+        return 1.0, 0.0, 0.0
+    if t <= t0:
+        return 0.0, 0.0, 0.0
+    u = (t - t0) / duration
+    s = u**3 * (10 - 15 * u + 6 * u * u)
+    ds = 30 * u * u * (1 - u) ** 2 / duration
+    dds = 60 * u * (1 - 3 * u + 2 * u * u) / duration**2
+    return s, ds, dds
+
+
+@dataclass(frozen=True)
+class Quintic:
+    """Point to point from q0 to q1 in ``duration_s`` starting at ``start_s``."""
+
+    q0_rad: tuple[float, ...]
+    q1_rad: tuple[float, ...]
+    duration_s: float
+    start_s: float = 0.0
+
+    def sample(self, t_s: float):
+        q0, q1 = np.array(self.q0_rad, float), np.array(self.q1_rad, float)
+        s, ds, dds = _quintic_step(t_s, self.start_s, self.duration_s)
+        return q0 + (q1 - q0) * s, (q1 - q0) * ds, (q1 - q0) * dds
+
+
+@dataclass(frozen=True)
+class Piecewise:
+    """Segments (start time, trajectory), each used from its start until the next one."""
+
+    segments: tuple[tuple[float, Trajectory], ...]
+
+    def sample(self, t_s: float):
+        current = self.segments[0][1]
+        for start, traj in self.segments:
+            if t_s >= start:
+                current = traj
+        return current.sample(t_s)
+
+
+class JointTracker:
+    """tau = M(q) (qdd_ref + Kp e + Kd e') + bias(q, qd): computed torque with the
+    supervisor's own model (which may differ from the plant's)."""
+
+    def __init__(self, model, kp_per_s2: Sequence[float], kd_per_s: Sequence[float]):
+        self.model = model
+        self.kp = np.asarray(kp_per_s2, float)
+        self.kd = np.asarray(kd_per_s, float)
+
+    def torque(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
+        accel = qdd_ref + self.kp * (q_ref - q) + self.kd * (qd_ref - qd)
+        return self.model.reflected_mass_matrix(q) @ accel + self.model.bias_nm(q, qd)
+
+    def damping_torque(self, q, qd) -> np.ndarray:
+        """Braking torque used during a safe stop: drive the joint velocities to zero."""
+        return self.model.reflected_mass_matrix(q) @ (-self.kd * qd)

@@ -1,0 +1,133 @@
+"""Fault detection and isolation from CAN measurements alone.
+
+Detectors (each debounced, each names the actuator it isolates):
+
+* ``silent``        TPDO missing on ``silent_cycles`` consecutive SYNCs (power loss).
+                    If two or more drives miss the same SYNC the bus is suspected,
+                    not a drive: no isolation (a single-failure assumption), counted.
+* ``drive_fault``   EMCY with a device error code (classes 0x2..0x7), or the
+                    statusword fault bit, or a heartbeat/NMT state that is not
+                    operational.
+* ``torque_stuck``  reported torque actual (0x6077) departs from the commanded
+                    torque passed through the drive's known torque-loop lag.
+* ``encoder_frozen`` a motor encoder does not move for ``frozen_cycles`` while the
+                    other lines (redundant: they alone determine q) say it should
+                    have moved by more than ``frozen_counts``.
+* ``torque_loss``   generalized-momentum observer: r -> A f_actual - A xi_reported.
+                    A line that silently delivers no torque leaves a residual along
+                    -A_j xi_j; the line whose column explains r best, with the sign
+                    of a loss, is isolated. Debounced over ``torque_cycles``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FdirConfig:
+    silent_cycles: int = 3
+    torque_stuck_threshold_nm: float = 0.02
+    torque_stuck_cycles: int = 3
+    frozen_cycles: int = 5
+    frozen_counts: float = 8.0
+    observer_gain_per_s: float = 100.0
+    torque_residual_threshold: float = 0.25  # relative: |r| / |A| per unit line torque, see TorqueResidual
+    torque_residual_floor_nm: float = 0.3  # joint N m, absolute floor of the detection threshold
+    torque_cycles: int = 4
+    fit_tolerance: float = 0.35  # max relative misfit of r to one column
+
+
+@dataclass(frozen=True)
+class Detection:
+    line: int
+    kind: str
+    cycle: int
+    detail: str
+
+
+class SilenceDetector:
+    def __init__(self, k: int, cycles: int):
+        self.missing = np.zeros(k, int)
+        self.cycles = cycles
+        self.bus_suspect_cycles = 0
+
+    def update(self, fresh: np.ndarray, healthy: np.ndarray) -> list[int]:
+        missing_now = healthy & ~fresh
+        if missing_now.sum() >= 2:
+            # Several drives silent on the same SYNC: a bus problem, not one actuator.
+            self.bus_suspect_cycles += 1
+            return []
+        self.missing = np.where(missing_now, self.missing + 1, 0)
+        return [int(i) for i in np.flatnonzero(self.missing >= self.cycles)]
+
+
+class TorqueLagModel:
+    """The drive's torque loop as the supervisor knows it from the datasheet:
+    first-order lag; the value expected in the TPDO sampled at a SYNC."""
+
+    def __init__(self, k: int, bandwidth_hz: float, period_s: float):
+        self.alpha = 1.0 - math.exp(-2.0 * math.pi * bandwidth_hz * period_s)
+        self.expected = np.zeros(k)
+        self.applied = np.zeros(k)  # command made effective at the last SYNC
+
+    def sync(self) -> np.ndarray:
+        """Advance to a new SYNC: returns the torque expected in this SYNC's TPDO."""
+        previous = self.expected.copy()
+        self.expected = self.expected + self.alpha * (self.applied - self.expected)
+        return previous
+
+    def command(self, xi_nm: np.ndarray) -> None:
+        self.applied = xi_nm.copy()
+
+
+class MomentumObserver:
+    """r' = K (p' - (tau - bias + M' qd)), p = M(q) qd: r estimates the joint torque
+    that the model does not explain (first-order filtered with bandwidth K)."""
+
+    def __init__(self, n: int, gain_per_s: float, period_s: float):
+        self.gain = gain_per_s
+        self.period = period_s
+        self.r = np.zeros(n)
+        self.integral = np.zeros(n)
+        self.p0: np.ndarray | None = None
+        self.m_prev: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.p0 = None
+
+    def update(self, m: np.ndarray, qd: np.ndarray, tau: np.ndarray, bias: np.ndarray) -> np.ndarray:
+        p = m @ qd
+        if self.p0 is None or self.m_prev is None:
+            self.p0, self.m_prev = p, m
+            self.integral[:] = 0.0
+            self.r[:] = 0.0
+            return self.r
+        mdot_qd = (m - self.m_prev) @ qd / self.period
+        self.m_prev = m
+        self.integral += (tau - bias + mdot_qd + self.r) * self.period
+        self.r = self.gain * (p - self.p0 - self.integral)
+        return self.r
+
+
+def isolate_by_column(r: np.ndarray, a: np.ndarray, candidates: list[int], xi: np.ndarray, sense: np.ndarray, tol: float):
+    """Which line's column explains the residual r as missing torque?
+
+    Returns (line, alpha, misfit) for the best candidate, or None. alpha is the
+    torque error of that line (r = alpha A_j); a loss has sign(alpha) = -sign(xi_j)."""
+    best = None
+    rn = float(np.linalg.norm(r))
+    if rn == 0.0:
+        return None
+    for j in candidates:
+        col = a[:, j]
+        alpha = float(col @ r) / float(col @ col)
+        misfit = float(np.linalg.norm(r - alpha * col)) / rn
+        push = sense[j] if sense[j] != 0 else math.copysign(1.0, xi[j]) if xi[j] != 0 else 0.0
+        if push * alpha >= 0:  # adds torque in the drive's own direction: not a loss
+            misfit += 1.0
+        if best is None or misfit < best[2]:
+            best = (j, alpha, misfit)
+    return best if best[2] <= tol else None

@@ -1,0 +1,353 @@
+"""The supervisor: CANopen master + tracking + allocation + FDIR + mode manager.
+
+It sees the machine only through CAN frames (TPDO: statusword, torque actual,
+motor position; EMCY; heartbeat) and its own model copy of the mechanism.
+
+Per cycle (``step``, after ``master.send_sync()`` and ``master.collect()``):
+measure -> detect/isolate -> react -> estimate q -> control -> allocate ->
+verify -> send RPDOs. Modes: REDUNDANT -> DEGRADED -> SAFE_STOP, each change an
+event with time, cause and actuator.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from mechanism import Mechanism
+from protocol import cia402, units
+
+from .allocation import STATUS_NOT_ALLOCATABLE, TorqueAllocator
+from .control import JointTracker, Trajectory
+from .fdir import Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, isolate_by_column
+from .master import CanopenMaster
+
+REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
+CW_ENABLE = cia402.CMD_ENABLE_OPERATION
+CW_QUICK_STOP = cia402.CMD_QUICK_STOP
+DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
+
+
+class SetpointViolation(AssertionError):
+    """A setpoint about to be sent violates a sign or limit constraint: a bug."""
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    model: Mechanism  # the supervisor's own copy (may carry parameter errors)
+    node_ids: tuple[int, ...]
+    trajectory: Trajectory
+    kp_per_s2: tuple[float, ...]
+    kd_per_s: tuple[float, ...]
+    period_s: float = 1e-3
+    preload_margin_nm: float = 0.01
+    drive_torque_bandwidth_hz: float = 500.0
+    startup_s: float = 0.2  # hold the start pose while the preload builds up
+    brake_s: float = 0.3  # safe stop: brake with what is left before quick-stopping all
+    fdir: FdirConfig = field(default_factory=FdirConfig)
+
+
+@dataclass
+class ModeEvent:
+    t_s: float
+    mode: str
+    cause: str
+    actuator: int | None  # line index (0-based), None for none
+    node_id: int | None
+    detail: str = ""
+
+
+class Supervisor:
+    def __init__(self, master: CanopenMaster, config: SupervisorConfig):
+        self.master = master
+        self.config = config
+        model = config.model
+        self.model = model
+        self.n, self.k = model.n, model.k
+        self.nodes = list(config.node_ids)
+        self.sense = model.array("preload_sense").astype(int)
+        self.max_torque = model.array("max_torque_nm")
+        self.counts_per_rad = model.array("encoder_counts_per_rev") / (2 * math.pi)
+        self.half_gap = model.array("clearance_rad") / 2
+        self.stiffness = model.array("stiffness_nm_per_rad")
+        self.allocator = TorqueAllocator(
+            n=self.n, k=self.k, sense=self.sense, preload_nm=config.preload_margin_nm, max_torque_nm=self.max_torque,
+            period_s=config.period_s,
+        )  # fmt: skip
+        self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s)
+        self.healthy = np.ones(self.k, bool)
+        self.bidirectional = self.sense == 0
+        self.mode = REDUNDANT if self.k > self.n else DEGRADED
+        self.events: list[ModeEvent] = [ModeEvent(0.0, self.mode, "start", None, None)]
+        self.detections: list[Detection] = []
+        self.on_event: Callable[[ModeEvent], None] | None = None
+        fd = config.fdir
+        self.silence = SilenceDetector(self.k, fd.silent_cycles)
+        self.lag = TorqueLagModel(self.k, config.drive_torque_bandwidth_hz, config.period_s)
+        self.observer = MomentumObserver(self.n, fd.observer_gain_per_s, config.period_s)
+        self.stuck_count = np.zeros(self.k, int)
+        self.frozen_count = np.zeros(self.k, int)
+        self.frozen_motion = np.zeros(self.k)
+        self.residual_count = 0
+        self.residual_line = -1
+        self.device_faults: dict[int, str] = {}
+        master.on_emcy = self._on_emcy
+        # Cyclic state.
+        self.t_s = 0.0
+        self.phi = np.zeros(self.k)
+        self.prev_counts = np.zeros(self.k, np.int64)
+        self.torque_actual = np.zeros(self.k)
+        self.xi_cmd = np.zeros(self.k)
+        self.q = np.zeros(self.n)
+        self.qd = np.zeros(self.n)
+        self.q_ref = np.zeros(self.n)
+        self.tau = np.zeros(self.n)
+        self.bounds = (np.zeros(self.k), np.zeros(self.k))
+        self.last_allocation = None
+        self.overruns = 0
+        self.compute_time_s: list[float] = []
+        self.wrong_sign_setpoints = 0
+        self.safe_stop_since: float | None = None
+        self._started = False
+
+    # -- boot --------------------------------------------------------------------
+    def boot(self) -> None:
+        windows, maxima, cpr = {}, {}, {}
+        for i, nid in enumerate(self.nodes):
+            line = self.model.lines[i]
+            windows[nid] = self._window_nm(i)
+            maxima[nid] = line.max_torque_nm
+            cpr[nid] = line.encoder_counts_per_rev
+        self.master.boot(windows, maxima, cpr)
+
+    def _window_nm(self, i: int) -> tuple[float, float]:
+        """(negative limit, positive limit) magnitudes for line i's 0x60E1 / 0x60E0."""
+        m = self.model.lines[i].max_torque_nm
+        s = 0 if self.bidirectional[i] else self.sense[i]
+        return (0.0 if s > 0 else m, 0.0 if s < 0 else m)
+
+    # -- measurements ----------------------------------------------------------
+    def _on_emcy(self, emcy, cycle: int) -> None:
+        i = self.nodes.index(emcy.node_id)
+        if (emcy.error_code >> 12) in DEVICE_ERROR_CLASSES and self.healthy[i]:
+            self.device_faults[i] = f"EMCY 0x{emcy.error_code:04X}"
+
+    def _measure(self) -> np.ndarray:
+        fresh = np.zeros(self.k, bool)
+        for i, nid in enumerate(self.nodes):
+            link = self.master.links[nid]
+            if not self.master.fresh(nid) or link.last_tpdo is None:
+                continue
+            fresh[i] = True
+            tp = link.last_tpdo
+            # Floor-quantized counts: the shaft is somewhere in [c, c+1); take the middle.
+            self.phi[i] = (tp.position_actual_counts + 0.5) / self.counts_per_rad[i]
+            self.torque_actual[i] = units.permille_to_torque_nm(tp.torque_actual_permille, link.rated_torque_nm)
+            state = cia402.decode_statusword(tp.statusword)
+            if self.healthy[i] and state in (cia402.State402.FAULT, cia402.State402.FAULT_REACTION_ACTIVE):
+                self.device_faults.setdefault(i, f"statusword 0x{tp.statusword:04X} ({state.value})")
+        return fresh
+
+    def _deflection_estimate(self) -> np.ndarray:
+        """Expected mesh deflection from the reported torque (static mesh model)."""
+        xi = self.torque_actual
+        push = np.where(self.bidirectional, np.sign(xi), self.sense)
+        return push * (self.half_gap + np.abs(xi) / self.stiffness)
+
+    def _estimate_q(self, use: np.ndarray) -> np.ndarray | None:
+        if use.sum() < self.n:
+            return None
+        a = self.model.structure_matrix(self.q)[:, use]
+        rhs = (self.phi - self._deflection_estimate())[use]
+        q, *_ = np.linalg.lstsq(a.T, rhs, rcond=None)
+        return q
+
+    # -- FDIR ------------------------------------------------------------------
+    def _detect(self, fresh: np.ndarray) -> list[Detection]:
+        cycle = self.master.cycle
+        found: list[Detection] = []
+        for i in self.silence.update(fresh, self.healthy):
+            found.append(Detection(i, "silent", cycle, f"no TPDO for {self.config.fdir.silent_cycles} SYNCs"))
+        for i, why in list(self.device_faults.items()):
+            if self.healthy[i]:
+                found.append(Detection(i, "drive_fault", cycle, why))
+        fd = self.config.fdir
+        expected = self.lag.sync()
+        live = self.healthy & fresh
+        # Torque stuck: the drive's own torque actual departs from the lagged command.
+        err = np.abs(self.torque_actual - expected)
+        self.stuck_count = np.where(live & (err > fd.torque_stuck_threshold_nm), self.stuck_count + 1, np.where(live, 0, self.stuck_count))
+        for i in np.flatnonzero(self.stuck_count >= fd.torque_stuck_cycles):
+            found.append(Detection(int(i), "torque_stuck", cycle, f"torque actual off the command by {err[i]:.4f} N m"))
+        # Encoder frozen: counts still while the other lines say it moved.
+        if self._started and live.sum() > self.n:
+            for i in np.flatnonzero(live):
+                others = live.copy()
+                others[i] = False
+                q_others = self._estimate_q(others)
+                if q_others is None:
+                    continue
+                a = self.model.structure_matrix(q_others)
+                predicted = (a[:, i] @ q_others + self._deflection_estimate()[i]) * self.counts_per_rad[i]
+                counts = self.master.links[self.nodes[i]].last_tpdo.position_actual_counts
+                if counts == self.prev_counts[i]:
+                    self.frozen_count[i] += 1
+                    self.frozen_motion[i] = max(self.frozen_motion[i], abs(predicted - counts))
+                else:
+                    self.frozen_count[i] = 0
+                    self.frozen_motion[i] = 0.0
+                if self.frozen_count[i] >= fd.frozen_cycles and self.frozen_motion[i] > fd.frozen_counts:
+                    found.append(Detection(int(i), "encoder_frozen", cycle, f"still for {self.frozen_count[i]} cycles, expected {self.frozen_motion[i]:.0f} counts"))
+        for i in np.flatnonzero(live):
+            self.prev_counts[i] = self.master.links[self.nodes[i]].last_tpdo.position_actual_counts
+        return found
+
+    def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
+        fd = self.config.fdir
+        if not self._started or self.mode == SAFE_STOP:
+            return []
+        a = self.model.structure_matrix(self.q)
+        live = [int(i) for i in np.flatnonzero(self.healthy)]
+        scale = max(fd.torque_residual_floor_nm, fd.torque_residual_threshold * float(np.linalg.norm(a @ self.xi_cmd)))
+        if float(np.linalg.norm(r)) < scale:
+            self.residual_count = 0
+            return []
+        best = isolate_by_column(r, a, live, self.xi_cmd, np.where(self.bidirectional, 0, self.sense), fd.fit_tolerance)
+        if best is None:
+            self.residual_count = 0
+            return []
+        j, alpha, misfit = best
+        self.residual_count = self.residual_count + 1 if j == self.residual_line else 1
+        self.residual_line = j
+        if self.residual_count >= fd.torque_cycles:
+            return [Detection(j, "torque_loss", self.master.cycle, f"joint residual {np.round(r, 3).tolist()} N m fits line {j + 1} (torque error {alpha:.4f} N m, misfit {misfit:.2f})")]
+        return []
+
+    # -- reaction --------------------------------------------------------------
+    def _set_mode(self, mode: str, cause: str, line: int | None, detail: str = "") -> None:
+        self.mode = mode
+        ev = ModeEvent(self.t_s, mode, cause, line, None if line is None else self.nodes[line], detail)
+        self.events.append(ev)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def _fail(self, det: Detection) -> None:
+        if not self.healthy[det.line]:
+            return
+        self.detections.append(det)
+        self.healthy[det.line] = False
+        self.observer.reset()
+        remaining = int(self.healthy.sum())
+        a_h = self.model.structure_matrix(self.q)[:, self.healthy]
+        if remaining < self.n or np.linalg.matrix_rank(a_h) < self.n:
+            self._enter_safe_stop(det)
+            return
+        if remaining == self.n:
+            # No antagonism left: the remaining drives must push both ways.
+            for i in np.flatnonzero(self.healthy):
+                if not self.bidirectional[i]:
+                    self.bidirectional[i] = True
+                    self.master.set_torque_window(self.nodes[i], *self._window_nm(int(i)))
+        self._set_mode(DEGRADED, det.kind, det.line, det.detail)
+
+    def _enter_safe_stop(self, det: Detection | None, cause: str = "") -> None:
+        self.safe_stop_since = self.t_s
+        for i in range(self.k):
+            if not self.bidirectional[i] and self.healthy[i]:
+                self.bidirectional[i] = True
+                self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
+        if det is None:
+            self._set_mode(SAFE_STOP, cause, None)
+        else:
+            self._set_mode(SAFE_STOP, det.kind, det.line, det.detail)
+
+    def request_safe_stop(self, cause: str = "operator") -> None:
+        """Controlled stop on request (Ctrl-C, end of a campaign run, ...)."""
+        if self.mode != SAFE_STOP:
+            self._enter_safe_stop(None, cause)
+
+    # -- the cycle -------------------------------------------------------------
+    def step(self) -> None:
+        """One control cycle; call after ``master.send_sync()`` and ``master.collect()``."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        self.t_s = self.master.cycle * cfg.period_s
+        fresh = self._measure()
+        for det in self._detect(fresh):
+            if self.mode != SAFE_STOP:
+                self._fail(det)
+        q_new = self._estimate_q(self.healthy & fresh)
+        if q_new is not None:
+            if self._started:
+                self.qd = 0.7 * self.qd + 0.3 * (q_new - self.q) / cfg.period_s
+            self.q = q_new
+        else:
+            self.q = self.q + self.qd * cfg.period_s
+        m = self.model.reflected_mass_matrix(self.q)
+        a = self.model.structure_matrix(self.q)
+        r = self.observer.update(m, self.qd, a @ np.where(self.healthy, self.torque_actual, 0.0), self.model.bias_nm(self.q, self.qd))
+        for det in self._detect_torque_loss(r):
+            if self.mode != SAFE_STOP:
+                self._fail(det)
+
+        controlwords = np.where(self.healthy, CW_ENABLE, CW_QUICK_STOP)
+        if self.mode == SAFE_STOP:
+            xi = self._safe_stop_torque(a)
+            if self.t_s - self.safe_stop_since >= cfg.brake_s:
+                controlwords[:] = CW_QUICK_STOP
+                xi = np.zeros(self.k)
+        else:
+            t_traj = self.t_s - cfg.startup_s
+            if t_traj < 0.0:
+                # Start-up: ramp the internal preload (A xi = 0) so every rotor closes
+                # its gap gently instead of hitting the flank; no tracking yet.
+                self.q_ref = self.q.copy()
+                self.tau = np.zeros(self.n)
+                xi = self._allocate(self.tau, a) * (self.t_s / cfg.startup_s)
+            else:
+                self._started = True
+                q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
+                self.q_ref = q_ref
+                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref)
+                xi = self._allocate(self.tau, a)
+        self._verify(xi)
+        self.xi_cmd = xi
+        self.lag.command(np.where(self.healthy, xi, 0.0))
+        self.master.send_targets([(nid, int(controlwords[i]), float(xi[i])) for i, nid in enumerate(self.nodes)])
+        self.compute_time_s.append(time.perf_counter() - t0)
+
+    def _allocate(self, tau: np.ndarray, a: np.ndarray) -> np.ndarray:
+        sense = np.where(self.bidirectional, 0, self.sense)
+        res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense)
+        self.last_allocation = res
+        self.bounds = self.allocator.box(healthy=self.healthy, sense=sense)
+        if res.status == STATUS_NOT_ALLOCATABLE:
+            self._enter_safe_stop(None, "not allocatable: " + f"sigma_min/sigma_max = {res.sigma_min_ratio:.2e}")
+            return self._safe_stop_torque(a)
+        return np.asarray(res.xi, float)
+
+    def _safe_stop_torque(self, a: np.ndarray) -> np.ndarray:
+        """Brake the joints with whatever lines are healthy (least squares, bidirectional)."""
+        self.q_ref = self.q.copy()
+        tau = self.tracker.damping_torque(self.q, self.qd)
+        self.tau = tau
+        if not self.healthy.any():
+            return np.zeros(self.k)
+        res = self.allocator.solve(tau, a, healthy=self.healthy, sense=np.zeros(self.k, int))
+        self.last_allocation = res
+        self.bounds = self.allocator.box(healthy=self.healthy, sense=np.zeros(self.k, int))
+        return np.asarray(res.xi, float)
+
+    def _verify(self, xi: np.ndarray) -> None:
+        """Every setpoint inside its window and limits, and exactly zero on failed lines."""
+        for i in range(self.k):
+            if not np.isfinite(xi[i]) or abs(xi[i]) > self.max_torque[i] * (1 + 1e-12):
+                raise SetpointViolation(f"line {i + 1}: setpoint {xi[i]!r} N m outside +-{self.max_torque[i]} N m")
+            if not self.healthy[i] and xi[i] != 0.0:
+                raise SetpointViolation(f"line {i + 1} failed but its setpoint is {xi[i]} N m")
+            if self.healthy[i] and not self.bidirectional[i] and self.sense[i] * xi[i] < 0.0:
+                self.wrong_sign_setpoints += 1
+                raise SetpointViolation(f"line {i + 1}: setpoint {xi[i]} N m against its preload sense {self.sense[i]:+d}")

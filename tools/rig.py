@@ -1,0 +1,172 @@
+"""The emulated hardware: drives + plant + sensors on one python-can bus.
+
+This is the one place where the drives and the plant are wired together
+(motor torque out of each drive into the plant, encoder counts back), and where
+bus-level faults (frame loss bursts, delays) are applied to the rig's traffic.
+
+Time follows SYNC (lockstep): on every SYNC the drives sample and send their
+TPDOs, make the RPDO targets effective, then the plant integrates one period in
+fixed sub-steps with the drives' torque loops advanced per sub-step.
+"""
+from __future__ import annotations
+
+import math
+import random
+import threading
+from dataclasses import dataclass, field
+from typing import Callable
+
+import can
+import numpy as np
+
+from drive import DriveConfig, EmulatedDrive
+from mechanism import Mechanism
+from plant import Plant, SensorConfig, Sensors
+from protocol import cia301
+
+LoadFn = Callable[[float], np.ndarray]
+
+
+@dataclass(frozen=True)
+class BusFault:
+    """A bus-level fault on the rig's side of the bus during [at_s, at_s + duration_s).
+    kind: "loss_burst" (every frame to and from the rig dropped), "delay" (the rig's
+    TPDOs held back by ``delay_cycles`` SYNCs), "random_loss" (each TPDO dropped with
+    ``probability``)."""
+
+    at_s: float
+    kind: str
+    duration_s: float = math.inf
+    delay_cycles: int = 1
+    probability: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    mechanism: Mechanism
+    node_ids: tuple[int, ...]
+    period_s: float = 1e-3
+    sensors: SensorConfig = SensorConfig()
+    q0_rad: tuple[float, ...] | None = None
+    torque_bandwidth_hz: float = 500.0
+    torque_slew_nm_per_s: float = 200.0
+    heartbeat_producer_ms: int = 10
+    load: LoadFn | None = None
+    bus_faults: tuple[BusFault, ...] = ()
+
+
+class Rig:
+    def __init__(self, config: RigConfig, bus: can.BusABC):
+        self.config = config
+        self.bus = bus
+        mech = config.mechanism
+        self.plant = Plant(mech)
+        self.substeps = max(1, round(config.period_s / self.plant.substep_s))
+        self.plant.substep_s = config.period_s / self.substeps
+        self.sensors = Sensors(mech, config.sensors)
+        self.state = self.plant.initial_state(config.q0_rad)
+        self.drives = [
+            EmulatedDrive(
+                DriveConfig(
+                    node_id=nid, rated_torque_nm=line.rated_torque_nm, max_torque_nm=line.max_torque_nm,
+                    torque_bandwidth_hz=config.torque_bandwidth_hz, torque_slew_nm_per_s=config.torque_slew_nm_per_s,
+                    encoder_counts_per_rev=line.encoder_counts_per_rev, heartbeat_producer_ms=config.heartbeat_producer_ms,
+                ),
+                self._send,
+            )
+            for nid, line in zip(config.node_ids, mech.lines)
+        ]  # fmt: skip
+        self.t_s = 0.0
+        self.cycle = 0
+        self.xi_applied = np.zeros(mech.k)
+        self.dropped_frames = 0
+        self._held: list[tuple[int, can.Message]] = []
+        self._rng = {id(f): random.Random(f.seed) for f in config.bus_faults}
+        self.lock = threading.Lock()  # for real-time serving from another thread
+        self._update_encoders()
+        for d in self.drives:
+            d.start(0.0)
+
+    # -- bus side --------------------------------------------------------------
+    def _active(self, kind: str) -> BusFault | None:
+        for f in self.config.bus_faults:
+            if f.kind == kind and f.at_s <= self.t_s < f.at_s + f.duration_s:
+                return f
+        return None
+
+    def _send(self, msg: can.Message) -> None:
+        if self._active("loss_burst") is not None:
+            self.dropped_frames += 1
+            return
+        is_tpdo = 0x180 <= msg.arbitration_id < 0x580 and msg.arbitration_id & 0x7F in self.config.node_ids
+        if is_tpdo:
+            lossy = self._active("random_loss")
+            if lossy is not None and self._rng[id(lossy)].random() < lossy.probability:
+                self.dropped_frames += 1
+                return
+            delay = self._active("delay")
+            if delay is not None:
+                self._held.append((self.cycle + delay.delay_cycles, msg))
+                return
+        self.bus.send(msg)
+
+    def handle(self, msg: can.Message) -> None:
+        if self._active("loss_burst") is not None:
+            self.dropped_frames += 1
+            return
+        if msg.arbitration_id == cia301.COB_SYNC and not msg.is_extended_id:
+            self._on_sync(msg)
+            return
+        for d in self.drives:
+            d.on_message(msg, self.t_s)
+
+    def pump(self) -> None:
+        """Handle every frame waiting on the bus (lockstep: the supervisor calls this)."""
+        while True:
+            msg = self.bus.recv(0.0)
+            if msg is None:
+                return
+            self.handle(msg)
+
+    def serve(self, stop: threading.Event, poll_s: float = 0.05) -> None:
+        """Real time / other process: block on the bus and handle frames until ``stop``."""
+        while not stop.is_set():
+            msg = self.bus.recv(poll_s)
+            if msg is not None:
+                self.handle(msg)
+
+    # -- physics ---------------------------------------------------------------
+    def _on_sync(self, msg: can.Message) -> None:
+        for d in self.drives:
+            d.on_message(msg, self.t_s)  # TPDOs sampled now; targets become effective
+        if self._held:
+            due = [m for c, m in self._held if c <= self.cycle]
+            self._held = [(c, m) for c, m in self._held if c > self.cycle]
+            for m in due:
+                self.bus.send(m)
+        self._integrate_period()
+        self.cycle += 1
+        self.t_s = self.cycle * self.config.period_s
+        for d in self.drives:
+            d.tick(self.t_s)
+
+    def _integrate_period(self) -> None:
+        dt = self.plant.substep_s
+        k = len(self.drives)
+        xi = np.empty(k)
+        tau_ext = None if self.config.load is None else np.asarray(self.config.load(self.t_s), float)
+        for _ in range(self.substeps):
+            for i, d in enumerate(self.drives):
+                xi[i] = d.advance(dt)
+            self.plant.step(self.state, xi, tau_ext)
+        self.xi_applied = xi.copy()
+        self._update_encoders()
+
+    def _update_encoders(self) -> None:
+        for d, counts in zip(self.drives, self.sensors.motor_counts(self.state)):
+            d.set_encoder(int(counts))
+
+    # -- faults ----------------------------------------------------------------
+    def inject(self, line: int, kind: str, at_s: float, **params) -> None:
+        self.drives[line].inject_fault(kind, at_s=at_s, **params)

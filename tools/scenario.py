@@ -1,0 +1,516 @@
+"""Scenario files (TOML) and the in-process lockstep run of supervisor + rig.
+
+A scenario names the mechanism, the bus, timing, trajectory, loads, noise and
+model errors, faults, and pass criteria. Every error names the file, the key,
+the bad value and what was expected; unknown keys are errors.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+import mechanism
+from mechanism import DiagonalInertia, Mechanism, Planar2R
+from plant import SensorConfig
+from supervisor.control import Hold, Piecewise, Quintic, Sine
+from supervisor.fdir import FdirConfig
+from supervisor.master import CanopenMaster, MasterConfig
+from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, Supervisor, SupervisorConfig
+
+from .rig import BusFault, Rig, RigConfig
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+ACTUATOR_FAULTS = {"power_loss", "internal", "torque_loss", "torque_stuck", "encoder_frozen"}
+DRIVE_COMM_FAULTS = {"tpdo_loss", "tpdo_delay", "babbling"}
+BUS_FAULTS = {"loss_burst", "delay", "random_loss"}
+# Detection budgets (fault onset -> decision) at the 1 kHz default, in cycles.
+LATENCY_BUDGET_CYCLES = {"power_loss": 3, "internal": 1, "torque_loss": 20, "torque_stuck": 20, "encoder_frozen": 20}
+# Which detector a fault class should trip.
+DETECTOR_OF = {"power_loss": "silent", "internal": "drive_fault", "torque_loss": "torque_loss", "torque_stuck": "torque_stuck", "encoder_frozen": "encoder_frozen"}
+
+
+class ScenarioError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Fault:
+    at_s: float
+    target: str  # a line name or "bus"
+    kind: str
+    params: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Criteria:
+    max_tracking_error_rad: float = 0.02
+    max_tracking_error_after_fault_rad: float = 0.1
+    max_contact_losses_redundant: int = 0
+    expected_modes: tuple[str, ...] | None = None
+    max_detection_latency_s: float | None = None
+    max_overruns: int = 0
+    min_contact_losses: int = 0  # for baselines that must show backlash
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    path: Path | None
+    mechanism: Mechanism
+    model: Mechanism
+    description: str = ""
+    bus: dict = field(default_factory=lambda: {"interface": "virtual", "channel": None, "bitrate": 1_000_000})
+    period_s: float = 1e-3
+    timing_mode: str = "lockstep"
+    duration_s: float = 3.0
+    trajectory: Any = None
+    kp_per_s2: tuple[float, ...] = ()
+    kd_per_s: tuple[float, ...] = ()
+    preload_margin_nm: float = 0.02
+    q0_rad: tuple[float, ...] | None = None
+    load_constant_nm: tuple[float, ...] | None = None
+    load_sine_nm: tuple[float, ...] | None = None
+    load_sine_hz: float = 1.0
+    sensors: SensorConfig = SensorConfig()
+    tpdo_loss: float = 0.0
+    faults: tuple[Fault, ...] = ()
+    criteria: Criteria = Criteria()
+    node_ids: tuple[int, ...] = ()
+    fdir: FdirConfig = FdirConfig()
+
+
+# ---------------------------------------------------------------------------- loading
+class _Table:
+    """A TOML table that remembers where it came from and which keys were used."""
+
+    def __init__(self, data: dict, where: str, path: Path | None):
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{path}: [{where}] expected a table, got {data!r}")
+        self.data, self.where, self.path = data, where, path
+        self.used: set[str] = set()
+
+    def fail(self, key: str, value: Any, expected: str) -> ScenarioError:
+        prefix = f"{self.where}." if self.where else ""
+        return ScenarioError(f"{self.path}: {prefix}{key} = {value!r}: expected {expected}")
+
+    def get(self, key: str, default: Any = None, kind: Callable | None = None, expected: str = "") -> Any:
+        self.used.add(key)
+        if key not in self.data:
+            return default
+        value = self.data[key]
+        if kind is None:
+            return value
+        try:
+            ok = kind(value)
+        except (TypeError, ValueError):
+            ok = None
+        if ok is None:
+            raise self.fail(key, value, expected)
+        return ok
+
+    def table(self, key: str) -> "_Table":
+        self.used.add(key)
+        where = f"{self.where}.{key}" if self.where else key
+        return _Table(self.data.get(key, {}), where, self.path)
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise ScenarioError(f"{self.path}: [{self.where or 'top level'}] unknown key(s) {unknown}; known: {sorted(self.used)}")
+
+
+def _number(v):
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def _positive(v):
+    x = _number(v)
+    return x if x is not None and x > 0 else None
+
+
+def _nonneg(v):
+    x = _number(v)
+    return x if x is not None and x >= 0 else None
+
+
+def _probability(v):
+    x = _number(v)
+    return x if x is not None and 0 <= x <= 1 else None
+
+
+def _vector(n: int):
+    def check(v):
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            v = [v] * n
+        if not isinstance(v, list) or len(v) != n or any(_number(x) is None for x in v):
+            return None
+        return tuple(float(x) for x in v)
+
+    return check
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: scenario file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    return parse_scenario(data, path)
+
+
+def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
+    top = _Table(data, "", path)
+    name = top.get("name", path.stem if path else "scenario", lambda v: v if isinstance(v, str) and v else None, "a non-empty string")
+    description = top.get("description", "", lambda v: v if isinstance(v, str) else None, "a string")
+    mech_name = top.get("mechanism", None, lambda v: v if isinstance(v, str) else None, "a built-in mechanism name or a .toml path")
+    if mech_name is None:
+        raise top.fail("mechanism", None, f"one of {mechanism.names()} or a .toml path")
+    if mech_name.endswith(".toml") and path is not None and not Path(mech_name).is_absolute():
+        mech_name = str(path.parent / mech_name)
+    try:
+        mech = mechanism.load(mech_name)
+    except mechanism.MechanismError as exc:
+        raise top.fail("mechanism", mech_name, str(exc)) from None
+    n, k = mech.n, mech.k
+
+    bus_t = top.table("bus")
+    bus = {
+        "interface": bus_t.get("interface", "virtual", lambda v: v if isinstance(v, str) else None, "a python-can interface name"),
+        "channel": bus_t.get("channel", None, lambda v: v if isinstance(v, (str, int)) else None, "a channel name"),
+        "bitrate": bus_t.get("bitrate", 1_000_000, lambda v: int(v) if isinstance(v, int) and 10_000 <= v <= 1_000_000 else None, "an integer bitrate 10000..1000000"),
+    }
+    bus_t.finish()
+
+    timing = top.table("timing")
+    period_s = timing.get("period_s", 1e-3, lambda v: _positive(v) if _positive(v) and v <= 0.1 else None, "a period in seconds, 0 < period <= 0.1")
+    timing_mode = timing.get("mode", "lockstep", lambda v: v if v in ("lockstep", "realtime") else None, '"lockstep" or "realtime"')
+    duration_s = timing.get("duration_s", 3.0, _positive, "a duration in seconds > 0")
+    timing.finish()
+
+    traj = _trajectory(top.table("trajectory"), n)
+
+    control = top.table("control")
+    kp = control.get("kp_per_s2", (400.0,) * n, _vector(n), f"{n} numbers (1/s^2)")
+    kd = control.get("kd_per_s", (40.0,) * n, _vector(n), f"{n} numbers (1/s)")
+    preload = control.get("preload_margin_nm", 0.02, _nonneg, "a torque margin in N m >= 0")
+    q0 = control.get("q0_rad", None, _vector(n), f"{n} joint angles (rad)")
+    control.finish()
+
+    load = top.table("load")
+    load_constant = load.get("constant_nm", None, _vector(n), f"{n} joint torques (N m)")
+    load_sine = load.get("sine_amplitude_nm", None, _vector(n), f"{n} joint torque amplitudes (N m)")
+    load_hz = load.get("sine_frequency_hz", 1.0, _positive, "a frequency in Hz > 0")
+    load.finish()
+
+    noise = top.table("noise")
+    sensors = SensorConfig(
+        motor_noise_counts=noise.get("motor_counts", 0.0, _nonneg, "a standard deviation in counts >= 0"),
+        seed=noise.get("seed", 0, lambda v: v if isinstance(v, int) and not isinstance(v, bool) else None, "an integer seed"),
+    )
+    tpdo_loss = noise.get("tpdo_loss", 0.0, _probability, "a probability 0..1")
+    noise.finish()
+
+    err = top.table("model_error")
+    model = _with_model_errors(
+        mech,
+        err.get("inertia_scale", 1.0, _positive, "a positive scale factor"),
+        err.get("stiffness_scale", 1.0, _positive, "a positive scale factor"),
+        err.get("clearance_scale", 1.0, _positive, "a positive scale factor"),
+    )
+    err.finish()
+
+    line_names = [line.name for line in mech.lines]
+    faults = []
+    top.used.add("faults")
+    raw_faults = data.get("faults", [])
+    if not isinstance(raw_faults, list):
+        raise top.fail("faults", raw_faults, "an array of tables [[faults]]")
+    for i, raw in enumerate(raw_faults):
+        ft = _Table(raw, f"faults[{i}]", path)
+        at_s = ft.get("at_s", None, _nonneg, "a time in seconds >= 0")
+        if at_s is None:
+            raise ft.fail("at_s", None, "a time in seconds >= 0")
+        target = ft.get("target", None, lambda v: v if v == "bus" or v in line_names else None, f'"bus" or one of {line_names}')
+        if target is None:
+            raise ft.fail("target", None, f'"bus" or one of {line_names}')
+        kinds = BUS_FAULTS if target == "bus" else ACTUATOR_FAULTS | DRIVE_COMM_FAULTS
+        kind = ft.get("kind", None, lambda v: v if v in kinds else None, f"one of {sorted(kinds)} for target {target!r}")
+        if kind is None:
+            raise ft.fail("kind", None, f"one of {sorted(kinds)}")
+        params = {}
+        for key in [k for k in raw if k not in ("at_s", "target", "kind")]:
+            params[key] = ft.get(key, None, lambda v: v if isinstance(v, (int, float, str)) and not isinstance(v, bool) else None, "a number")
+        if target == "bus":
+            allowed = {"duration_s", "delay_cycles", "probability", "seed"}
+            bad = sorted(set(params) - allowed)
+            if bad:
+                raise ft.fail(bad[0], params[bad[0]], f"a bus-fault parameter, one of {sorted(allowed)}")
+        ft.finish()
+        faults.append(Fault(at_s, target, kind, params))
+
+    crit = top.table("criteria")
+    modes = crit.get("expected_modes", None, lambda v: tuple(v) if isinstance(v, list) and v and all(m in (REDUNDANT, DEGRADED, SAFE_STOP) for m in v) else None, f"a list of modes from {[REDUNDANT, DEGRADED, SAFE_STOP]}")
+    criteria = Criteria(
+        max_tracking_error_rad=crit.get("max_tracking_error_rad", 0.02, _positive, "an angle in rad > 0"),
+        max_tracking_error_after_fault_rad=crit.get("max_tracking_error_after_fault_rad", 0.1, _positive, "an angle in rad > 0"),
+        max_contact_losses_redundant=crit.get("max_contact_losses_redundant", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
+        expected_modes=modes,
+        max_detection_latency_s=crit.get("max_detection_latency_s", None, _positive, "a time in seconds > 0"),
+        max_overruns=crit.get("max_overruns", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
+        min_contact_losses=crit.get("min_contact_losses", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
+    )
+    crit.finish()
+    top.finish()
+    return Scenario(
+        name=name, path=path, mechanism=mech, model=model, description=description, bus=bus, period_s=period_s,
+        timing_mode=timing_mode, duration_s=duration_s, trajectory=traj, kp_per_s2=kp, kd_per_s=kd,
+        preload_margin_nm=preload, q0_rad=q0, load_constant_nm=load_constant, load_sine_nm=load_sine,
+        load_sine_hz=load_hz, sensors=sensors, tpdo_loss=tpdo_loss, faults=tuple(faults), criteria=criteria,
+        node_ids=tuple(range(1, k + 1)),
+    )  # fmt: skip
+
+
+def _trajectory(t: _Table, n: int):
+    kind = t.get("kind", "hold", lambda v: v if v in ("hold", "sine", "quintic", "piecewise") else None, '"hold", "sine", "quintic" or "piecewise"')
+    vec = _vector(n)
+    if kind == "hold":
+        traj = Hold(t.get("q_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"))
+    elif kind == "sine":
+        traj = Sine(
+            offset_rad=t.get("offset_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
+            amplitude_rad=t.get("amplitude_rad", (0.1,) * n, vec, f"{n} amplitudes (rad)"),
+            frequency_hz=t.get("frequency_hz", (0.5,) * n, vec, f"{n} frequencies (Hz)"),
+            phase_rad=t.get("phase_rad", None, vec, f"{n} phases (rad)"),
+            ramp_s=t.get("ramp_s", 0.5, _nonneg, "a ramp time in s >= 0"),
+        )
+    elif kind == "quintic":
+        traj = Quintic(
+            q0_rad=t.get("q0_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
+            q1_rad=t.get("q1_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
+            duration_s=t.get("duration_s", 1.0, _positive, "a duration in s > 0"),
+            start_s=t.get("start_s", 0.0, _nonneg, "a start time in s >= 0"),
+        )
+    else:
+        raw = t.get("segments", None, lambda v: v if isinstance(v, list) and v else None, "a non-empty array of tables [[trajectory.segments]]")
+        if raw is None:
+            raise t.fail("segments", None, "a non-empty array of tables [[trajectory.segments]]")
+        segments = []
+        for i, seg in enumerate(raw):
+            st = _Table(seg, f"{t.where}.segments[{i}]", t.path)
+            start = st.get("start_s", 0.0, _nonneg, "a start time in s >= 0")
+            inner = _Table({k: v for k, v in seg.items() if k != "start_s"}, st.where, t.path)
+            if inner.data.get("kind") == "piecewise":
+                raise st.fail("kind", "piecewise", "a non-piecewise trajectory kind")
+            segments.append((start, _trajectory(inner, n)))
+            st.used |= set(seg)
+        traj = Piecewise(tuple(sorted(segments, key=lambda s: s[0])))
+    t.finish()
+    return traj
+
+
+def _with_model_errors(mech: Mechanism, inertia: float, stiffness: float, clearance: float) -> Mechanism:
+    body = mech.body
+    if inertia != 1.0:
+        if isinstance(body, Planar2R):
+            body = dataclasses.replace(body, alpha_kgm2=body.alpha_kgm2 * inertia, beta_kgm2=body.beta_kgm2 * inertia, delta_kgm2=body.delta_kgm2 * inertia)
+        elif isinstance(body, DiagonalInertia):
+            body = DiagonalInertia(tuple(v * inertia for v in body.inertia_kgm2))
+    lines = tuple(
+        dataclasses.replace(l, stiffness_nm_per_rad=l.stiffness_nm_per_rad * stiffness, clearance_rad=l.clearance_rad * clearance,
+                            rotor_inertia_kgm2=l.rotor_inertia_kgm2 * inertia)
+        for l in mech.lines
+    )  # fmt: skip
+    return dataclasses.replace(mech, body=body, lines=lines)
+
+
+def shipped_scenarios() -> list[Path]:
+    return sorted(SCENARIO_DIR.glob("*.toml"))
+
+
+# ---------------------------------------------------------------------------- running
+@dataclass
+class RunResult:
+    scenario: str
+    passed: bool
+    criteria: dict[str, dict]
+    metrics: dict[str, Any]
+    events: list[dict]
+
+    def as_dict(self) -> dict:
+        return {"scenario": self.scenario, "passed": self.passed, "criteria": self.criteria, "metrics": self.metrics, "events": self.events}
+
+
+_channel_counter = itertools.count()
+
+
+def _load_fn(sc: Scenario):
+    if sc.load_constant_nm is None and sc.load_sine_nm is None:
+        return None
+    const = np.array(sc.load_constant_nm or (0.0,) * sc.mechanism.n)
+    amp = np.array(sc.load_sine_nm or (0.0,) * sc.mechanism.n)
+    w = 2 * math.pi * sc.load_sine_hz
+    return lambda t: const + amp * math.sin(w * t)
+
+
+def build(sc: Scenario, channel: str | None = None):
+    """Rig + master + supervisor on an embedded virtual bus (lockstep, one process)."""
+    channel = channel or f"hil-{sc.name}-{next(_channel_counter)}-{time.monotonic_ns()}"
+    rig_bus = can.Bus(interface="virtual", channel=channel, bitrate=sc.bus["bitrate"])
+    sv_bus = can.Bus(interface="virtual", channel=channel, bitrate=sc.bus["bitrate"])
+    bus_faults = [BusFault(at_s=f.at_s, kind=f.kind, **f.params) for f in sc.faults if f.target == "bus"]
+    if sc.tpdo_loss > 0:
+        bus_faults.append(BusFault(at_s=0.0, kind="random_loss", probability=sc.tpdo_loss, seed=sc.sensors.seed))
+    rig = Rig(
+        RigConfig(mechanism=sc.mechanism, node_ids=sc.node_ids, period_s=sc.period_s, sensors=sc.sensors, q0_rad=sc.q0_rad,
+                  load=_load_fn(sc), bus_faults=tuple(bus_faults)),
+        rig_bus,
+    )  # fmt: skip
+    line_index = {line.name: i for i, line in enumerate(sc.mechanism.lines)}
+    for f in sc.faults:
+        if f.target != "bus":
+            rig.inject(line_index[f.target], f.kind, at_s=f.at_s, **f.params)
+    master = CanopenMaster(sv_bus, MasterConfig(node_ids=sc.node_ids, period_s=sc.period_s), pump=rig.pump)
+    sv = Supervisor(
+        master,
+        SupervisorConfig(model=sc.model, node_ids=sc.node_ids, trajectory=sc.trajectory, kp_per_s2=sc.kp_per_s2, kd_per_s=sc.kd_per_s,
+                         period_s=sc.period_s, preload_margin_nm=sc.preload_margin_nm, fdir=sc.fdir),
+    )  # fmt: skip
+    return rig, master, sv, (rig_bus, sv_bus)
+
+
+def run_scenario(sc: Scenario, recorder=None, progress: Callable[[float], None] | None = None) -> RunResult:
+    rig, master, sv, buses = build(sc)
+    try:
+        return _run(sc, rig, master, sv, recorder, progress)
+    finally:
+        for b in buses:
+            b.shutdown()
+
+
+def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder, progress) -> RunResult:
+    wall0 = time.perf_counter()
+    if recorder is not None:
+        sv.on_event = lambda ev: recorder.event("mode", ev.t_s, mode=ev.mode, cause=ev.cause, actuator=ev.actuator, node_id=ev.node_id, detail=ev.detail)
+        for f in sc.faults:
+            recorder.event("fault_scheduled", f.at_s, target=f.target, kind=f.kind, **f.params)
+    sv.boot()
+    cycles = int(round(sc.duration_s / sc.period_s))
+    startup_cycles = int(round(sv.config.startup_s / sc.period_s))
+    k = sc.mechanism.k
+    actuator_faults = [f for f in sc.faults if f.kind in ACTUATOR_FAULTS]
+    first_fault_s = min((f.at_s for f in actuator_faults), default=math.inf)
+    losses_by_mode = {REDUNDANT: np.zeros(k, int), DEGRADED: np.zeros(k, int), SAFE_STOP: np.zeros(k, int)}
+    err_before = err_after = 0.0
+    prev_losses = None
+    interrupted = False
+    try:
+        for c in range(cycles):
+            master.send_sync()
+            master.collect()
+            sv.step()
+            st = rig.state
+            if c == startup_cycles:
+                prev_losses = st.contact_losses.copy()  # engagement at start-up is not a loss in operation
+            if prev_losses is not None:
+                new = st.contact_losses - prev_losses
+                if new.any():
+                    losses_by_mode[sv.mode] += new
+                prev_losses = st.contact_losses.copy()
+                if sv.mode != SAFE_STOP:
+                    e = float(np.max(np.abs(sv.q_ref - st.q)))
+                    if sv.t_s < first_fault_s:
+                        err_before = max(err_before, e)
+                    else:
+                        err_after = max(err_after, e)
+            if recorder is not None:
+                lo, hi = sv.bounds
+                recorder.record_cycle(sv.t_s, sv.mode, sv.q_ref, st.q, sv.tau, sv.xi_cmd, lo, hi, st.contact_side, st.mesh_torque_nm)
+            if progress is not None and c % 100 == 0:
+                progress(c / cycles)
+    except KeyboardInterrupt:
+        interrupted = True
+        sv.request_safe_stop("interrupted")
+        for _ in range(int(sv.config.brake_s / sc.period_s) + 2):
+            master.send_sync()
+            master.collect()
+            sv.step()
+    wall = time.perf_counter() - wall0
+    return _evaluate(sc, rig, sv, losses_by_mode, err_before, err_after, wall, interrupted)
+
+
+def _evaluate(sc, rig, sv, losses_by_mode, err_before, err_after, wall_s, interrupted) -> RunResult:
+    cr = sc.criteria
+    line_names = [l.name for l in sc.mechanism.lines]
+    results: dict[str, dict] = {}
+
+    def check(name, value, limit, ok):
+        results[name] = {"value": value, "limit": limit, "passed": bool(ok)}
+
+    check("tracking_error_before_fault_rad", err_before, cr.max_tracking_error_rad, err_before <= cr.max_tracking_error_rad)
+    actuator_faults = [f for f in sc.faults if f.kind in ACTUATOR_FAULTS]
+    if actuator_faults:
+        check("tracking_error_after_fault_rad", err_after, cr.max_tracking_error_after_fault_rad, err_after <= cr.max_tracking_error_after_fault_rad)
+    red = int(losses_by_mode[REDUNDANT].sum())
+    check("contact_losses_redundant", red, cr.max_contact_losses_redundant, red <= cr.max_contact_losses_redundant)
+    if cr.min_contact_losses:
+        total = int(sum(v.sum() for v in losses_by_mode.values()))
+        check("contact_losses_min", total, cr.min_contact_losses, total >= cr.min_contact_losses)
+    check("wrong_sign_setpoints", sv.wrong_sign_setpoints, 0, sv.wrong_sign_setpoints == 0)
+    modes = [sv.events[0].mode] + [e.mode for e in sv.events[1:] if e.mode != sv.events[0].mode]
+    modes = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
+    expected = list(cr.expected_modes) if cr.expected_modes else ([sv.events[0].mode] if not actuator_faults else None)
+    if expected is not None:
+        check("mode_sequence", modes, expected, modes == expected)
+    latencies = {}
+    for f in actuator_faults:
+        line = line_names.index(f.target)
+        det = next((d for d in sv.detections if d.line == line), None)
+        budget = cr.max_detection_latency_s or LATENCY_BUDGET_CYCLES[f.kind] * sc.period_s
+        key = f"detection_{f.target}_{f.kind}"
+        if det is None:
+            check(key, None, budget, False)
+            continue
+        latency = det.cycle * sc.period_s - f.at_s
+        latencies[key] = latency
+        check(key + "_latency_s", round(latency, 9), budget, -1e-9 <= latency <= budget + 1e-9)
+    isolated = sorted(line_names[d.line] for d in sv.detections)
+    wanted = sorted({f.target for f in actuator_faults})
+    check("isolated_actuators", isolated, wanted, isolated == wanted)
+    if interrupted:
+        check("completed", False, True, False)
+    metrics = {
+        "mechanism": sc.mechanism.name,
+        "duration_s": sc.duration_s,
+        "wall_s": round(wall_s, 3),
+        "real_time_factor": round(sc.duration_s / wall_s, 2) if wall_s > 0 else None,
+        "tracking_error_before_fault_rad": err_before,
+        "tracking_error_after_fault_rad": err_after,
+        "contact_losses": {mode: dict(zip(line_names, v.tolist())) for mode, v in losses_by_mode.items()},
+        "mesh_reversals": dict(zip(line_names, rig.state.mesh_reversals.tolist())),
+        "time_out_of_contact_s": dict(zip(line_names, np.round(rig.state.time_out_of_contact_s, 6).tolist())),
+        "modes": modes,
+        "detection_latency_s": latencies,
+        "detections": [{"line": line_names[d.line], "kind": d.kind, "t_s": d.cycle * sc.period_s, "detail": d.detail} for d in sv.detections],
+        "bus_suspect_cycles": sv.silence.bus_suspect_cycles,
+        "rig_dropped_frames": rig.dropped_frames,
+        "compute_p50_us": round(float(np.median(sv.compute_time_s)) * 1e6, 1) if sv.compute_time_s else None,
+        "overruns": sv.overruns,
+    }
+    events = [dataclasses.asdict(e) for e in sv.events]
+    return RunResult(sc.name, all(r["passed"] for r in results.values()), results, metrics, events)
