@@ -126,6 +126,7 @@ Errors: bad input (NaN/inf, wrong sizes, negative limits, ...) raises
 from __future__ import annotations
 
 import math
+import operator
 import time
 import warnings
 from dataclasses import dataclass
@@ -153,6 +154,14 @@ _EPS = np.finfo(float).eps
 _FEAS_RTOL = 1e-9
 #: pre-clip box violation (relative to the torque scale) tolerated as round-off.
 _VIOLATION_RTOL = 1e-7
+#: a Gram matrix with det < _SINGULAR_RTOL (trace/n)^n is treated as singular
+#: (then a rank-revealing eigen-decomposition with cut _RANK_CUT is used).
+_SINGULAR_RTOL = 1e-10
+_RANK_CUT = 1e-10
+#: demands larger than this (in any unit) are shrunk radially before solving:
+#: far outside the domain this leaves the saturated answer unchanged at float
+#: precision and keeps every intermediate finite.
+_TAU_CLAMP = 1e150
 
 
 #: tight tolerances for the reference (the default 1e-8 gap leaves ~1e-4 of
@@ -285,15 +294,14 @@ def _sigma_ratio_from_gram(g):
     return math.sqrt(max(lo, 0.0) / hi)
 
 
-def _sym_inverse(g):
-    """Inverse of a symmetric positive definite n x n nested list (n <= 3)."""
+def _sym_adjugate(g):
+    """(adjugate, determinant) of a symmetric n x n nested list, n <= 3."""
     n = len(g)
     if n == 1:
-        return [[1.0 / g[0][0]]]
+        return [[1.0]], g[0][0]
     if n == 2:
         a, b, d = g[0][0], g[0][1], g[1][1]
-        det = a * d - b * b
-        return [[d / det, -b / det], [-b / det, a / det]]
+        return [[d, -b], [-b, a]], a * d - b * b
     (a, b, c), (_, d, e), (_, _, f) = g
     c11 = d * f - e * e
     c12 = c * e - b * f
@@ -301,10 +309,81 @@ def _sym_inverse(g):
     c22 = a * f - c * c
     c23 = b * c - a * e
     c33 = a * d - b * b
-    det = a * c11 + b * c12 + c * c13
-    return [[c11 / det, c12 / det, c13 / det],
-            [c12 / det, c22 / det, c23 / det],
-            [c13 / det, c23 / det, c33 / det]]
+    return [[c11, c12, c13], [c12, c22, c23], [c13, c23, c33]], a * c11 + b * c12 + c * c13
+
+
+def _spd_solve(g, d):
+    """Solve ``g x = d`` for a symmetric positive definite nested list.
+
+    Returns None when ``g`` is (numerically) singular: determinant below
+    ``_SINGULAR_RTOL`` times ``(trace/n)^n`` for n <= 3, or a non-positive
+    Cholesky pivot below ``_SINGULAR_RTOL`` times the trace otherwise.
+    """
+    n = len(g)
+    tr = 0.0
+    for i in range(n):
+        tr += g[i][i]
+    if not tr > 0.0:
+        return None
+    if n <= 3:
+        adj, det = _sym_adjugate(g)
+        if not det > _SINGULAR_RTOL * (tr / n) ** n:
+            return None
+        return [sum(a * b for a, b in zip(row, d)) / det for row in adj]
+    L = [[0.0] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = g[i][j] - sum(L[i][p] * L[j][p] for p in range(j))
+            if i == j:
+                if not acc > _SINGULAR_RTOL * tr:
+                    return None
+                L[i][i] = math.sqrt(acc)
+            else:
+                L[i][j] = acc / L[j][j]
+    y = [0.0] * n
+    for i in range(n):
+        y[i] = (d[i] - sum(L[i][p] * y[p] for p in range(i))) / L[i][i]
+    x = [0.0] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[p][i] * x[p] for p in range(i + 1, n))) / L[i][i]
+    return x
+
+
+def _dot_fn(n):
+    """Dot product of two length-n sequences (unrolled for n <= 3)."""
+    if n == 1:
+        return lambda a, b: a[0] * b[0]
+    if n == 2:
+        return lambda a, b: a[0] * b[0] + a[1] * b[1]
+    if n == 3:
+        return lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    return lambda a, b: sum(map(operator.mul, a, b))
+
+
+def _dotk(a, b):
+    """Dot product of two sequences of any (small) length."""
+    return sum(map(operator.mul, a, b))
+
+
+def _outer_upper(col, n):
+    """Upper triangle (row major) of ``col col^T``."""
+    return [col[r] * col[p] for r in range(n) for p in range(r, n)]
+
+
+def _sym_from_upper(u, n):
+    """Nested symmetric matrix from its row-major upper triangle."""
+    g = [[0.0] * n for _ in range(n)]
+    idx = 0
+    for r in range(n):
+        for p in range(r, n):
+            g[r][p] = g[p][r] = u[idx]
+            idx += 1
+    return g
+
+
+def _sigma_ratio(rows, n):
+    """sigma_min / sigma_max of the n x k matrix given by its rows."""
+    return _sigma_ratio_from_gram([[_dotk(ri, rk) for rk in rows] for ri in rows])
 
 
 def null_space_vector(A, sense=None):
@@ -347,6 +426,16 @@ def null_space_vector(A, sense=None):
 # ----------------------------------------------------------------------------
 # the allocator
 # ----------------------------------------------------------------------------
+
+_NO_PINS = {}
+
+
+class _Cycle:
+    """Per-solve data in plain Python lists (k <= 6: faster than numpy)."""
+
+    __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
+                 "pin_side", "healthy", "sense", "cols")
+
 
 class TorqueAllocator:
     """Per-cycle torque allocator (see the module docstring for the problem).
@@ -407,21 +496,22 @@ class TorqueAllocator:
         self.rank_tol = float(rank_tol)
 
         # Secondary objective = sum_i q_i (xi_i - c_i)^2 + const with
-        # q = w^2 + rho, c = (w^2 xi_ref + rho xi_prev) / q.
+        # q = w^2 + rho and c = (w^2 xi_ref + rho xi_prev) / q.
         w2 = self.weights ** 2
-        self._q = w2 + self.rho
-        if (self._q <= 0).any():
+        q = w2 + self.rho
+        if (q <= 0).any():
             raise ValueError("weights: weights**2 + rho must be > 0 for every drive")
-        self._fw = w2 / self._q            # c = fw * xi_ref + (1 - fw) * xi_prev
-        self._s = 1.0 / np.sqrt(self._q)   # z = (xi - c) / s
-        self._q_list = self._q.tolist()
-        self._fw_list = self._fw.tolist()
-        self._rate_step = self.rate * self.period
-        self._has_rate = bool(np.isfinite(self._rate_step).any())
+        self._q = q.tolist()
+        self._fw = (w2 / q).tolist()                 # c = fw xi_ref + (1 - fw) xi_prev
+        self._s = (1.0 / np.sqrt(q)).tolist()        # xi = c + s z  (scaled variables)
+        self._v = self.torque_weights.tolist()
+        self._step = (self.rate * self.period).tolist()
+        self._has_rate = any(math.isfinite(x) for x in self._step)
+        self._dot = _dot_fn(n)
+        self._max_iter = 10 * k + 20
         self._static_cache = {}
-        self._static_box(None)   # fill the cache for the constructor senses
+        self._static_box(None)
         self._ref_model = None
-        self._last_working = None
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):
@@ -433,7 +523,7 @@ class TorqueAllocator:
         return s
 
     def _static_box(self, sense):
-        """(lo, hi, ref) of sign + torque limit for a sense vector (cached)."""
+        """(lo, hi, ref, sense) lists of sign + torque limit (cached per sense)."""
         key = None if sense is None else tuple(sense.tolist())
         hit = self._static_cache.get(key)
         if hit is not None:
@@ -442,9 +532,8 @@ class TorqueAllocator:
         mx, p = self.max_torque, self.preload
         lo = np.where(s > 0, p, -mx)
         hi = np.where(s < 0, -p, mx)
-        ref = s * p                       # preload point: min-norm point of the box
-        ref = ref + 0.0                   # no negative zeros
-        entry = (lo, hi, ref)
+        ref = s * p + 0.0      # preload point = min-norm point of the box (no -0.0)
+        entry = (lo.tolist(), hi.tolist(), ref.tolist(), s.tolist())
         if len(self._static_cache) < 64:
             self._static_cache[key] = entry
         return entry
@@ -452,15 +541,13 @@ class TorqueAllocator:
     def preload_point(self, sense=None):
         """Default ``xi_ref``: ``s_i p_i`` (min-norm point of the static box)."""
         s = None if sense is None else self._check_sense(sense)
-        return self._static_box(s)[2].copy()
+        return np.array(self._static_box(s)[2])
 
     def box(self, xi_prev=None, healthy=None, sense=None):
         """Merged per-drive bounds ``(lo, hi)`` used by :meth:`solve`."""
-        s = None if sense is None else self._check_sense(sense)
-        h = self._check_healthy(healthy)
-        prev = None if xi_prev is None else _finite_vector(xi_prev, self.k, "xi_prev")
-        lo, hi, _, _, _ = self._bounds(s, h, prev)
-        return lo.copy(), hi.copy()
+        cyc = self._setup(np.zeros(self.n), np.zeros((self.n, self.k)), healthy, xi_prev,
+                          None, sense)
+        return np.array(cyc.lo), np.array(cyc.hi)
 
     def _check_healthy(self, healthy):
         if healthy is None:
@@ -472,138 +559,135 @@ class TorqueAllocator:
             if not np.isin(h, (0, 1)).all():
                 raise ValueError(f"healthy: expected booleans, got {h}")
             h = h.astype(bool)
-        return None if h.all() else h
+        return None if h.all() else h.tolist()
 
-    def _bounds(self, sense, healthy, xi_prev):
-        """lo, hi, ref, rate-bound flags, rate-relaxed indices."""
-        lo, hi, ref = self._static_box(sense)
-        rate_lo = rate_hi = None
-        relaxed = ()
-        if xi_prev is not None and self._has_rate:
-            step = self._rate_step
-            rlo = xi_prev - step
-            rhi = xi_prev + step
-            rate_lo = rlo > lo
-            rate_hi = rhi < hi
-            lo = np.maximum(lo, rlo)
-            hi = np.minimum(hi, rhi)
-            empty = lo > hi
-            if empty.any():
-                # Sign (static box) wins: pin at the static bound nearest to
-                # the rate window; that is the smallest rate violation.
-                slo, shi, _ = self._static_box(sense)
-                pin = np.where(rhi < slo, slo, shi)
-                lo = np.where(empty, pin, lo)
-                hi = np.where(empty, pin, hi)
-                rate_lo = rate_lo & ~empty
-                rate_hi = rate_hi & ~empty
-                relaxed = tuple(int(i) for i in np.flatnonzero(empty))
-        if healthy is not None:
-            lo = np.where(healthy, lo, 0.0)
-            hi = np.where(healthy, hi, 0.0)
-            ref = np.where(healthy, ref, 0.0)
-            relaxed = tuple(i for i in relaxed if healthy[i])
-        return lo, hi, ref, (rate_lo, rate_hi), relaxed
-
-    def _parse(self, tau_des, A, healthy, xi_prev, xi_ref, sense):
+    def _setup(self, tau, A, healthy, xi_prev, xi_ref, sense):
+        """Validate the per-cycle inputs and merge every bound into [lo, hi]."""
         n, k = self.n, self.k
-        tau = _finite_vector(tau_des, n, "tau_des")
+        tau = _finite_vector(tau, n, "tau_des")
         A = np.asarray(A, dtype=float)
         if A.shape != (n, k):
             raise ValueError(f"A: expected shape ({n}, {k}), got {A.shape}")
         if not np.isfinite(A).all():
             raise ValueError("A: values must be finite")
-        s = None if sense is None else self._check_sense(sense)
+        slo, shi, sref, s = self._static_box(None if sense is None
+                                             else self._check_sense(sense))
         h = self._check_healthy(healthy)
-        prev = None if xi_prev is None else _finite_vector(xi_prev, k, "xi_prev")
-        lo, hi, ref, rate_flags, relaxed = self._bounds(s, h, prev)
-        if xi_ref is not None:
-            ref = _finite_vector(xi_ref, k, "xi_ref")
-            if h is not None:
-                ref = np.where(h, ref, 0.0)
-        if prev is None:
-            c = ref
+        cyc = _Cycle()
+        cyc.t = tau.tolist()
+        cyc.rows = A.tolist()
+        cyc.sense = s
+        cyc.healthy = h
+        cyc.relaxed = ()
+        cyc.pin_side = _NO_PINS
+        cyc.rate_lo = cyc.rate_hi = None
+        ref = sref if xi_ref is None else _finite_vector(xi_ref, k, "xi_ref").tolist()
+        if xi_prev is None:
+            lo, hi, c = slo, shi, ref
         else:
-            c = self._fw * ref + (1.0 - self._fw) * prev
-        return tau, A, s, h, lo, hi, c, rate_flags, relaxed
+            prev = _finite_vector(xi_prev, k, "xi_prev").tolist()
+            fw = self._fw
+            c = [fw[i] * ref[i] + (1.0 - fw[i]) * prev[i] for i in range(k)]
+            lo, hi = slo, shi
+            if self._has_rate:
+                lo, hi = list(slo), list(shi)
+                rate_lo, rate_hi = [False] * k, [False] * k
+                relaxed, pins = [], {}
+                for i, step in enumerate(self._step):
+                    rl, rh = prev[i] - step, prev[i] + step
+                    if rl > lo[i]:
+                        lo[i], rate_lo[i] = rl, True
+                    if rh < hi[i]:
+                        hi[i], rate_hi[i] = rh, True
+                    if lo[i] > hi[i]:
+                        # the rate window misses the static box: sign wins, pin
+                        # at the nearest static bound (smallest rate violation)
+                        below = rh < slo[i]
+                        lo[i] = hi[i] = slo[i] if below else shi[i]
+                        rate_lo[i] = rate_hi[i] = False
+                        relaxed.append(i)
+                        pins[i] = -1 if below else 1
+                cyc.rate_lo, cyc.rate_hi = rate_lo, rate_hi
+                cyc.relaxed = tuple(relaxed)
+                cyc.pin_side = pins
+        if h is None:
+            cyc.cols = range(k)
+        else:
+            lo = [lo[i] if h[i] else 0.0 for i in range(k)]
+            hi = [hi[i] if h[i] else 0.0 for i in range(k)]
+            c = [c[i] if h[i] else 0.0 for i in range(k)]
+            cyc.cols = [i for i in range(k) if h[i]]
+            cyc.relaxed = tuple(i for i in cyc.relaxed if h[i])
+        cyc.lo, cyc.hi, cyc.c = lo, hi, c
+        return cyc
 
     # ------------------------------------------------------------------ solve
     def solve(self, tau_des, A, healthy=None, xi_prev=None, xi_ref=None, sense=None,
               method="auto"):
         """Allocate the joint torque ``tau_des`` (n,) with structure matrix ``A``."""
-        if method not in ("auto", "active_set"):
+        if method != "auto" and method != "active_set":
             raise ValueError(f"method: expected 'auto' or 'active_set', got {method!r}")
-        tau, A, s, h, lo, hi, c, rate_flags, relaxed = self._parse(
-            tau_des, A, healthy, xi_prev, xi_ref, sense)
+        cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense)
         n = self.n
-        if h is None:
-            cols = None
-            kh = self.k
-        else:
-            cols = np.flatnonzero(h)
-            kh = len(cols)
+        t = cyc.t
+        big = max(abs(x) for x in t)
+        if big > _TAU_CLAMP:
+            # Beyond any physical domain: shrinking the demand radially does not
+            # change the saturated answer at float precision (module docstring).
+            t = [x * (_TAU_CLAMP / big) for x in t]
+        kh = len(cyc.cols)
         if kh < n:
-            return self._not_allocatable(tau, A, lo, hi, c, 0.0, rate_flags, s, h, relaxed)
-
+            return self._not_allocatable(cyc, 0.0)
+        rows_h = cyc.rows if cyc.healthy is None else \
+            [[r[j] for j in cyc.cols] for r in cyc.rows]
         if method == "auto" and kh == n + 1 and n <= 3:
-            out = self._closed_form(tau, A, cols, lo, hi, c)
-            ratio = out[0]
+            ratio, x, pinned = self._closed_form(t, rows_h, cyc)
             if ratio < self.rank_tol:
-                return self._not_allocatable(tau, A, lo, hi, c, ratio, rate_flags, s,
-                                             h, relaxed)
-            if out[1] is not None:
-                _, xi, at_lo, at_hi = out
-                return self._finish(tau, A, xi, lo, hi, True, at_lo, at_hi, ratio, 0,
-                                    "closed_form", rate_flags, s, h, relaxed)
+                return self._not_allocatable(cyc, ratio)
+            if x is not None:
+                return self._finish(cyc, x, True, pinned, ratio, 1, "closed_form")
         else:
-            AH = A if cols is None else A[:, cols]
-            G = AH @ AH.T
-            ratio = _sigma_ratio_from_gram(G.tolist())
+            ratio = _sigma_ratio(rows_h, n)
             if ratio < self.rank_tol:
-                return self._not_allocatable(tau, A, lo, hi, c, ratio, rate_flags, s,
-                                             h, relaxed)
-        xi, feasible, at_lo, at_hi, iters = self._active_set(tau, A, lo, hi, c)
-        return self._finish(tau, A, xi, lo, hi, feasible, at_lo, at_hi, ratio, iters,
-                            "active_set", rate_flags, s, h, relaxed)
+                return self._not_allocatable(cyc, ratio)
+        x, feasible, state, iters = self._active_set(t, cyc)
+        return self._finish(cyc, x, feasible, state, ratio, iters, "active_set")
 
     # -------------------------------------------------------- closed form k=n+1
-    def _closed_form(self, tau, A, cols, lo, hi, c):
-        """xi = A+ tau + lambda mu for k_H = n + 1 (plain float arithmetic).
+    def _closed_form(self, t, rows, cyc):
+        """xi = A+ tau + lambda mu for k_H = n + 1 healthy drives, n <= 3.
 
-        Returns (sigma_ratio, xi or None, at_lo mask or None, at_hi mask or None);
-        ``xi is None`` means the lambda interval is empty (infeasible demand).
+        ``A+ tau = A^T (A A^T)^-1 tau``, ``mu`` the cofactor null vector.  The
+        box gives an interval on ``lambda``; the objective is quadratic in
+        ``lambda`` -> clamp.  Returns (sigma_ratio, xi list or None, state)
+        where ``xi is None`` means the interval is empty (infeasible demand)
+        and ``state`` marks the drive that limits ``lambda`` (-1 lower, +1 upper).
         """
-        rows = A.tolist() if cols is None else A[:, cols].tolist()
-        t = tau.tolist()
-        n = len(rows)
-        m = n + 1
-        gram = [[sum(ri[j] * rk[j] for j in range(m)) for rk in rows] for ri in rows]
+        n, m = len(rows), len(rows) + 1
+        dot = self._dot
+        gram = [[_dotk(ri, rk) for rk in rows] for ri in rows]
         ratio = _sigma_ratio_from_gram(gram)
         if ratio < self.rank_tol:
-            return ratio, None, None, None
-        ginv = _sym_inverse(gram)
-        v = [sum(ginv[i][j] * t[j] for j in range(n)) for i in range(n)]
+            return ratio, None, None
+        adj, det = _sym_adjugate(gram)
+        v = [dot(adj[i], t) / det for i in range(n)]
         xp = [sum(rows[i][j] * v[i] for i in range(n)) for j in range(m)]
         mu = _cofactor_null_vector(rows)
-        if cols is None:
-            lo_l, hi_l, c_l, q_l = lo.tolist(), hi.tolist(), c.tolist(), self._q_list
-        else:
-            lo_l, hi_l, c_l = lo[cols].tolist(), hi[cols].tolist(), c[cols].tolist()
-            q_l = [self._q_list[j] for j in cols.tolist()]
+        cols = cyc.cols
+        lo, hi, c, q = cyc.lo, cyc.hi, cyc.c, self._q
         mu_tol = 1e-12 * max(abs(x) for x in mu)
         lam_lo, lam_hi = -math.inf, math.inf
         i_lo = i_hi = -1
         num = den = 0.0
-        for j in range(m):
+        for j, col in enumerate(cols):
             mj, xj = mu[j], xp[j]
-            num += q_l[j] * mj * (c_l[j] - xj)
-            den += q_l[j] * mj * mj
-            if abs(mj) <= mu_tol:
-                if not lo_l[j] <= xj <= hi_l[j]:
-                    return ratio, None, None, None
+            num += q[col] * mj * (c[col] - xj)
+            den += q[col] * mj * mj
+            if abs(mj) <= mu_tol:       # drive not in the null space: fixed by tau
+                if not lo[col] <= xj <= hi[col]:
+                    return ratio, None, None
                 continue
-            a = (lo_l[j] - xj) / mj
-            b = (hi_l[j] - xj) / mj
+            a, b = (lo[col] - xj) / mj, (hi[col] - xj) / mj
             if mj < 0:
                 a, b = b, a
             if a > lam_lo:
@@ -611,209 +695,139 @@ class TorqueAllocator:
             if b < lam_hi:
                 lam_hi, i_hi = b, j
         if not lam_lo <= lam_hi:
-            return ratio, None, None, None
+            return ratio, None, None
         lam = num / den
         pinned, from_lo = -1, False
         if lam <= lam_lo:
             lam, pinned, from_lo = lam_lo, i_lo, True
         elif lam >= lam_hi:
             lam, pinned = lam_hi, i_hi
-        x = [xp[j] + lam * mu[j] for j in range(m)]
-        at_lo = at_hi = None
+        x = list(c) if cyc.healthy is None else [0.0] * self.k
+        for j, col in enumerate(cols):
+            x[col] = xp[j] + lam * mu[j]
+        state = None
         if pinned >= 0:
-            # snap the limiting drive exactly onto its bound: the lower end of
-            # the lambda interval is a lower drive bound when mu_j > 0
-            jp = pinned
-            on_lower = (mu[jp] > 0) == from_lo
-            x[jp] = lo_l[jp] if on_lower else hi_l[jp]
-            mask = np.zeros(self.k, dtype=bool)
-            mask[jp if cols is None else int(cols[jp])] = True
-            at_lo, at_hi = (mask, None) if on_lower else (None, mask)
-        if cols is None:
-            xi = np.array(x)
-        else:
-            xi = np.zeros(self.k)
-            xi[cols] = x
-        return ratio, xi, at_lo, at_hi
+            # the lower end of the lambda interval is a lower drive bound iff mu_j > 0
+            col = cols[pinned]
+            side = -1 if (mu[pinned] > 0) == from_lo else 1
+            x[col] = lo[col] if side < 0 else hi[col]
+            state = [0] * self.k
+            state[col] = side
+        return ratio, x, state
 
     # ------------------------------------------------ general lexicographic path
-    def _active_set(self, tau, A, lo, hi, c):
-        """Lexicographic box-constrained QP by a primal active-set method.
+    def _active_set(self, t, cyc):
+        """Scale the problem and run :func:`_lex_active_set` on the movable drives.
 
-        Scaled variables z = (xi - c) / s with s = 1/sqrt(q):
-            lexmin ( ||Ah z - h||^2 , ||z||^2 )   s.t.  zl <= z <= zu,
-        Ah = V A diag(s), h = V (tau - A c).
-        Working set = drives held at a bound.  For a working set the
-        free-variable step is the minimum-norm least-squares solution
-        z_F = Ah_F^T pinv(G) d, G = Ah_F Ah_F^T, d = h - Ah_W z_W (exact
-        equality when G is non-singular).  Multiplier of a held drive i:
-        (g1_i, g2_i) = ((Ah^T e)_i, z_i - (Ah^T pinv(G) d)_i), e = Ah z - h,
-        compared lexicographically (the gradient of the penalty objective
-        M ||Ah z - h||^2 + ||z||^2 for M -> infinity, ordered by powers of M).
+        Scaled variables ``z = (xi - c) / s``, ``s = 1/sqrt(q)``: the problem
+        becomes ``lexmin (||Ah z - h||^2, ||z||^2)`` over ``zl <= z <= zu`` with
+        ``Ah = V A diag(s)``, ``h = V (tau - A c)``.  Drives with ``lo == hi``
+        (failed, pinned) are eliminated first.
         """
-        s = self._s
-        V = self.torque_weights
-        Ah = (V[:, None] * A) * s
-        h = V * (tau - A @ c)
-        zl = (lo - c) / s
-        zu = (hi - c) / s
-        fixed = zl >= zu
-        zu = np.where(fixed, zl, zu)
-        k = self.k
-        scale = float(np.abs(Ah).max()) or 1.0
-        hscale = float(np.abs(h).max())
-        zscale = float(max(np.abs(zl).max(), np.abs(zu).max()))
-        tol_z = 1e-12 * (zscale + hscale / scale + 1e-300)
-
-        # Start: clip the unconstrained (all-free) solution; hold the clipped ones.
-        z, at_lo, at_hi = self._start_point(Ah, h, zl, zu, fixed)
-        iters = 0
-        max_iter = 10 * k + 20
-        while True:
-            iters += 1
-            if iters > max_iter:
-                raise AllocationError("active-set iteration limit exceeded")
-            held = at_lo | at_hi
-            free = ~held
-            d = h - Ah[:, held] @ z[held]
-            AF = Ah[:, free]
-            G = AF @ AF.T
-            pi = _psd_solve(G, d, scale)
-            zF_new = AF.T @ pi
-            p = zF_new - z[free]
-            if np.abs(p).max(initial=0.0) > tol_z:
-                # step towards the sub-problem solution, stop at the first bound
-                zf = z[free]
-                lof, hif = zl[free], zu[free]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    ratio = np.where(p < 0, (lof - zf) / p,
-                                     np.where(p > 0, (hif - zf) / p, np.inf))
-                j = int(np.argmin(ratio))
-                alpha = float(ratio[j])
-                fidx = np.flatnonzero(free)
-                if alpha >= 1.0:
-                    z[fidx] = zF_new
-                    continue
-                alpha = max(alpha, 0.0)
-                z[fidx] = zf + alpha * p
-                jj = fidx[j]
-                if p[j] < 0:
-                    z[jj] = zl[jj]
-                    at_lo[jj] = True
-                else:
-                    z[jj] = zu[jj]
-                    at_hi[jj] = True
-                continue
-            # stationary on this working set: check the held drives' multipliers
-            e = Ah @ z - h
-            g1 = Ah.T @ e
-            g2 = z - Ah.T @ pi
-            tol1 = 1e-10 * scale * (float(np.abs(e).max()) + scale * zscale + hscale) + 1e-300
-            tol2 = 1e-9 * (zscale + float(np.abs(z).max()) + scale * float(np.abs(pi).max())) + 1e-300
-            # wrong sign: at lower needs grad >= 0, at upper grad <= 0
-            sgn = np.where(at_lo, 1.0, -1.0)
-            g1s, g2s = sgn * g1, sgn * g2
-            cand = held & ~fixed
-            bad1 = cand & (g1s < -tol1)
-            if bad1.any():
-                j = int(np.argmin(np.where(bad1, g1s, np.inf)))
+        n, k = self.n, self.k
+        lo, hi, c, s, v = cyc.lo, cyc.hi, cyc.c, self._s, self._v
+        rows = cyc.rows
+        # residual of the target point, fixed drives moved to their value
+        x = list(c)
+        movable = []
+        for i in range(k):
+            if lo[i] < hi[i]:
+                movable.append(i)
             else:
-                bad2 = cand & (np.abs(g1s) <= tol1) & (g2s < -tol2)
-                if not bad2.any():
-                    break
-                j = int(np.argmin(np.where(bad2, g2s, np.inf)))
-            at_lo[j] = at_hi[j] = False
-
-        xi = c + s * z
-        xi[at_lo] = lo[at_lo]
-        xi[at_hi] = hi[at_hi]
-        e = Ah @ z - h
-        feasible = float(np.abs(e).max()) <= _FEAS_RTOL * (hscale + scale * zscale + 1e-300)
-        return xi, feasible, at_lo, at_hi, iters
-
-    def _start_point(self, Ah, h, zl, zu, fixed):
-        held = fixed
-        free = ~held
-        AF = Ah[:, free]
-        d = h - Ah[:, held] @ zl[held]
-        scale = float(np.abs(Ah).max()) or 1.0
-        pi = _psd_solve(AF @ AF.T, d, scale)
-        z = zl.copy()
-        z[free] = AF.T @ pi
-        z = np.minimum(np.maximum(z, zl), zu)
-        at_lo = (z <= zl)
-        at_hi = (z >= zu) & ~at_lo
-        return z, at_lo, at_hi
+                x[i] = lo[i]
+        h = [v[r] * (t[r] - _dotk(rows[r], x)) for r in range(n)]
+        cols = [[v[r] * rows[r][i] * s[i] for r in range(n)] for i in movable]
+        zl = [(lo[i] - c[i]) / s[i] for i in movable]
+        zu = [(hi[i] - c[i]) / s[i] for i in movable]
+        z, zstate, spans, iters = _lex_active_set(cols, h, zl, zu, self._dot, n,
+                                                  self._max_iter)
+        state = [0] * k
+        for j, i in enumerate(movable):
+            st = zstate[j]
+            if st < 0:
+                x[i] = lo[i]
+            elif st > 0:
+                x[i] = hi[i]
+            else:
+                x[i] = c[i] + s[i] * z[j]
+            state[i] = st
+        if spans:
+            feasible = True        # free columns span R^n: A xi = tau exactly
+        else:
+            e = [-hr for hr in h]
+            for j, col in enumerate(cols):
+                zj = z[j]
+                for r in range(n):
+                    e[r] += col[r] * zj
+            hscale = max(abs(x) for x in h)
+            size = sum(max(abs(a) for a in col) * max(abs(zl[j]), abs(zu[j]))
+                       for j, col in enumerate(cols))
+            feasible = max(abs(x) for x in e) <= _FEAS_RTOL * (hscale + size) + 1e-300
+        return x, feasible, state, iters
 
     # ----------------------------------------------------------- result making
-    def _finish(self, tau, A, xi, lo, hi, feasible, at_lo, at_hi, ratio, iters, method,
-                rate_flags, sense, healthy, relaxed, status=None, bind_rtol=1e-12):
+    def _finish(self, cyc, x, feasible, state, ratio, iters, method, status=None,
+                bind_rtol=1e-12):
         """Verify-and-clip, residual, binding constraints -> AllocationResult."""
-        if not np.isfinite(xi).all():
-            raise AllocationError(f"non-finite setpoint {xi}")
-        viol = max(float((lo - xi).max()), float((xi - hi).max()))
+        lo, hi = cyc.lo, cyc.hi
+        viol = 0.0
+        for i, xi in enumerate(x):
+            if not xi >= lo[i]:           # also catches NaN
+                viol = max(viol, lo[i] - xi) if xi == xi else math.inf
+                x[i] = lo[i]
+            elif xi > hi[i]:
+                viol = max(viol, xi - hi[i])
+                x[i] = hi[i]
         if viol > 0.0:
-            tol = _VIOLATION_RTOL * (float(np.abs(hi).max()) + float(np.abs(lo).max()))
-            if viol > tol:
-                raise AllocationError(f"setpoint violates its box by {viol:g}")
-            xi = np.minimum(np.maximum(xi, lo), hi)
-        unalloc = tau - A @ xi
-        m = float(np.abs(unalloc).max())
-        res_norm = m * float(np.linalg.norm(unalloc / m)) if m > 0 else 0.0
-        binding = self._binding(xi, lo, hi, at_lo, at_hi, rate_flags, sense, healthy,
-                                relaxed, bind_rtol)
+            tol = _VIOLATION_RTOL * max(max(map(abs, lo)), max(map(abs, hi)), 1e-300)
+            if not viol <= tol:
+                raise AllocationError(f"setpoint violates its box by {viol:g}: {x}")
+        t = cyc.t
+        unalloc = [t[r] - _dotk(row, x) for r, row in enumerate(cyc.rows)]
+        res_norm = math.hypot(*unalloc)
+        binding = self._binding(cyc, x, state, bind_rtol)
         if status is None:
             status = STATUS_OK if feasible else STATUS_SATURATED
-        xi.flags.writeable = False
-        unalloc.flags.writeable = False
-        return AllocationResult(xi, bool(feasible), unalloc, res_norm, binding, status,
-                                float(ratio), int(iters), relaxed, method)
+        xi_arr = np.array(x)
+        xi_arr.flags.writeable = False
+        un_arr = np.array(unalloc)
+        un_arr.flags.writeable = False
+        return AllocationResult(xi_arr, bool(feasible), un_arr, res_norm, binding,
+                                status, float(ratio), int(iters), cyc.relaxed, method)
 
-    def _binding(self, xi, lo, hi, at_lo, at_hi, rate_flags, sense, healthy, relaxed,
-                 bind_rtol):
-        """(index, side, reason) for drives at a bound (failed drives omitted).
+    def _binding(self, cyc, x, state, rtol):
+        """(index, side, reason) for healthy drives at a bound.
 
         reason: 'rate' if the rate window set the bound, else 'sign' for the
         sign/preload bound, 'max_torque' for the torque limit.  A drive pinned
         because its rate window missed the static box (``rate_relaxed``) is
         reported at the static bound it is pinned to.
         """
-        tl = bind_rtol * (np.abs(lo) + np.abs(hi)) + 1e-300
-        lo_hit = xi <= lo + tl
-        hi_hit = xi >= hi - tl
-        if at_lo is not None:
-            lo_hit |= at_lo
-        if at_hi is not None:
-            hi_hit |= at_hi
-        idx = np.flatnonzero(lo_hit | hi_hit)
-        if idx.size == 0:
-            return ()
-        s = self.sense if sense is None else sense
-        slo = self._static_box(sense)[0]
-        rate_lo, rate_hi = rate_flags
+        lo, hi, s, h = cyc.lo, cyc.hi, cyc.sense, cyc.healthy
+        rate_lo, rate_hi = cyc.rate_lo, cyc.rate_hi
         out = []
-        for i in idx.tolist():
-            if healthy is not None and not healthy[i]:
+        for i, xi in enumerate(x):
+            if h is not None and not h[i]:
                 continue
-            if i in relaxed:
-                lower = lo[i] == slo[i]
-            else:
-                lower = bool(lo_hit[i])
-            if lower:
-                by_rate = rate_lo is not None and bool(rate_lo[i])
-                reason = "rate" if by_rate else ("sign" if s[i] > 0 else "max_torque")
+            st = state[i] if state is not None else 0
+            tol = rtol * (abs(lo[i]) + abs(hi[i]))
+            if lo[i] == hi[i]:            # pinned: report the static side
+                st = cyc.pin_side.get(i, -1)
+            elif not st:
+                st = -1 if xi <= lo[i] + tol else (1 if xi >= hi[i] - tol else 0)
+            if st < 0:
+                reason = "rate" if rate_lo is not None and rate_lo[i] else \
+                    ("sign" if s[i] > 0 else "max_torque")
                 out.append((i, "lower", reason))
-            else:
-                by_rate = rate_hi is not None and bool(rate_hi[i])
-                reason = "rate" if by_rate else ("sign" if s[i] < 0 else "max_torque")
+            elif st > 0:
+                reason = "rate" if rate_hi is not None and rate_hi[i] else \
+                    ("sign" if s[i] < 0 else "max_torque")
                 out.append((i, "upper", reason))
         return tuple(out)
 
-    def _not_allocatable(self, tau, A, lo, hi, c, ratio, rate_flags, sense, healthy,
-                         relaxed):
-        xi = np.minimum(np.maximum(c, lo), hi)
-        return self._finish(tau, A, xi, lo, hi, False, None, None, ratio, 0, "none",
-                            rate_flags, sense, healthy, relaxed,
+    def _not_allocatable(self, cyc, ratio):
+        x = [min(max(ci, li), hi) for ci, li, hi in zip(cyc.c, cyc.lo, cyc.hi)]
+        return self._finish(cyc, x, False, None, ratio, 0, "none",
                             status=STATUS_NOT_ALLOCATABLE)
 
     # ------------------------------------------------------- cvxpy reference
@@ -838,7 +852,8 @@ class TorqueAllocator:
         resid = cp.Problem(
             cp.Minimize(cp.sum_squares(cp.multiply(self.torque_weights,
                                                    P["A"] @ xi - P["tau"]))), box)
-        assert main.is_dpp() and resid.is_dpp()
+        if not (main.is_dpp() and resid.is_dpp()):
+            raise AssertionError("reference model is not DPP")
         self._ref_model = (xi, P, main, resid)
 
     @property
@@ -853,24 +868,28 @@ class TorqueAllocator:
         """Same problem solved with the cvxpy model (hard first, then 2 stages)."""
         import cvxpy as cp
 
-        tau, A, s, h, lo, hi, c, rate_flags, relaxed = self._parse(
-            tau_des, A, healthy, xi_prev, xi_ref, sense)
+        cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense)
         n = self.n
-        AH = A if h is None else A[:, h]
-        ratio = _sigma_ratio_from_gram((AH @ AH.T).tolist()) if AH.shape[1] >= n else 0.0
-        if AH.shape[1] < n or ratio < self.rank_tol:
-            return self._not_allocatable(tau, A, lo, hi, c, ratio, rate_flags, s, h, relaxed)
+        A = np.array(cyc.rows)
+        tau = np.array(cyc.t)
+        lo, hi = np.array(cyc.lo), np.array(cyc.hi)
+        rows_h = cyc.rows if cyc.healthy is None else \
+            [[r[j] for j in cyc.cols] for r in cyc.rows]
+        ratio = _sigma_ratio(rows_h, n) if len(cyc.cols) >= n else 0.0
+        if len(cyc.cols) < n or ratio < self.rank_tol:
+            return self._not_allocatable(cyc, ratio)
         if self._ref_model is None:
             self._build_reference()
         xi, P, main, resid = self._ref_model
-        ref = self._static_box(s)[2] if xi_ref is None else np.asarray(xi_ref, float)
-        if h is not None:
-            ref = np.where(h, ref, 0.0)
-        prev = ref if xi_prev is None else np.asarray(xi_prev, float)
+        ref = np.array(self._static_box(None if sense is None else
+                                        self._check_sense(sense))[2]) \
+            if xi_ref is None else np.asarray(xi_ref, float)
+        if cyc.healthy is not None:
+            ref = np.where(cyc.healthy, ref, 0.0)
         P["A"].value = A
         P["tau"].value = tau
         P["ref"].value = ref
-        P["prev"].value = prev
+        P["prev"].value = ref if xi_prev is None else np.asarray(xi_prev, float)
         P["lo"].value = lo
         P["hi"].value = hi
         opts = dict(_REFERENCE_OPTS.get(solver, {}))
@@ -887,8 +906,10 @@ class TorqueAllocator:
 
         iters = 1
         feasible = run(main)
-        if not feasible:
-            iters += 2
+        if feasible:
+            x = xi.value
+        else:
+            iters = 3
             if not run(resid):
                 raise AllocationError(f"reference residual stage failed: {resid.status}")
             x1 = np.minimum(np.maximum(xi.value, lo), hi)
@@ -896,45 +917,157 @@ class TorqueAllocator:
             V = self.torque_weights
             tscale = float(np.abs(V * tau).max()) + float(np.abs(V[:, None] * A).max()) * \
                 float(np.abs(np.concatenate([lo, hi])).max())
-            if float(np.abs(V * (y - tau)).max()) <= 1e-7 * tscale:
-                feasible = True       # solver ambiguity at the boundary
+            feasible = float(np.abs(V * (y - tau)).max()) <= 1e-7 * tscale  # boundary
             P["tau"].value = y
-            if not run(main):
-                xi_out = x1           # optimal face is (numerically) a point
-            else:
-                xi_out = xi.value
+            x = xi.value if run(main) else x1   # optimal face may be a single point
             P["tau"].value = tau
-        else:
-            xi_out = xi.value
-        xi_out = np.minimum(np.maximum(np.array(xi_out, dtype=float), lo), hi)
-        return self._finish(tau, A, xi_out, lo, hi, feasible, None, None, ratio, iters,
-                            "cvxpy", rate_flags, s, h, relaxed, bind_rtol=1e-7)
+        x = np.minimum(np.maximum(np.array(x, dtype=float), lo), hi).tolist()
+        return self._finish(cyc, x, feasible, None, ratio, iters, "cvxpy", bind_rtol=1e-7)
 
 
-def _psd_solve(G, d, scale):
-    """pinv(G) d for a small symmetric PSD Gram matrix G (n x n).
+def _lex_active_set(cols, h, zl, zu, dot, n, max_iter):
+    """Primal active-set method for ``lexmin (||Ah z - h||^2, ||z||^2)``, zl <= z <= zu.
 
-    Cholesky when G is well conditioned, otherwise an eigen-decomposition
-    with a rank cut (minimum-norm least squares).
+    ``cols`` are the columns of ``Ah`` (m lists of n floats), ``zl < zu``.
+    Working set = variables held at a bound (``state`` -1 lower / +1 upper).
+    For a working set the free variables solve the equality sub-problem of
+    :func:`_eqp` (exact ``Ah z = h`` when the free columns span R^n, else
+    minimum-norm least squares).  A held variable may leave the working set
+    when its multiplier -- the gradient ``M g1 + g2`` of the penalty objective
+    ``M ||Ah z - h||^2 + ||z||^2`` for M -> infinity, i.e. the pair
+    ``(g1, g2) = ((Ah^T e)_i, z_i - (Ah^T pi)_i)`` compared lexicographically --
+    has the wrong sign.  Returns (z, state, spans, iterations).
     """
-    n = G.shape[0]
-    if n == 0:
-        return d
-    tr = float(np.trace(G))
-    if tr <= 0.0:
-        return np.zeros_like(d)
-    try:
-        L = np.linalg.cholesky(G)
-        diag = np.diag(L)
-        if float(diag.min()) ** 2 > 1e-10 * tr:
-            y = np.linalg.solve(L, d)
-            return np.linalg.solve(L.T, y)
-    except np.linalg.LinAlgError:
-        pass
+    m = len(cols)
+    outer = [_outer_upper(col, n) for col in cols]
+    scale = max((max(abs(a) for a in col) for col in cols), default=0.0) or 1.0
+    hscale = max(abs(x) for x in h)
+    zscale = max(max(map(abs, zl), default=0.0), max(map(abs, zu), default=0.0))
+    tol1 = 1e-10 * scale * (hscale + scale * zscale * m) + 1e-300
+    tol_p = 1e-12 * (zscale + hscale / scale) + 1e-300
+    # start: the unconstrained solution clipped into the box, clipped ones held
+    free = list(range(m))
+    pi, zf, spans = _eqp(cols, outer, free, h, dot, n)
+    z = [0.0] * m
+    state = [0] * m
+    for i in range(m):
+        v = zf[i]
+        if v <= zl[i]:
+            z[i], state[i] = zl[i], -1
+        elif v >= zu[i]:
+            z[i], state[i] = zu[i], 1
+        else:
+            z[i] = v
+    iters = 1
+    if not any(state):
+        return z, state, spans, iters
+    while iters < max_iter:
+        iters += 1
+        free = [i for i in range(m) if not state[i]]
+        d = list(h)
+        for i in range(m):
+            if state[i]:
+                zi, col = z[i], cols[i]
+                for r in range(n):
+                    d[r] -= col[r] * zi
+        pi, zf, spans = _eqp(cols, outer, free, d, dot, n)
+        # step towards the sub-problem solution; stop at the first bound.
+        # Round-off sized moves (|p| <= tol_p) never block: a variable whose
+        # sub-problem value sits on its bound stays free there (degenerate
+        # vertex demands would otherwise cycle drop/re-add at alpha = 0).
+        alpha, block = 1.0, -1
+        for j, i in enumerate(free):
+            p = zf[j] - z[i]
+            if p < -tol_p:
+                a = (zl[i] - z[i]) / p
+            elif p > tol_p:
+                a = (zu[i] - z[i]) / p
+            else:
+                continue
+            if a < alpha:
+                alpha, block = a, j
+        if block >= 0:
+            alpha = max(alpha, 0.0)
+            ib = free[block]
+            side = -1 if zf[block] < z[ib] else 1
+            for j, i in enumerate(free):
+                z[i] += alpha * (zf[j] - z[i])
+            z[ib] = zl[ib] if side < 0 else zu[ib]
+            state[ib] = side
+            continue
+        for j, i in enumerate(free):
+            z[i] = min(max(zf[j], zl[i]), zu[i])
+        # stationary on this working set: multipliers of the held variables
+        if spans:
+            e = None               # Ah z = h exactly: stage-1 multipliers are 0
+        else:
+            e = [-x for x in h]
+            for i in range(m):
+                zi, col = z[i], cols[i]
+                for r in range(n):
+                    e[r] += col[r] * zi
+        pscale = max(abs(x) for x in pi) if pi else 0.0
+        tol2 = 1e-9 * (zscale + scale * pscale) + 1e-300
+        best1 = best2 = 0.0
+        j1 = j2 = -1
+        for i in range(m):
+            st = state[i]
+            if not st:
+                continue
+            # gradient must be >= 0 at a lower bound, <= 0 at an upper bound
+            g1 = -st * dot(cols[i], e) if e is not None else 0.0
+            if g1 < -tol1:
+                if g1 < best1:
+                    best1, j1 = g1, i
+            elif j1 < 0 and g1 <= tol1:
+                g2 = -st * (z[i] - dot(cols[i], pi))
+                if g2 < -tol2 and g2 < best2:
+                    best2, j2 = g2, i
+        j = j1 if j1 >= 0 else j2
+        if j < 0:
+            break
+        state[j] = 0
+    else:
+        spans = False      # iteration limit (never observed): let the caller check
+    return z, state, spans, iters
+
+
+def _eqp(cols, outer, free, d, dot, n):
+    """Equality sub-problem on the free columns ``Ah_F``.
+
+    Returns ``(pi, z_F, spans)`` with ``pi = pinv(G) d``, ``G = Ah_F Ah_F^T``,
+    ``z_F = Ah_F^T pi`` (the minimum-norm least-squares solution of
+    ``Ah_F z_F = d``) and ``spans`` = the free columns span R^n (then
+    ``Ah_F z_F = d`` holds exactly).
+    """
+    f = len(free)
+    if f == 0:
+        return [0.0] * n, [], False
+    if f >= n:
+        g = _sym_from_upper(list(map(sum, zip(*[outer[i] for i in free]))), n)
+        pi = _spd_solve(g, d)
+        if pi is not None:
+            return pi, [dot(cols[i], pi) for i in free], True
+    else:
+        # fewer free columns than joints: z_F = (Ah_F^T Ah_F)^-1 Ah_F^T d
+        hmat = [[dot(cols[i], cols[j]) for j in free] for i in free]
+        u = _spd_solve(hmat, [dot(cols[i], d) for i in free])
+        if u is not None:
+            w = _spd_solve(hmat, u)
+            pi = [sum(cols[i][r] * w[j] for j, i in enumerate(free)) for r in range(n)]
+            return pi, u, False
+    return _eqp_pinv(cols, free, d)
+
+
+def _eqp_pinv(cols, free, d):
+    """Rank-deficient fallback of :func:`_eqp` (eigen-decomposition, rank cut)."""
+    AF = np.array([cols[i] for i in free]).T
+    G = AF @ AF.T
     w, U = np.linalg.eigh(G)
-    cut = 1e-10 * float(w[-1])
-    inv = np.where(w > cut, 1.0 / np.where(w > cut, w, 1.0), 0.0)
-    return U @ (inv * (U.T @ d))
+    keep = w > _RANK_CUT * max(float(w[-1]), 1e-300)
+    inv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
+    pi = U @ (inv * (U.T @ np.asarray(d)))
+    return pi.tolist(), (AF.T @ pi).tolist(), bool(keep.all())
 
 
 # ----------------------------------------------------------------------------
