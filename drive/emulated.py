@@ -760,7 +760,21 @@ class EmulatedDrive:
         c.sdo_requests += 1
         _, index, subindex = struct.unpack_from("<BHB", data)
         sdo = self._sdo
-        sdo._index, sdo._subindex = index, subindex   # canopen aborts with these
+        ccs = data[0] & 0xE0
+        if ccs in (0x00, 0x60):                       # segment: continue the transfer
+            index, subindex = sdo._index or 0, sdo._subindex or 0
+            if sdo._buffer is None:                   # none in progress
+                sdo._index, sdo._subindex = index, subindex
+                sdo.abort(SdoAbort.INVALID_COMMAND_SPECIFIER)
+                return
+        elif ccs in (0x20, 0x40, 0xA0):
+            sdo._buffer = None                        # a new transfer starts
+        elif ccs in (0xC0, 0xE0):                     # block download / invalid
+            sdo._index, sdo._subindex = index, subindex
+            sdo.abort(SdoAbort.INVALID_COMMAND_SPECIFIER)
+            return
+        if ccs != 0x00 and ccs != 0x60:
+            sdo._index, sdo._subindex = index, subindex   # canopen aborts with these
         try:
             sdo.on_request(msg.arbitration_id, data, self._now_s)
         except Exception:      # a bad sequence inside the library: answer, never crash
@@ -778,6 +792,7 @@ class EmulatedDrive:
         data = bytes(msg.data)
         if len(data) != pdo.codec.size:
             c.rpdo_bad_length += 1
+            c.rx_garbage += 1
             self._emcy(ErrorCode.PDO_LENGTH_ERROR, latch=False)
             return
         c.rpdo_received += 1

@@ -12,6 +12,7 @@ import sys
 # Modules under tools/ that contribute a sub-command, in help order.
 COMMAND_MODULES = [
     "tools.cmd_demo",
+    "tools.cmd_run",
     "tools.cmd_bus",
     "tools.cmd_analyze",
     "tools.cmd_enumerate",
