@@ -133,6 +133,10 @@ class SocketcandHub:
     ``channels`` lists the channel names clients may open (``None``: any name).
     ``max_queue_bytes`` bounds each client's pending output (about 40 bytes a
     frame); beyond it frames for that client are dropped and counted.
+    ``client_sndbuf`` sets SO_SNDBUF of each client socket (None: kernel
+    autotuning, which on loopback grows to megabytes): together they bound
+    how far a client that stops reading can fall behind before frames drop,
+    as a CAN controller's receive FIFO would.
     """
 
     def __init__(
@@ -143,6 +147,7 @@ class SocketcandHub:
         max_queue_bytes: int = 1 << 20,
         join_settle: float = 0.05,
         max_command_bytes: int = 4096,
+        client_sndbuf: int | None = 256 * 1024,
     ):
         self.host = host
         self.requested_port = port
@@ -150,6 +155,7 @@ class SocketcandHub:
         self.max_queue_bytes = max_queue_bytes
         self.join_settle = join_settle
         self.max_command_bytes = max_command_bytes
+        self.client_sndbuf = client_sndbuf
 
         self._listener: socket.socket | None = None
         self._sel: selectors.BaseSelector | None = None
@@ -323,6 +329,8 @@ class SocketcandHub:
                 return
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if self.client_sndbuf:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.client_sndbuf)
             client = _Client(sock, f"{addr[0]}:{addr[1]}")
             with self._lock:
                 self._clients[sock.fileno()] = client
