@@ -22,6 +22,7 @@ from .model import (
     TransmissionLine,
     structure_matrix_from_stages,
 )
+from . import parallel as _parallel
 
 # Chang & Tsai eq. (15) tooth numbers, with the erratum of REFERENCES.md.
 ARM2_TEETH = dict(
@@ -142,6 +143,13 @@ BUILTINS = {
     "arm2": arm2,
     "arm2-direct": arm2_direct,
     "wrist3": wrist3,
+    # Mao (2012) planar parallel manipulators, pose-dependent A(q) (mechanism/parallel.py)
+    "rrr3": _parallel.rrr3,
+    "rrr3-base": _parallel.rrr3_base,
+    "rrr3-second": _parallel.rrr3_second,
+    "rpr3": _parallel.rpr3,
+    "rpr3-base": _parallel.rpr3_base,
+    "rpr3-second": _parallel.rpr3_second,
 }
 
 
