@@ -416,6 +416,7 @@ class EmulatedDrive:
         self._ramping = False
         self._error_code = 0
         self._error_register = 0
+        self._error_history: list[int] = []       # 0x1003, newest first
         self._position_counts = units.wrap_int32(self._encoder_counts)
         self._velocity_counts_per_s = 0
         self._last_sync_s: Optional[float] = None
@@ -494,7 +495,12 @@ class EmulatedDrive:
             (0x603F, 0): lambda: self._error_code,
             (0x1001, 0): lambda: self._error_register,
             (0x6040, 0): lambda: self._controlword,
+            (0x1003, 0): lambda: len(self._error_history),
         }
+        for sub in range(1, 9):
+            self._getters[(0x1003, sub)] = (
+                lambda sub=sub: self._error_history[sub - 1]
+                if sub <= len(self._error_history) else 0)
         hooks = {
             (0x6040, 0): self._on_controlword,
             (0x6060, 0): self._on_mode,
@@ -504,6 +510,7 @@ class EmulatedDrive:
             (0x1017, 0): self._on_heartbeat_producer,
             (0x1005, 0): self._on_sync_cob,
             (0x1014, 0): self._on_emcy_cob,
+            (0x1003, 0): self._on_error_history,
         }
         for sub in (1, 2):
             hooks[(0x1016, sub)] = self._consumer_hook((0x1016, sub))
@@ -639,6 +646,11 @@ class EmulatedDrive:
                 if n in old:
                     entry[1], entry[2] = old[n][1], old[n][2]
         return hook
+
+    def _on_error_history(self, value: int) -> None:
+        if value != 0:
+            raise _abort(SdoAbort.VALUE_RANGE_EXCEEDED)    # only 0 (clear) may be written
+        self._error_history.clear()
 
     def _on_sync_cob(self, value: int) -> None:
         if value & (1 << 30) or value & (1 << 29):   # we are no SYNC producer; 11-bit only
@@ -1057,7 +1069,7 @@ class EmulatedDrive:
             self._emcy(code, latch=True)
         if option == 1:
             if self._state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
-                self._fault(code or ErrorCode.HEARTBEAT_ERROR)
+                self._fault(code or ErrorCode.COMMUNICATION)
         elif option == 2:
             result = p402.transition(self._state, Command402.DISABLE_VOLTAGE)
             if result is not None:
@@ -1078,6 +1090,9 @@ class EmulatedDrive:
         self._tx(frame(self._emcy_cob, struct.pack("<HB5s", int(code), register, b"")))
         self.counters.emcy_sent += 1
         self.emcy_log.append((self._now_s, int(code)))
+        if code:
+            self._error_history.insert(0, int(code))
+            del self._error_history[8:]
 
     # ------------------------------------------------------------ faults
     @staticmethod

@@ -286,6 +286,7 @@ class ErrorCode(enum.IntEnum):
     CONTINUOUS_OVERCURRENT = 0x2310
     EXCESS_TEMPERATURE_DRIVE = 0x4310
     INCREMENTAL_SENSOR_1 = 0x7305
+    COMMUNICATION = 0x8100            # generic: NMT left OPERATIONAL while enabled
     HEARTBEAT_ERROR = 0x8130          # life guard / heartbeat consumer timeout
     PDO_LENGTH_ERROR = 0x8210         # PDO not processed due to length error
     PDO_LENGTH_EXCEEDED = 0x8220

@@ -48,6 +48,9 @@ def _pdo_map(index: int, rx: bool, entries: list[str]):
 OBJECTS = [
     (0x1000, "Device type", 0x7, [_var("Device type", U32, "ro", "0x00020192")]),
     (0x1001, "Error register", 0x7, [_var("Error register", U8, "ro", "0", pdo=1)]),
+    (0x1003, "Pre-defined error field", 0x8,
+     [(0, "Number of errors", U8, "rw", 0, "0", None, None)]
+     + [(i, f"Standard error field {i}", U32, "ro", 0, "0", None, None) for i in range(1, 9)]),
     (0x1005, "COB-ID SYNC", 0x7, [_var("COB-ID SYNC", U32, "rw", "0x00000080")]),
     (0x1006, "Communication cycle period", 0x7,
      [_var("Communication cycle period", U32, "rw", "0")]),

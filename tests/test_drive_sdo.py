@@ -169,3 +169,13 @@ def test_rpdo2_enable_with_mode_mapping(h):
 def test_no_sdo_answer_in_stopped(h):
     h.nmt(cia301.NmtCommand.STOP)
     assert h.send(cia301.sdo_upload_request(5, 0x1000, 0)) == []
+
+
+def test_predefined_error_field(h):
+    h.drive.inject_fault("internal", code=0x4310)
+    assert h.sdo_read(0x1003, 0).data == b"\x01"
+    assert struct.unpack("<L", h.sdo_read(0x1003, 1).data)[0] == 0x4310
+    assert_abort(h.sdo_write(0x1003, 0, b"\x02"), 0x06090030)
+    assert_abort(h.sdo_write(0x1003, 1, u32(0)), 0x06010002)
+    assert h.sdo_write(0x1003, 0, b"\x00").kind == "download"
+    assert h.sdo_read(0x1003, 0).data == b"\x00"
