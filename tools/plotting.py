@@ -225,13 +225,19 @@ def plot_run(folder_or_loaded: Path | str | RunData, out_png: Path | str, title:
     mode_handles = [Patch(color=MODE_COLOURS.get(m, OTHER_MODE_COLOUR), label=m) for m in seen]
     mode_handles += [Line2D([], [], color=FAULT_COLOUR, ls="--", lw=1.4, label="fault injected"),
                      Line2D([], [], color=DETECTION_COLOUR, ls=":", lw=1.4, label="fault detected")]
-    fig.legend(handles=mode_handles, loc="upper right", bbox_to_anchor=(0.99, 0.985), ncol=len(mode_handles),
+    fig.legend(handles=mode_handles, loc="upper right", bbox_to_anchor=(0.99, 0.998), ncol=len(mode_handles),
                fontsize=10, frameon=False)
-    sequence = " → ".join(s[2] for s in spans) or "no cycles recorded"
+    modes_seen = [s[2] for s in spans]
+    if len(modes_seen) > 8:
+        modes_seen = modes_seen[:7] + [f"… ({len(spans)} changes)"]
+    summary = [f"modes: {' → '.join(modes_seen) or 'no cycles recorded'}",
+               "contact losses: " + ", ".join(f"{name} {nl}" for name, nl in zip(lines, losses_per_line))]
+    latencies = [f"{ev.get('line') or ev.get('actuator') or '?'} {1e3 * float(ev['latency_s']):.0f} ms"
+                 for ev in detections if ev.get("latency_s") is not None]
+    if latencies:
+        summary.append("detection latency: " + ", ".join(latencies))
     fig.suptitle(title or run.folder.name, x=0.01, y=0.99, ha="left", fontsize=14, fontweight="bold")
-    fig.text(0.01, 0.955, f"modes: {sequence}    |    contact losses: "
-             + ", ".join(f"{name} {nl}" for name, nl in zip(lines, losses_per_line)),
-             ha="left", fontsize=10)
+    fig.text(0.01, 0.948, "    |    ".join(summary), ha="left", fontsize=10)
     for ax in axes:
         ax.grid(True, alpha=0.35, lw=0.6)
         ax.set_axisbelow(True)

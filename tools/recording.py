@@ -181,7 +181,9 @@ class RunRecorder:
         self._can_last_flush = self._last_flush
         self._mode_obj: Any = object()
         self._mode_str = ""
-        self._lock = threading.Lock()   # CAN frames may arrive on a Notifier thread
+        # on_frame may run on a can.Notifier thread, event() on any thread; record_cycle belongs
+        # to the control loop (one thread), its rows are written under the lock in flush()
+        self._lock = threading.RLock()
 
         self._signals = open(self.folder / SIGNALS_FILE, "w", encoding="utf-8", newline="")
         self._signals.write(",".join(self.columns) + "\n")
@@ -217,7 +219,12 @@ class RunRecorder:
         contact: Sequence[int],
         mesh_torque_nm: Sequence[float],
     ) -> None:
-        """One row of signals.csv.  Arrays of n (joints) and k (lines) values; mesh may be NaN."""
+        """One row of signals.csv.  Arrays of n (joints) and k (lines) values; mesh may be NaN.
+
+        Call it from one thread (the control loop).
+        """
+        if self.closed:
+            raise ValueError(f"record_cycle: the recorder of {self.folder} is closed")
         if mode is not self._mode_obj:
             self._mode_str = _mode_text(mode)
             self._mode_obj = mode
@@ -275,48 +282,47 @@ class RunRecorder:
 
     def event(self, kind: str, t_s: float, **fields: Any) -> None:
         """One line of events.jsonl, flushed at once (signals and CAN log are flushed with it)."""
-        if self.closed:
-            raise ValueError(f"event {kind!r}: recorder for {self.folder} is closed")
         record = {"kind": str(kind), "t_s": float(t_s), **fields}
         line = json.dumps(_clean_floats(record), default=_json_default, allow_nan=False)
-        self._events.write(line + "\n")
-        self._events.flush()
-        self.flush()
+        with self._lock:
+            if self.closed:
+                raise ValueError(f"event {kind!r}: the recorder of {self.folder} is closed")
+            self._events.write(line + "\n")
+            self._events.flush()
+            self.flush()
 
     def flush(self) -> None:
         """Write pending signal rows and push file buffers to the OS (CAN log included)."""
-        if self.closed:
-            return
-        if self._pending:
-            self._signals.write("".join(self._pending))
-            self._pending.clear()
-        self._signals.flush()
-        self._last_flush = time.monotonic()
-        if self._can is not None:
-            with self._lock:
-                if not self.closed:
-                    _flush_can_writer(self._can)
-                    self._can_last_flush = self._last_flush
+        with self._lock:
+            if self.closed:
+                return
+            if self._pending:
+                self._signals.write("".join(self._pending))
+                self._pending.clear()
+            self._signals.flush()
+            self._last_flush = self._can_last_flush = time.monotonic()
+            if self._can is not None:
+                _flush_can_writer(self._can)
 
     # ------------------------------------------------------------------ closing
 
     def close(self, error: BaseException | str | None = None) -> None:
         """Flush and close every file; idempotent.  ``error`` is noted in run.json."""
-        if self.closed:
-            return
-        try:
-            self.flush()
-        finally:
-            self.closed = True
-            atexit.unregister(self.close)
-            self._signals.close()
-            self._events.close()
-            if self._can is not None:
-                with self._lock:
+        with self._lock:
+            if self.closed:
+                return
+            try:
+                self.flush()
+            finally:
+                self.closed = True
+                atexit.unregister(self.close)
+                self._signals.close()
+                self._events.close()
+                if self._can is not None:
                     self._can.stop()
-            if isinstance(error, BaseException):
-                error = f"{type(error).__name__}: {error}"
-            self._write_meta(complete=True, error=error)
+                if isinstance(error, BaseException):
+                    error = f"{type(error).__name__}: {error}"
+                self._write_meta(complete=True, error=error)
 
     def __enter__(self) -> "RunRecorder":
         return self
