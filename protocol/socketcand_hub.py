@@ -504,77 +504,109 @@ class SocketcandHub:
 
 # --------------------------------------------------------------------------- latency
 
-def measure_latency(host: str, port: int, channel: str = DEFAULT_CHANNEL, *,
-                    cycles: int = 1000, period: float = 0.001, tcp_tune: bool = True) -> dict:
-    """One-way latency between two python-can socketcand clients through a hub.
+_MASTER_IDS = (0x080, 0x201, 0x202, 0x203)  # SYNC + 3 RPDO per cycle
+_DRIVE_IDS = (0x181, 0x182, 0x183)          # 3 TPDO per cycle
 
-    Client A plays the master (SYNC 0x080 + three RPDOs 0x201..0x203 per
-    cycle), client B the drives (three TPDOs 0x181..0x183 per cycle); every
-    frame carries its ``perf_counter_ns`` send time and the receiving side (a
-    thread of this process: same clock) computes the one-way latency.
-    Returns p50/p99/max in microseconds, frame counts and overruns.
+
+def quiet_python_can_socketcand_logging() -> None:
+    """Silence python-can's socketcand client warning "Got incomplete message".
+
+    The client reads 1024 bytes at a time and logs a WARNING whenever a read
+    ends inside a frame line -- routine under load, not an error.
     """
-    import statistics
+    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+
+
+def _latency_worker(role, host, port, channel, cycles, period, tcp_tune, ready, go, results):
+    """One side of measure_latency(), in its own process (its own GIL)."""
     import struct
 
     import can
 
-    def bus() -> can.BusABC:
-        return can.Bus(interface="socketcand", host=host, port=port, channel=channel, tcp_tune=tcp_tune)
+    quiet_python_can_socketcand_logging()
+    bus = can.Bus(interface="socketcand", host=host, port=port, channel=channel, tcp_tune=tcp_tune)
+    tx_ids, expected = (_MASTER_IDS, 3 * cycles) if role == "master" else (_DRIVE_IDS, 4 * cycles)
+    latencies: list[float] = []
 
-    a, b = bus(), bus()
-    expected = {"a": 4 * cycles, "b": 3 * cycles}
-    lat: dict[str, list[float]] = {"a": [], "b": []}  # by receiver... "a" = received by A
-
-    def receiver(name: str, rx_bus: can.BusABC) -> None:
-        want = expected["b" if name == "a" else "a"]
-        got = lat[name]
-        deadline = time.monotonic() + cycles * period + 10.0
-        while len(got) < want and time.monotonic() < deadline:
-            msg = rx_bus.recv(0.1)
+    def receive() -> None:
+        deadline = time.monotonic() + cycles * period + 20.0
+        while len(latencies) < expected and time.monotonic() < deadline:
+            msg = bus.recv(0.1)
             if msg is not None:
-                (t_sent,) = struct.unpack("<Q", msg.data)
-                got.append((time.perf_counter_ns() - t_sent) / 1000.0)
+                (sent_ns,) = struct.unpack("<Q", msg.data)
+                latencies.append((time.perf_counter_ns() - sent_ns) / 1000.0)
 
+    receiver = threading.Thread(target=receive)
+    receiver.start()
+    ready.put(role)
+    go.wait()
+    overruns = 0
+    start = time.perf_counter()
+    for k in range(cycles):
+        delay = start + k * period - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        elif -delay > period:
+            overruns += 1
+        for arb in tx_ids:
+            bus.send(can.Message(arbitration_id=arb, is_extended_id=False,
+                                 data=struct.pack("<Q", time.perf_counter_ns())))
+    receiver.join()
+    bus.shutdown()
+    results.put((role, latencies, overruns))
+
+
+def measure_latency(host: str, port: int, channel: str = DEFAULT_CHANNEL, *,
+                    cycles: int = 1000, period: float = 0.001, tcp_tune: bool = True,
+                    settle: float = 0.2) -> dict:
+    """One-way frame latency through a hub for a 1 kHz CANopen-like load.
+
+    Two python-can socketcand clients in two processes (like supervisor and
+    rig): the "master" sends SYNC + 3 RPDOs each period, the "drives" 3 TPDOs.
+    Every frame carries its CLOCK_MONOTONIC send time (``perf_counter_ns``,
+    system-wide on Linux), the receiving process computes send-to-recv()
+    latency.  Returns microsecond percentiles, frame counts, loss and the
+    senders' overruns (cycles started more than one period late).
+    """
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # no inherited hub sockets or threads
+    ready, results, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=_latency_worker, daemon=True,
+                         args=(role, host, port, channel, cycles, period, tcp_tune, ready, go, results))
+             for role in ("master", "drives")]
+    for p in procs:
+        p.start()
     try:
-        time.sleep(0.1)  # both clients settled (join_settle)
-        threads = [threading.Thread(target=receiver, args=("a", a)), threading.Thread(target=receiver, args=("b", b))]
-        for t in threads:
-            t.start()
-        overruns = 0
-        start = time.perf_counter()
-        for k in range(cycles):
-            target = start + k * period
-            delay = target - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)  # sleep, not spin: the receivers need the GIL
-            if time.perf_counter() - target > period:
-                overruns += 1
-            for arb in (0x080, 0x201, 0x202, 0x203):
-                a.send(can.Message(arbitration_id=arb, is_extended_id=False,
-                                   data=struct.pack("<Q", time.perf_counter_ns())))
-            for arb in (0x181, 0x182, 0x183):
-                b.send(can.Message(arbitration_id=arb, is_extended_id=False,
-                                   data=struct.pack("<Q", time.perf_counter_ns())))
-        for t in threads:
-            t.join()
+        for _ in procs:
+            ready.get(timeout=30)
+        time.sleep(settle)  # both clients past the hub's join_settle
+        go.set()
+        by_role = {}
+        for _ in procs:
+            role, lat, overruns = results.get(timeout=cycles * period + 60)
+            by_role[role] = (lat, overruns)
     finally:
-        a.shutdown()
-        b.shutdown()
-    samples = sorted(lat["a"] + lat["b"])
-    if not samples:
-        return {"frames_sent": 7 * cycles, "frames_received": 0}
+        for p in procs:
+            p.join(5)
+            if p.is_alive():
+                p.terminate()
+    samples = sorted(by_role["master"][0] + by_role["drives"][0])
+    sent = 7 * cycles
 
     def pct(p: float) -> float:
-        return samples[min(len(samples) - 1, int(p / 100.0 * len(samples)))]
+        return samples[min(len(samples) - 1, int(p / 100.0 * len(samples)))] if samples else float("nan")
 
     return {
-        "frames_sent": 7 * cycles,
+        "frames_sent": sent,
         "frames_received": len(samples),
+        "frames_lost": sent - len(samples),
         "p50_us": pct(50),
+        "p90_us": pct(90),
         "p99_us": pct(99),
-        "max_us": samples[-1],
-        "mean_us": statistics.fmean(samples),
-        "send_overruns": overruns,
+        "max_us": samples[-1] if samples else float("nan"),
+        "overruns": by_role["master"][1] + by_role["drives"][1],
+        "cycles": cycles,
+        "period_s": period,
         "tcp_tune": tcp_tune,
     }
