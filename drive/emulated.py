@@ -43,7 +43,7 @@ from canopen.sdo import SdoAbortedError, SdoServer
 
 from protocol import cia402 as p402
 from protocol import units
-from protocol.cia301 import (COB_NMT, COB_SYNC, HEARTBEAT_BASE, NmtCommand, NmtState,
+from protocol.cia301 import (COB_NMT, HEARTBEAT_BASE, NmtCommand, NmtState,
                              SdoAbort, bootup_frame, frame, heartbeat_frame)
 from protocol.cia402 import Command402, ErrorCode, State402
 from protocol.od import load_object_dictionary
@@ -410,7 +410,6 @@ class EmulatedDrive:
         self._mode = self.config.initial_mode_of_operation
         self._torque_nm = 0.0
         self._command_nm = 0.0
-        self._target_permille = 0
         self._limit_active = False
         self._warning = False
         self._ramping = False

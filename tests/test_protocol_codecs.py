@@ -2,7 +2,6 @@
 import argparse
 import math
 
-import can
 import cantools
 import pytest
 from canopen.objectdictionary import import_od
