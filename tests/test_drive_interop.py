@@ -128,3 +128,29 @@ def test_base_node_402_reaches_operation_enabled_in_cst(rig, tmp_path):
     assert {0x06, 0x07, 0x0F} <= {d["Controlword"] for d in decoded["RPDO1_node3"]}
     states = {str(d["NmtState"]) for d in decoded["Heartbeat_node3"]}
     assert {"PRE_OPERATIONAL", "OPERATIONAL"} <= states
+
+
+def test_stock_master_remaps_a_tpdo_over_sdo(rig):
+    channel, drive, network = rig
+    node = canopen.BaseNode402(NODE, str(EDS_PATH))
+    network.add_node(node)
+    node.nmt.wait_for_heartbeat(timeout=2.0)
+    node.tpdo.read()
+    tpdo2 = node.tpdo[2]
+    assert not tpdo2.enabled
+    tpdo2.clear()
+    tpdo2.add_variable(0x6041)
+    tpdo2.add_variable(0x606C)
+    tpdo2.trans_type = 2
+    tpdo2.cob_id = 0x280 + NODE
+    tpdo2.enabled = True
+    tpdo2.save()                                   # canopen's own sequence of SDO writes
+    assert drive.read_object(0x1A01, 0) == 2
+    assert drive.read_object(0x1A01, 2) == 0x606C0020
+    assert drive.read_object(0x1801, 1) == 0x280 + NODE and drive.read_object(0x1801, 2) == 2
+    node.tpdo.read()                               # read back over SDO
+    assert [v.index for v in node.tpdo[2]] == [0x6041, 0x606C] and node.tpdo[2].enabled
+    node.nmt.state = "OPERATIONAL"
+    network.sync.start(0.005)
+    assert node.tpdo[2].wait_for_reception(timeout=1.0) is not None
+    assert node.tpdo[2]["Statusword"].raw & 0x4F == 0x40
