@@ -56,6 +56,11 @@ RPR_STROKE_M = (0.0, 0.6)
 PLATFORM_MASS_KG = 2.0
 PLATFORM_INERTIA_KGM2 = PLATFORM_MASS_KG * PLATFORM_SIDE_M**2 / 12.0
 
+# Assembly mode of the 3-RRR (sign of every elbow angle q2_i). With (-1, -1, -1) the
+# non-redundant baselines reproduce Mao's observations (two sign changes per actuator
+# on circle and spiral, base-joint ARSs near a pencil on the arc, section 3.2.4).
+DEFAULT_ELBOW = (-1, -1, -1)
+
 JOINT_NAMES = ("b1", "b2", "b3", "s1", "s2", "s3")  # base joints, then second joints
 ALL_SIX = (0, 1, 2, 3, 4, 5)
 BASE_ONLY = (0, 1, 2)
@@ -76,14 +81,14 @@ class ParallelTransmission:
     """Ideal transmission phi = h(q) of a symmetric 3-RRR or 3-RPR manipulator.
 
     ``kind``: "RRR" or "RPR". ``elbow`` (3-RRR only): the sign of each relative
-    elbow angle q2_i (+1: elbow counter-clockwise of the base-wrist line, Mao's two
-    assembly modes of eq. (B-9)); the branch keeps its mode, IK never switches it.
+    elbow angle q2_i, Mao's two branch modes of eq. (B-9) (+1: q2 > 0, the elbow
+    lies to the right of the line B_i -> W_i; -1: to the left); IK never switches it.
     ``actuated``: indices (0..5, see JOINT_NAMES) of the joints that carry a drive,
     in line order. ``stroke_m``: admissible prismatic length (3-RPR).
     """
 
     kind: str = "RRR"
-    elbow: tuple[int, int, int] = (1, 1, 1)
+    elbow: tuple[int, int, int] = DEFAULT_ELBOW
     actuated: tuple[int, ...] = ALL_SIX
     base_side_m: float = BASE_SIDE_M
     platform_side_m: float = PLATFORM_SIDE_M
@@ -452,32 +457,54 @@ class PatternResult:
         return "".join("+" if s > 0 else "-" for s in self.senses)
 
 
+def _block_equalities(a_stack: np.ndarray, senses: np.ndarray, extra_cols: int):
+    """Sparse block-diagonal [A_1 S, ..., A_m S | 0] for m independent points (y = S xi)."""
+    from scipy.sparse import coo_matrix
+
+    m, n, k = a_stack.shape
+    rows = np.broadcast_to((np.arange(m)[:, None, None] * n + np.arange(n)[None, :, None]), (m, n, k))
+    cols = np.broadcast_to((np.arange(m)[:, None, None] * k + np.arange(k)[None, None, :]), (m, n, k))
+    data = (a_stack * senses).ravel()
+    return coo_matrix((data, (rows.ravel(), cols.ravel())), shape=(m * n, m * k + extra_cols)).tocsr()
+
+
 def pattern_margin(a_list: Sequence[np.ndarray], tau_list: Sequence[np.ndarray], senses: Sequence[int],
                    xi_max_nm: float) -> float:
-    """max t s.t. A_p xi_p = tau_p, t <= s_i xi_ip <= xi_max at every point p (one sparse LP).
-    Returns -inf when even t <= 0 is infeasible."""
+    """max t s.t. A_p xi_p = tau_p, t <= s_i xi_ip, |xi_ip| <= xi_max at every point p
+    (one sparse LP). Returns -inf when the equalities cannot be met within xi_max."""
     from scipy.optimize import linprog
-    from scipy.sparse import block_diag, hstack, csr_matrix, vstack as svstack
+    from scipy.sparse import coo_matrix
 
     s = np.asarray(senses, dtype=float)
-    k = len(s)
-    m = len(a_list)
-    # variables: y_p = s * xi_p (m k of them) and t
-    a_eq = hstack([block_diag([a * s for a in a_list]), csr_matrix((3 * m, 1))])
-    b_eq = np.concatenate(tau_list)
-    # t - y_ip <= 0
-    a_ub = hstack([-_eye(m * k), csr_matrix(np.ones((m * k, 1)))])
-    c = np.zeros(m * k + 1)
+    a_stack = np.asarray(a_list, dtype=float)
+    m, _, k = a_stack.shape
+    nv = m * k
+    a_eq = _block_equalities(a_stack, s, 1)
+    r = np.arange(nv)
+    a_ub = coo_matrix((np.r_[-np.ones(nv), np.ones(nv)], (np.r_[r, r], np.r_[r, np.full(nv, nv)])), shape=(nv, nv + 1))
+    c = np.zeros(nv + 1)
     c[-1] = -1.0
-    bounds = [(-xi_max_nm, xi_max_nm)] * (m * k) + [(-xi_max_nm, xi_max_nm)]
-    res = linprog(c, A_ub=a_ub, b_ub=np.zeros(m * k), A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs")
+    res = linprog(c, A_ub=a_ub.tocsr(), b_ub=np.zeros(nv), A_eq=a_eq, b_eq=np.ravel(tau_list),
+                  bounds=(-xi_max_nm, xi_max_nm), method="highs")  # fmt: skip
     return float(res.x[-1]) if res.status == 0 else -math.inf
 
 
-def _eye(n):
-    from scipy.sparse import identity
+def allocate_path_sign_constrained(a_list: Sequence[np.ndarray], tau_list: Sequence[np.ndarray], senses: Sequence[int],
+                                   margin_nm: float, xi_max_nm: float) -> np.ndarray | None:
+    """allocate_sign_constrained ("lp") for every point of a trajectory in one sparse LP
+    (the points are independent, so this is the same per-point optimum, much faster).
+    Returns (m, k) torques or None when some point is infeasible."""
+    from scipy.optimize import linprog
 
-    return identity(n, format="csr")
+    s = np.asarray(senses, dtype=float)
+    a_stack = np.asarray(a_list, dtype=float)
+    m, _, k = a_stack.shape
+    res = linprog(np.ones(m * k), A_eq=_block_equalities(a_stack, s, 0), b_eq=np.ravel(tau_list),
+                  bounds=(margin_nm, xi_max_nm), method="highs")  # fmt: skip
+    if res.status != 0:
+        return None
+    xi = s * res.x.reshape(m, k)
+    return np.array([_polish(a, t, x) for a, t, x in zip(a_stack, tau_list, xi)])
 
 
 def feasible_sign_patterns(transmission: ParallelTransmission, poses, wrenches, xi_max_nm: float,
@@ -515,7 +542,6 @@ def parallel_line(name: str, preload_sense: int) -> TransmissionLine:
 # feasible_sign_patterns as the pattern feasible on circle, spiral and arc with the
 # largest worst-case margin (see tests/test_parallel.py for the report).
 DEFAULT_SENSES = {"RRR": (-1, -1, 1, -1, 1, 1), "RPR": (-1, 1, -1, 1, -1, -1)}
-DEFAULT_ELBOW = (-1, -1, -1)
 
 
 def parallel_mechanism(kind: str, actuated: Sequence[int] = ALL_SIX, senses: Sequence[int] | None = None,

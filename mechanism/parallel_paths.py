@@ -109,3 +109,26 @@ def at_time(name: str, t_s: float, period_s: float) -> tuple[np.ndarray, np.ndar
     moving = 0.0 < t_s / period_s < 1.0 or t_s == 0.0
     rate = 1.0 / period_s if moving else 0.0
     return p.pose, p.dpose_ds * rate, p.d2pose_ds2 * rate * rate, p.tau
+
+
+def feedforward(mech, name: str, t_s: float, period_s: float, allocate, dt_s: float = 1.0e-4):
+    """Open-loop drive torques that move ``mech`` (a parallel mechanism) along a path.
+
+    The mesh torques f must satisfy A f = tau + M q'' (the tool load tau_ext = -tau
+    acts on the platform); ``allocate(A, wrench)`` picks f (np.linalg.solve for a
+    baseline, a sign-constrained allocator for the redundant machine). The motor
+    adds its rotor inertia and friction: xi = f + J_m phi'' + v phi' + F_c tanh(phi'/w),
+    with phi(t) = h(q(t)) differentiated numerically (step ``dt_s``).
+    Returns (pose, velocity, tau, xi, f).
+    """
+    pose, vel, acc, tau = at_time(name, t_s, period_s)
+    a = mech.transmission.structure_matrix(pose)
+    f = allocate(a, tau + mech.mass_matrix(pose) @ acc)
+    if f is None:
+        raise ValueError(f"allocation infeasible on {name!r} at t = {t_s} s")
+    phi = [mech.phi(at_time(name, t_s + d, period_s)[0]) for d in (-dt_s, 0.0, dt_s)]
+    phid = (phi[2] - phi[0]) / (2.0 * dt_s)
+    phidd = (phi[2] - 2.0 * phi[1] + phi[0]) / dt_s**2
+    jm, visc, coul = (mech.array(k) for k in ("rotor_inertia_kgm2", "viscous_friction_nms_per_rad", "coulomb_friction_nm"))
+    xi = f + jm * phidd + visc * phid + coul * np.tanh(phid / 1.0e-3)
+    return pose, vel, tau, xi, f

@@ -1,0 +1,58 @@
+"""3-RRR / 3-RPR in the plant: open-loop feedforward runs along the circle (Mao 3.2.2).
+
+Open loop on purpose (no pose feedback): the drives get the static allocation plus
+inertia and friction feedforward, so what the meshes do is the allocation's doing.
+A loaded parallel machine is open-loop unstable (A(q) turns with the pose), so the
+runs are short: one circle in 0.4 s.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mechanism
+from mechanism import parallel_paths as pp
+from mechanism.parallel import SignConstrainedQP
+from plant import Plant
+
+PERIOD_S = 0.4
+CONTROL_DT_S = 1.0e-3
+SUBSTEP_S = 2.0e-4  # 5x below the rotor-mesh period limit; keeps the runs short
+
+
+def run_circle(mech, allocate):
+    plant = Plant(mech, substep_s=SUBSTEP_S)
+    n_sub = int(round(CONTROL_DT_S / plant.substep_s))
+    pose, vel, _, _, f = pp.feedforward(mech, "circle", 0.0, PERIOD_S, allocate)
+    state = plant.initial_state(pose, xi_preload_nm=f)  # meshes loaded, no start transient
+    state.qd = vel.copy()
+    state.phid = mech.structure_matrix(pose).T @ vel
+    worst_pose_error = 0.0
+    for i in range(int(round(PERIOD_S / CONTROL_DT_S))):
+        _, _, tau, xi, _ = pp.feedforward(mech, "circle", (i + 0.5) * CONTROL_DT_S, PERIOD_S, allocate)
+        plant.step(state, xi, -tau, n_substeps=n_sub)
+        want = pp.at_time("circle", state.t_s, PERIOD_S)[0]
+        worst_pose_error = max(worst_pose_error, float(np.max(np.abs(state.q - want))))
+    return state, worst_pose_error
+
+
+@pytest.mark.parametrize("name", ["rrr3-base", "rrr3-second", "rpr3-base", "rpr3-second"])
+def test_non_redundant_baselines_lose_contact_on_every_line(name):
+    mech = mechanism.load(name)
+    assert mech.k == 3 and all(line.preload_sense == 0 for line in mech.lines)
+    state, err = run_circle(mech, np.linalg.solve)
+    assert err < 0.05  # it did follow the circle (5 cm radius) in open loop
+    # every drive reverses twice on the circle: each mesh crosses its gap
+    assert np.all(state.contact_losses >= 2), state.contact_losses
+    assert np.all(state.mesh_reversals >= 2), state.mesh_reversals
+    assert np.all(state.time_out_of_contact_s > 0.0)
+
+
+@pytest.mark.parametrize("name", ["rrr3", "rpr3"])
+def test_redundant_sign_constrained_drive_keeps_every_mesh_in_contact(name):
+    mech = mechanism.load(name)
+    qp = SignConstrainedQP(mech.k, mech.array("preload_sense"), margin_nm=0.05, xi_max_nm=3.0)
+    state, err = run_circle(mech, qp)
+    assert err < 2e-3
+    assert state.contact_losses.sum() == 0 and state.mesh_reversals.sum() == 0
+    assert np.all(state.contact_side == mech.array("preload_sense"))
