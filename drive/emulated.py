@@ -46,6 +46,7 @@ from protocol import units
 from protocol.cia301 import (COB_NMT, HEARTBEAT_BASE, NmtCommand, NmtState,
                              SdoAbort, bootup_frame, frame, heartbeat_frame)
 from protocol.cia402 import Command402, ErrorCode, State402
+from protocol.make_eds import COUNTER_OBJECTS
 from protocol.od import load_object_dictionary
 from protocol.pdo import PDO_NOT_VALID, MappingEntry, PdoCodec
 
@@ -496,6 +497,9 @@ class EmulatedDrive:
             (0x6040, 0): lambda: self._controlword,
             (0x1003, 0): lambda: len(self._error_history),
         }
+        for sub, name in enumerate(COUNTER_OBJECTS, start=1):
+            self._getters[(0x2100, sub)] = (
+                lambda name=name: getattr(self.counters, name) & 0xFFFFFFFF)
         for sub in range(1, 9):
             self._getters[(0x1003, sub)] = (
                 lambda sub=sub: self._error_history[sub - 1]

@@ -43,6 +43,12 @@ def _pdo_map(index: int, rx: bool, entries: list[str]):
     return (index, f"{kind} mapping parameter {index & 0xF}", 0x9, subs)
 
 
+# 0x2100 sub 1.. (manufacturer specific): drive counters, readable over SDO.
+COUNTER_OBJECTS = ("clamp_max_torque", "clamp_positive_limit", "clamp_negative_limit",
+                   "clamp_output", "rx_garbage", "rpdo_bad_length", "rx_not_for_me",
+                   "sdo_aborts_sent", "emcy_sent", "tpdo_sent", "controlword_rejected",
+                   "heartbeat_timeouts", "rpdo_timeouts")
+
 # index -> object; an object is (index, name, object_type, subs) where a VAR
 # has a single sub 0 entry.
 OBJECTS = [
@@ -87,6 +93,10 @@ OBJECTS = [
     _pdo_map(0x1A01, False, ["0x606C0020", "0x60610008", "0x603F0010"]),
     _pdo_map(0x1A02, False, ["0x60410010", "0x60610008", "0x10010008"]),
     _pdo_map(0x1A03, False, []),
+    (0x2100, "Emulator counters", 0x9,
+     [(0, "Highest sub-index supported", U8, "const", 0, str(len(COUNTER_OBJECTS)), None, None)]
+     + [(i, name, U32, "ro", 0, "0", None, None)
+        for i, name in enumerate(COUNTER_OBJECTS, start=1)]),
     (0x603F, "Error code", 0x7, [_var("Error code", U16, "ro", "0", pdo=1)]),
     (0x6007, "Abort connection option code", 0x7,
      [_var("Abort connection option code", I16, "rw", "1", low="0", high="3")]),
@@ -149,12 +159,14 @@ def eds_text() -> str:
     section("DummyUsage", [(f"Dummy000{i}", "0") for i in range(1, 8)])
     section("Comments", [("Lines", "0")])
     mandatory = [o for o in OBJECTS if o[0] in MANDATORY]
-    optional = [o for o in OBJECTS if o[0] not in MANDATORY]
+    optional = [o for o in OBJECTS if o[0] not in MANDATORY and not 0x2000 <= o[0] < 0x6000]
+    manufacturer = [o for o in OBJECTS if 0x2000 <= o[0] < 0x6000]
     section("MandatoryObjects", [("SupportedObjects", str(len(mandatory)))]
             + [(str(i + 1), f"0x{o[0]:04X}") for i, o in enumerate(mandatory)])
     section("OptionalObjects", [("SupportedObjects", str(len(optional)))]
             + [(str(i + 1), f"0x{o[0]:04X}") for i, o in enumerate(optional)])
-    section("ManufacturerObjects", [("SupportedObjects", "0")])
+    section("ManufacturerObjects", [("SupportedObjects", str(len(manufacturer)))]
+            + [(str(i + 1), f"0x{o[0]:04X}") for i, o in enumerate(manufacturer)])
 
     def var_items(sub):
         _, name, dtype, access, pdo, default, low, high = sub

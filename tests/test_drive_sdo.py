@@ -179,3 +179,13 @@ def test_predefined_error_field(h):
     assert_abort(h.sdo_write(0x1003, 1, u32(0)), 0x06010002)
     assert h.sdo_write(0x1003, 0, b"\x00").kind == "download"
     assert h.sdo_read(0x1003, 0).data == b"\x00"
+
+
+def test_counters_readable_over_sdo(h):
+    from protocol.make_eds import COUNTER_OBJECTS
+    h.sdo_write(0x60E1, 0, u16(0))
+    h.cycle(0x0F, -100)
+    sub = COUNTER_OBJECTS.index("clamp_negative_limit") + 1
+    value = struct.unpack("<L", h.sdo_read(0x2100, sub).data)[0]
+    assert value == h.drive.counters.clamp_negative_limit >= 1
+    assert_abort(h.sdo_write(0x2100, sub, u32(0)), 0x06010002)
