@@ -349,6 +349,40 @@ def _spd_solve(g, d):
     return x
 
 
+def _solve_upper(u, d, n):
+    """:func:`_spd_solve` for a matrix given by its upper triangle ``u``.
+
+    Unrolled adjugate solves for n <= 3 (the hot path); same singularity
+    test as :func:`_spd_solve`.
+    """
+    if n == 3:
+        a, b, c, dd, e, f = u
+        c11 = dd * f - e * e
+        c12 = c * e - b * f
+        c13 = b * e - c * dd
+        det = a * c11 + b * c12 + c * c13
+        tr = (a + dd + f) / 3.0
+        if not det > _SINGULAR_RTOL * tr * tr * tr:
+            return None
+        c22 = a * f - c * c
+        c23 = b * c - a * e
+        c33 = a * dd - b * b
+        d0, d1, d2 = d
+        return [(c11 * d0 + c12 * d1 + c13 * d2) / det,
+                (c12 * d0 + c22 * d1 + c23 * d2) / det,
+                (c13 * d0 + c23 * d1 + c33 * d2) / det]
+    if n == 2:
+        a, b, dd = u
+        det = a * dd - b * b
+        tr = 0.5 * (a + dd)
+        if not det > _SINGULAR_RTOL * tr * tr:
+            return None
+        return [(dd * d[0] - b * d[1]) / det, (a * d[1] - b * d[0]) / det]
+    if n == 1:
+        return [d[0] / u[0]] if u[0] > 0.0 else None
+    return _spd_solve(_sym_from_upper(u, n), d)
+
+
 def _dot_fn(n):
     """Dot product of two length-n sequences (unrolled for n <= 3)."""
     if n == 1:
@@ -739,8 +773,14 @@ class TorqueAllocator:
         cols = [[v[r] * rows[r][i] * s[i] for r in range(n)] for i in movable]
         zl = [(lo[i] - c[i]) / s[i] for i in movable]
         zu = [(hi[i] - c[i]) / s[i] for i in movable]
-        z, zstate, spans, iters = _lex_active_set(cols, h, zl, zu, self._dot, n,
-                                                  self._max_iter)
+        dot = self._dot
+        outer = [_outer_upper(col, n) for col in cols]
+        z, zstate, spans = _clipped_start(cols, outer, h, zl, zu, dot, n)
+        iters = 1
+        if not spans:
+            z, zstate, spans, more = _lex_active_set(cols, outer, h, zl, zu, dot, n,
+                                                     self._max_iter, z, zstate)
+            iters += more
         state = [0] * k
         for j, i in enumerate(movable):
             st = zstate[j]
@@ -925,7 +965,29 @@ class TorqueAllocator:
         return self._finish(cyc, x, feasible, None, ratio, iters, "cvxpy", bind_rtol=1e-7)
 
 
-def _lex_active_set(cols, h, zl, zu, dot, n, max_iter):
+def _clipped_start(cols, outer, h, zl, zu, dot, n):
+    """Start point: the unconstrained minimum-norm solution clipped into the box,
+    clipped variables held at their bound.  Returns (z, state, spans); if
+    nothing was clipped z is already optimal and ``spans`` tells whether
+    ``Ah z = h`` holds exactly.
+    """
+    m = len(cols)
+    pi, zf, spans = _eqp(cols, outer, list(range(m)), h, dot, n)
+    z = [0.0] * m
+    state = [0] * m
+    clipped = False
+    for i in range(m):
+        v = zf[i]
+        if v <= zl[i]:
+            z[i], state[i], clipped = zl[i], -1, True
+        elif v >= zu[i]:
+            z[i], state[i], clipped = zu[i], 1, True
+        else:
+            z[i] = v
+    return z, state, spans and not clipped
+
+
+def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
     """Primal active-set method for ``lexmin (||Ah z - h||^2, ||z||^2)``, zl <= z <= zu.
 
     ``cols`` are the columns of ``Ah`` (m lists of n floats), ``zl < zu``.
@@ -936,31 +998,18 @@ def _lex_active_set(cols, h, zl, zu, dot, n, max_iter):
     when its multiplier -- the gradient ``M g1 + g2`` of the penalty objective
     ``M ||Ah z - h||^2 + ||z||^2`` for M -> infinity, i.e. the pair
     ``(g1, g2) = ((Ah^T e)_i, z_i - (Ah^T pi)_i)`` compared lexicographically --
-    has the wrong sign.  Returns (z, state, spans, iterations).
+    has the wrong sign.  Starts from a box-feasible ``z`` whose held entries
+    (``state``) sit on their bounds.  Returns (z, state, spans, iterations).
     """
     m = len(cols)
-    outer = [_outer_upper(col, n) for col in cols]
     scale = max((max(abs(a) for a in col) for col in cols), default=0.0) or 1.0
     hscale = max(abs(x) for x in h)
     zscale = max(max(map(abs, zl), default=0.0), max(map(abs, zu), default=0.0))
     tol1 = 1e-10 * scale * (hscale + scale * zscale * m) + 1e-300
     tol_p = 1e-12 * (zscale + hscale / scale) + 1e-300
-    # start: the unconstrained solution clipped into the box, clipped ones held
-    free = list(range(m))
-    pi, zf, spans = _eqp(cols, outer, free, h, dot, n)
-    z = [0.0] * m
-    state = [0] * m
-    for i in range(m):
-        v = zf[i]
-        if v <= zl[i]:
-            z[i], state[i] = zl[i], -1
-        elif v >= zu[i]:
-            z[i], state[i] = zu[i], 1
-        else:
-            z[i] = v
-    iters = 1
-    if not any(state):
-        return z, state, spans, iters
+    z, state = list(z), list(state)
+    iters = 0
+    spans = False
     while iters < max_iter:
         iters += 1
         free = [i for i in range(m) if not state[i]]
@@ -1044,8 +1093,7 @@ def _eqp(cols, outer, free, d, dot, n):
     if f == 0:
         return [0.0] * n, [], False
     if f >= n:
-        g = _sym_from_upper(list(map(sum, zip(*[outer[i] for i in free]))), n)
-        pi = _spd_solve(g, d)
+        pi = _solve_upper(list(map(sum, zip(*[outer[i] for i in free]))), d, n)
         if pi is not None:
             return pi, [dot(cols[i], pi) for i in free], True
     else:
