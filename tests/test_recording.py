@@ -169,6 +169,10 @@ def test_listener_with_notifier_and_restamping(tmp_path):
 
 
 def test_bad_inputs_are_rejected(tmp_path):
+    with pytest.raises(ValueError, match="unknown log format"):
+        RunRecorder(tmp_path / "x", JOINTS, LINES, can_log="can.nope")
+    with pytest.raises(ValueError, match="inside the run folder"):
+        RunRecorder(tmp_path / "y", JOINTS, LINES, can_log="../can.log")
     with pytest.raises(ValueError, match="unique"):
         RunRecorder(tmp_path / "a", ["j", "j"], LINES)
     with pytest.raises(ValueError, match="comma"):
@@ -180,6 +184,25 @@ def test_bad_inputs_are_rejected(tmp_path):
         rec.record_cycle(t, mode, list(q_ref), tuple(q), tau, xi, lo, hi, list(contact), mesh)  # plain sequences
     run = RunRecorder.load(tmp_path / "c")
     assert len(run) == 1 and run.meta["can_log"] is None and list(run.can_messages()) == []
+
+
+def test_enum_modes_and_event_values(tmp_path):
+    import enum
+
+    class Mode(str, enum.Enum):
+        REDUNDANT = "redundant"
+        DEGRADED = "degraded"
+
+    with RunRecorder(tmp_path / "run", JOINTS, LINES, can_log=None) as rec:
+        for i, row in enumerate(synthetic_cycles(0.01)):
+            rec.record_cycle(row[0], Mode.REDUNDANT if i < 5 else Mode.DEGRADED, *row[2:])
+        rec.event("mode", 0.005, mode=Mode.DEGRADED, lines=("m1", "m2"), residual=np.array([1.0, np.inf]),
+                  path=tmp_path)
+    run = RunRecorder.load(tmp_path / "run")
+    assert list(run.mode) == ["REDUNDANT"] * 5 + ["DEGRADED"] * 5
+    ev = run.events[0]
+    assert ev["lines"] == ["m1", "m2"] and ev["residual"] == [1.0, None] and ev["path"] == str(tmp_path)
+    assert ev["mode"] == "DEGRADED"                    # enums by name, as in the mode column
 
 
 # ---------------------------------------------------------------------- failures midway

@@ -1,12 +1,14 @@
 """The run plot (tools.plotting.plot_run): figure structure, size, speed; no pixel checks."""
 from __future__ import annotations
 
-import math
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+sys.path.insert(0, str(Path(__file__).parent))     # the synthetic run lives in test_recording.py
 from test_recording import JOINTS, LINES, write_synthetic_run
 from tools.plotting import plot_run
 from tools.recording import RunRecorder

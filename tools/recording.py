@@ -99,21 +99,27 @@ def _json_default(obj: Any) -> Any:
 
 
 def _clean_floats(obj: Any) -> Any:
-    """NaN/inf are not JSON: write them as null (the loader gives None back)."""
+    """JSON-ready values: numpy to Python, enums by name, NaN/inf as null (not valid JSON)."""
+    if isinstance(obj, enum.Enum):
+        return obj.name
+    if isinstance(obj, np.ndarray):
+        obj = obj.tolist()
+    elif isinstance(obj, np.generic):
+        obj = obj.item()
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _clean_floats(v) for k, v in obj.items()}
+        return {str(k): _clean_floats(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_clean_floats(v) for v in obj]
     return obj
 
 
 def _mode_text(mode: Any) -> str:
-    if isinstance(mode, str):
-        text = mode
-    elif isinstance(mode, enum.Enum):
+    if isinstance(mode, enum.Enum):      # before str: str(Mode.X) of a (str, Enum) is "Mode.X"
         text = mode.name
+    elif isinstance(mode, str):
+        text = str.__str__(mode)
     else:
         text = str(mode)
     if _BAD_NAME_CHARS & set(text):
@@ -185,18 +191,25 @@ class RunRecorder:
         # to the control loop (one thread), its rows are written under the lock in flush()
         self._lock = threading.RLock()
 
-        self._signals = open(self.folder / SIGNALS_FILE, "w", encoding="utf-8", newline="")
-        self._signals.write(",".join(self.columns) + "\n")
-        self._signals.flush()
-        self._events = open(self.folder / EVENTS_FILE, "w", encoding="utf-8", newline="\n")
-
         self.can_log_path: Path | None = None
         self._can: can.io.MessageWriter | None = None
-        if can_log is not None:
-            if Path(can_log).name != str(can_log):
-                raise ValueError(f"can_log {can_log!r}: expected a file name inside the run folder")
-            self.can_log_path = self.folder / can_log
-            self._can = _open_can_writer(self.can_log_path)
+        if can_log is not None and Path(can_log).name != str(can_log):
+            raise ValueError(f"can_log {can_log!r}: expected a file name inside the run folder")
+        self._signals = open(self.folder / SIGNALS_FILE, "w", encoding="utf-8", newline="")
+        try:
+            self._signals.write(",".join(self.columns) + "\n")
+            self._signals.flush()
+            self._events = open(self.folder / EVENTS_FILE, "w", encoding="utf-8", newline="\n")
+            try:
+                if can_log is not None:
+                    self.can_log_path = self.folder / can_log
+                    self._can = _open_can_writer(self.can_log_path)
+            except BaseException:
+                self._events.close()
+                raise
+        except BaseException:
+            self._signals.close()
+            raise
         self._blf_start_pending = isinstance(self._can, can.BLFWriter)
         #: A ``can.Listener`` feeding :meth:`on_frame` (give it to ``can.Notifier``).
         self.listener: can.Listener = _FrameListener(self)
