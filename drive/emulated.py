@@ -28,7 +28,10 @@ Behaviour worth knowing (see also the package docstring):
   ``frames_per_cycle`` frames on ``cob_id`` at every SYNC.  ``internal`` is a
   persistent condition: fault reset is refused until ``clear_fault("internal")``.
   ``power_loss`` silences the node; clearing it powers the drive up again
-  (boot-up, parameters back to defaults).
+  (boot-up, parameters back to defaults).  Clearing ``tpdo_delay`` drops the
+  TPDOs still held back.
+- A rising edge of controlword bit 7 outside FAULT clears warnings and the
+  error code / register of non-fatal errors (with an EMCY 0x0000).
 """
 from __future__ import annotations
 
@@ -996,7 +999,7 @@ class EmulatedDrive:
                 self._clear_errors()
                 self._set_state(S.SWITCH_ON_DISABLED)   # transition 15
             else:
-                self._warning = False
+                self._clear_errors()                     # clears warnings, EMCY 0x0000
             return
         result = p402.transition(state, command, self._values[(0x605A, 0)])
         if result is None:

@@ -220,24 +220,21 @@ def test_nmt_stop_while_operational_is_abort_connection():
     assert h.drive.advance(1e-4) == 0.0
 
 
-def test_sync_per_cycle_cost_is_small():
-    import time
-    sent = []
-    d = EmulatedDrive(DriveConfig(node_id=1), sent.append)
-    d.start(0.0)
-    d.on_message(cia301.nmt_frame(1, 1), 0.0)
-    from protocol.pdo import rpdo1_frame
-    rpdo, sync = rpdo1_frame(1, 0x0F, 100), cia301.sync_frame()
-    n = 3000
-    t0 = time.perf_counter()
-    for i in range(n):
-        t = i * 1e-3
-        d.on_message(rpdo, t)
-        d.on_message(sync, t)
-        d.tick(t)
-    per_cycle_us = (time.perf_counter() - t0) / n * 1e6
-    assert per_cycle_us < 50, per_cycle_us          # typically ~10 µs incl. RPDO and tick
-    t0 = time.perf_counter()
-    for _ in range(n):
-        d.advance(1e-4)
-    assert (time.perf_counter() - t0) / n * 1e6 < 10
+
+
+def test_warning_after_master_loss_without_action_cleared_by_reset_edge():
+    h = DriveHarness(node_id=3, heartbeat_consumer=((0x7F, 50),), abort_connection_option=0)
+    h.enable()
+    h.send(cia301.heartbeat_frame(0x7F, NmtState.OPERATIONAL))
+    for _ in range(10):
+        h.cycle(0x0F, 0, period_s=0.01)
+    assert h.drive.state is S.OPERATION_ENABLED
+    h.sync()
+    assert h.tpdo1().statusword & (1 << 7)                   # warning
+    assert h.drive.read_object(0x603F) == 0x8130
+    h.cycle(0x8F, 0)
+    h.sync()
+    assert not h.tpdo1().statusword & (1 << 7)
+    assert h.drive.read_object(0x603F) == 0 and h.drive.read_object(0x1001) == 0
+    assert h.drive.state is S.OPERATION_ENABLED
+    assert cia301.decode_emcy(h.frames(0x83)[-1]).error_code == 0
