@@ -154,3 +154,28 @@ def test_stock_master_remaps_a_tpdo_over_sdo(rig):
     network.sync.start(0.005)
     assert node.tpdo[2].wait_for_reception(timeout=1.0) is not None
     assert node.tpdo[2]["Statusword"].raw & 0x4F == 0x40
+
+
+def test_serve_two_drives_for_a_duration():
+    from drive import serve
+    channel = f"serve-{uuid.uuid4().hex}"
+    drive_bus = can.Bus(interface="virtual", channel=channel)
+    master = can.Bus(interface="virtual", channel=channel)
+    try:
+        drives = [EmulatedDrive(DriveConfig(node_id=n, heartbeat_producer_ms=20), bus_sender(drive_bus))
+                  for n in (1, 2)]
+        from protocol import cia301
+        for n in (1, 2):
+            master.send(cia301.sdo_upload_request(n, 0x1018, 2))
+        received = serve(drive_bus, drives, duration_s=0.15)
+        assert received == 2
+        frames = []
+        while (m := master.recv(timeout=0.01)) is not None:
+            frames.append(m)
+        ids = [m.arbitration_id for m in frames]
+        assert ids.count(0x701) >= 3 and ids.count(0x702) >= 3      # boot-up + heartbeats
+        answers = [cia301.decode_sdo_response(m) for m in frames if m.arbitration_id in (0x581, 0x582)]
+        assert [a.kind for a in answers] == ["upload", "upload"]
+    finally:
+        master.shutdown()
+        drive_bus.shutdown()
