@@ -525,6 +525,33 @@ def feasible_sign_patterns(transmission: ParallelTransmission, poses, wrenches, 
     return results
 
 
+@dataclass(frozen=True)
+class FailureCase:
+    failed: int  # line index that dropped out
+    margin_nm: float  # best uniform margin with the remaining lines' current senses
+    feasible_patterns: tuple[str, ...] | None  # all feasible patterns of the five (None: not searched)
+    conditioning_min: float  # worst sigma_min / sigma_max of A_H along the path
+
+
+def single_failure_feasibility(transmission: ParallelTransmission, poses, wrenches, senses: Sequence[int],
+                               xi_max_nm: float, search_patterns: bool = False) -> list[FailureCase]:
+    """For each single drive failure: can the remaining k - 1 lines (degree of redundancy
+    k - 1 - 3) still hold their signs over the path, and how well conditioned is A_H."""
+    a_list = [transmission.structure_matrix(q) for q in poses]
+    out = []
+    for j in range(transmission.k):
+        keep = [i for i in range(transmission.k) if i != j]
+        kept = [a[:, keep] for a in a_list]
+        margin = pattern_margin(kept, wrenches, [senses[i] for i in keep], xi_max_nm)
+        patterns = None
+        if search_patterns:
+            sub = transmission.with_actuated([transmission.actuated[i] for i in keep])
+            patterns = tuple(r.label for r in feasible_sign_patterns(sub, poses, wrenches, xi_max_nm, 1e-6) if r.feasible)
+        cond = min(conditioning(a, transmission.platform_radius_m)[0] for a in kept)
+        out.append(FailureCase(failed=j, margin_nm=margin, feasible_patterns=patterns, conditioning_min=cond))
+    return out
+
+
 # -- mechanisms ----------------------------------------------------------------------
 # Drive line for these machines: a larger servo than SERVO_LINE (0.6 N*m-class joint
 # loads through 50:1), stiffer first stage; same 0.05 rad motor-side clearance.

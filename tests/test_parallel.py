@@ -24,6 +24,7 @@ from mechanism import parallel_paths as pp
 from mechanism.parallel import (
     BASE_ONLY,
     DEFAULT_SENSES,
+    JOINT_NAMES,
     SECOND_ONLY,
     ParallelTransmission,
     SignConstrainedQP,
@@ -34,6 +35,7 @@ from mechanism.parallel import (
     feasible_sign_patterns,
     force_uncertainty,
     sign_changes,
+    single_failure_feasibility,
 )
 
 PATHS = {name: pp.sample(name) for name in pp.PATHS}
@@ -269,3 +271,23 @@ def test_force_uncertainty_detection():
     assert conditioning(rpr.structure_matrix(home), rpr.platform_radius_m)[0] > 0.3  # six drives: fine
     # rotating the platform 30 deg (the paths' orientation) removes it (Mao 3.4.4)
     assert conditioning(rpr.structure_matrix(np.array([0, 0, math.pi / 6]))[:, 3:], rpr.platform_radius_m)[0] > 0.1
+
+
+def test_single_drive_failure_leaves_a_redundant_well_conditioned_machine():
+    """Five drives left (degree of redundancy 2): A_H stays well conditioned on every path;
+    whether the signs can still be held depends on which drive failed. Measured with the
+    default senses (margin > 0 = still backlash-free on that path), 3-RRR:
+      circle: b1, s2, s3 failures keep the default senses; b2, b3, s1 do not;
+      spiral: b1, b2, s3 do; after b3 or s2 fails no sign pattern of the five works."""
+    tr = ParallelTransmission("RRR")
+    for name, path in PATHS.items():
+        cases = single_failure_feasibility(tr, path.poses, path.tau, DEFAULT_SENSES["RRR"], XI_MAX_NM)
+        assert min(c.conditioning_min for c in cases) > 0.25
+        ok = [JOINT_NAMES[c.failed] for c in cases if c.margin_nm > 0]
+        if name == "circle":
+            assert ok == ["b1", "s2", "s3"]
+        if name == "spiral":
+            assert ok == ["b1", "b2", "s3"]
+    spiral = PATHS["spiral"]
+    five = tr.with_actuated([0, 1, 3, 4, 5])  # b3 failed
+    assert not any(r.feasible for r in feasible_sign_patterns(five, spiral.poses, spiral.tau, XI_MAX_NM, 1e-6))
