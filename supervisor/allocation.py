@@ -125,6 +125,7 @@ Errors: bad input (NaN/inf, wrong sizes, negative limits, ...) raises
 """
 from __future__ import annotations
 
+import itertools
 import math
 import operator
 import time
@@ -399,9 +400,22 @@ def _dotk(a, b):
     return sum(map(operator.mul, a, b))
 
 
-def _outer_upper(col, n):
-    """Upper triangle (row major) of ``col col^T``."""
-    return [col[r] * col[p] for r in range(n) for p in range(r, n)]
+def _axpy(y, a, x):
+    """y += a * x in place (short lists)."""
+    for r, xr in enumerate(x):
+        y[r] += a * xr
+
+
+def _outer_fn(n):
+    """col -> upper triangle (row major) of ``col col^T`` (unrolled for n <= 3)."""
+    if n == 1:
+        return lambda c: (c[0] * c[0],)
+    if n == 2:
+        return lambda c: (c[0] * c[0], c[0] * c[1], c[1] * c[1])
+    if n == 3:
+        return lambda c: (c[0] * c[0], c[0] * c[1], c[0] * c[2],
+                          c[1] * c[1], c[1] * c[2], c[2] * c[2])
+    return lambda c: tuple(c[r] * c[p] for r in range(n) for p in range(r, n))
 
 
 def _sym_from_upper(u, n):
@@ -542,6 +556,9 @@ class TorqueAllocator:
         self._step = (self.rate * self.period).tolist()
         self._has_rate = any(math.isfinite(x) for x in self._step)
         self._dot = _dot_fn(n)
+        self._outer = _outer_fn(n)
+        self._vs = [[vr * si for vr in self._v] for si in self._s]   # V_r s_i per column
+        self._uniform = len(set(self._s)) == 1 and len(set(self._v)) == 1
         self._max_iter = 10 * k + 20
         self._static_cache = {}
         self._static_box(None)
@@ -681,10 +698,10 @@ class TorqueAllocator:
             if x is not None:
                 return self._finish(cyc, x, True, pinned, ratio, 1, "closed_form")
         else:
-            ratio = _sigma_ratio(rows_h, n)
-            if ratio < self.rank_tol:
-                return self._not_allocatable(cyc, ratio)
-        x, feasible, state, iters = self._active_set(t, cyc)
+            ratio = None
+        x, feasible, state, iters, ratio = self._active_set(t, cyc, ratio, rows_h)
+        if x is None:
+            return self._not_allocatable(cyc, ratio)
         return self._finish(cyc, x, feasible, state, ratio, iters, "active_set")
 
     # -------------------------------------------------------- closed form k=n+1
@@ -750,18 +767,21 @@ class TorqueAllocator:
         return ratio, x, state
 
     # ------------------------------------------------ general lexicographic path
-    def _active_set(self, t, cyc):
+    def _active_set(self, t, cyc, ratio, rows_h):
         """Scale the problem and run :func:`_lex_active_set` on the movable drives.
 
         Scaled variables ``z = (xi - c) / s``, ``s = 1/sqrt(q)``: the problem
         becomes ``lexmin (||Ah z - h||^2, ||z||^2)`` over ``zl <= z <= zu`` with
         ``Ah = V A diag(s)``, ``h = V (tau - A c)``.  Drives with ``lo == hi``
-        (failed, pinned) are eliminated first.
+        (failed, pinned) are eliminated first.  ``ratio`` (sigma_min/sigma_max
+        of A_H) is computed here from the Gram matrix of ``Ah`` when None (exact
+        for uniform weights with no drive fixed); returns
+        (xi, feasible, state, iterations, ratio), xi None if not allocatable.
         """
         n, k = self.n, self.k
-        lo, hi, c, s, v = cyc.lo, cyc.hi, cyc.c, self._s, self._v
+        lo, hi, c, s = cyc.lo, cyc.hi, cyc.c, self._s
         rows = cyc.rows
-        # residual of the target point, fixed drives moved to their value
+        # the target point with fixed drives moved to their value, its residual
         x = list(c)
         movable = []
         for i in range(k):
@@ -769,13 +789,26 @@ class TorqueAllocator:
                 movable.append(i)
             else:
                 x[i] = lo[i]
+        v = self._v
         h = [v[r] * (t[r] - _dotk(rows[r], x)) for r in range(n)]
-        cols = [[v[r] * rows[r][i] * s[i] for r in range(n)] for i in movable]
+        cols_a = list(zip(*rows))
+        vs = self._vs
+        cols = [list(map(operator.mul, cols_a[i], vs[i])) for i in movable]
         zl = [(lo[i] - c[i]) / s[i] for i in movable]
         zu = [(hi[i] - c[i]) / s[i] for i in movable]
+        outer_fn = self._outer
+        outer = [outer_fn(col) for col in cols]
+        g_all = list(map(sum, zip(*outer))) if outer else None
+        if ratio is None:
+            if self._uniform and len(movable) == len(cyc.cols):
+                # uniform weights, no healthy drive fixed: cond(A_H) = cond(Ah)
+                ratio = _sigma_ratio_from_gram(_sym_from_upper(g_all, n))
+            else:
+                ratio = _sigma_ratio(rows_h, n)
+            if ratio < self.rank_tol:
+                return None, False, None, 0, ratio
         dot = self._dot
-        outer = [_outer_upper(col, n) for col in cols]
-        z, zstate, spans = _clipped_start(cols, outer, h, zl, zu, dot, n)
+        z, zstate, spans = _clipped_start(cols, outer, g_all, h, zl, zu, dot, n)
         iters = 1
         if not spans:
             z, zstate, spans, more = _lex_active_set(cols, outer, h, zl, zu, dot, n,
@@ -799,11 +832,11 @@ class TorqueAllocator:
                 zj = z[j]
                 for r in range(n):
                     e[r] += col[r] * zj
-            hscale = max(abs(x) for x in h)
-            size = sum(max(abs(a) for a in col) * max(abs(zl[j]), abs(zu[j]))
+            hscale = max(map(abs, h))
+            size = sum(max(map(abs, col)) * max(abs(zl[j]), abs(zu[j]))
                        for j, col in enumerate(cols))
-            feasible = max(abs(x) for x in e) <= _FEAS_RTOL * (hscale + size) + 1e-300
-        return x, feasible, state, iters
+            feasible = max(map(abs, e)) <= _FEAS_RTOL * (hscale + size) + 1e-300
+        return x, feasible, state, iters, ratio
 
     # ----------------------------------------------------------- result making
     def _finish(self, cyc, x, feasible, state, ratio, iters, method, status=None,
@@ -965,14 +998,18 @@ class TorqueAllocator:
         return self._finish(cyc, x, feasible, None, ratio, iters, "cvxpy", bind_rtol=1e-7)
 
 
-def _clipped_start(cols, outer, h, zl, zu, dot, n):
+def _clipped_start(cols, outer, g_all, h, zl, zu, dot, n):
     """Start point: the unconstrained minimum-norm solution clipped into the box,
     clipped variables held at their bound.  Returns (z, state, spans); if
     nothing was clipped z is already optimal and ``spans`` tells whether
     ``Ah z = h`` holds exactly.
     """
     m = len(cols)
-    pi, zf, spans = _eqp(cols, outer, list(range(m)), h, dot, n)
+    pi = _solve_upper(g_all, h, n) if m >= n else None
+    if pi is not None:
+        zf, spans = [dot(col, pi) for col in cols], True
+    else:
+        pi, zf, spans = _eqp(cols, outer, list(range(m)), h, dot, n)
     z = [0.0] * m
     state = [0] * m
     clipped = False
@@ -1002,23 +1039,22 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
     (``state``) sit on their bounds.  Returns (z, state, spans, iterations).
     """
     m = len(cols)
-    scale = max((max(abs(a) for a in col) for col in cols), default=0.0) or 1.0
-    hscale = max(abs(x) for x in h)
+    scale = max(map(abs, itertools.chain.from_iterable(cols)), default=0.0) or 1.0
+    hscale = max(map(abs, h))
     zscale = max(max(map(abs, zl), default=0.0), max(map(abs, zu), default=0.0))
     tol1 = 1e-10 * scale * (hscale + scale * zscale * m) + 1e-300
     tol_p = 1e-12 * (zscale + hscale / scale) + 1e-300
     z, state = list(z), list(state)
+    # d = h - Ah_W z_W, the demand left to the free variables (kept up to date)
+    d = list(h)
+    for i in range(m):
+        if state[i]:
+            _axpy(d, -z[i], cols[i])
     iters = 0
     spans = False
     while iters < max_iter:
         iters += 1
         free = [i for i in range(m) if not state[i]]
-        d = list(h)
-        for i in range(m):
-            if state[i]:
-                zi, col = z[i], cols[i]
-                for r in range(n):
-                    d[r] -= col[r] * zi
         pi, zf, spans = _eqp(cols, outer, free, d, dot, n)
         # step towards the sub-problem solution; stop at the first bound.
         # Round-off sized moves (|p| <= tol_p) never block: a variable whose
@@ -1043,6 +1079,7 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
                 z[i] += alpha * (zf[j] - z[i])
             z[ib] = zl[ib] if side < 0 else zu[ib]
             state[ib] = side
+            _axpy(d, -z[ib], cols[ib])
             continue
         for j, i in enumerate(free):
             z[i] = min(max(zf[j], zl[i]), zu[i])
@@ -1055,7 +1092,7 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
                 zi, col = z[i], cols[i]
                 for r in range(n):
                     e[r] += col[r] * zi
-        pscale = max(abs(x) for x in pi) if pi else 0.0
+        pscale = max(map(abs, pi))
         tol2 = 1e-9 * (zscale + scale * pscale) + 1e-300
         best1 = best2 = 0.0
         j1 = j2 = -1
@@ -1076,6 +1113,7 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
         if j < 0:
             break
         state[j] = 0
+        _axpy(d, z[j], cols[j])
     else:
         spans = False      # iteration limit (never observed): let the caller check
     return z, state, spans, iters

@@ -451,10 +451,10 @@ def test_huge_demand_saturates_with_right_sign(name):
 def test_verify_step_raises_on_out_of_box_internal_result(monkeypatch):
     al = make(WRIST, [1, 1, 1, 1])
 
-    def broken(t, cyc):
+    def broken(t, cyc, *args):
         x = list(cyc.lo)
         x[0] = -0.5           # wrong sign: must never be sent
-        return x, True, [0] * 4, 1
+        return x, True, [0] * 4, 1, 1.0
 
     monkeypatch.setattr(al, "_active_set", broken)
     with pytest.raises(AllocationError):
