@@ -100,8 +100,9 @@ class JointTracker:
         self.kp = np.asarray(kp_per_s2, float)
         self.kd = np.asarray(kd_per_s, float)
 
-    def torque(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
-        accel = qdd_ref + self.kp * (q_ref - q) + self.kd * (qd_ref - qd)
+    def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0) -> np.ndarray:
+        """``gain_scale`` s scales the loop to kp s^2, kd s (same damping ratio, s x bandwidth)."""
+        accel = qdd_ref + (gain_scale**2 * self.kp) * (q_ref - q) + (gain_scale * self.kd) * (qd_ref - qd)
         return self.model.reflected_mass_matrix(q) @ accel + self.model.bias_nm(q, qd)
 
     def damping_torque(self, q, qd) -> np.ndarray:

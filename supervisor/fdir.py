@@ -31,12 +31,12 @@ class FdirConfig:
     silent_cycles: int = 3
     torque_stuck_threshold_nm: float = 0.02
     torque_stuck_cycles: int = 3
-    frozen_cycles: int = 5
-    frozen_counts: float = 8.0
+    frozen_cycles: int = 6
+    frozen_counts: float = 30.0
     observer_gain_per_s: float = 100.0
     torque_residual_threshold: float = 0.25  # relative: |r| / |A| per unit line torque, see TorqueResidual
     torque_residual_floor_nm: float = 0.3  # joint N m, absolute floor of the detection threshold
-    torque_cycles: int = 4
+    torque_cycles: int = 8
     fit_tolerance: float = 0.35  # max relative misfit of r to one column
 
 

@@ -185,9 +185,11 @@ class CanopenMaster:
         ``torque_windows[node] = (negative_limit_nm, positive_limit_nm)`` as magnitudes:
         a unidirectional drive pushing + gets (0, max), one pushing - gets (max, 0).
         """
-        self.bus.send(cia301.nmt_frame(cia301.NmtCommand.RESET_COMMUNICATION, 0))
+        self.pump()
+        self.drain()  # boot-ups from before the reset must not count
         for link in self.links.values():
             link.booted = False
+        self.bus.send(cia301.nmt_frame(cia301.NmtCommand.RESET_COMMUNICATION, 0))
         if not self._wait_for(lambda: all(l.booted for l in self.links.values()), self.config.boot_timeout_s):
             missing = [nid for nid, l in self.links.items() if not l.booted]
             raise BootError(f"no boot-up message from node(s) {missing} within {self.config.boot_timeout_s} s")

@@ -47,6 +47,7 @@ class SupervisorConfig:
     drive_torque_bandwidth_hz: float = 500.0
     startup_s: float = 0.2  # hold the start pose while the preload builds up
     brake_s: float = 0.3  # safe stop: brake with what is left before quick-stopping all
+    degraded_gain_scale: float = 0.3  # softer tracking through bidirectional meshes with backlash
     fdir: FdirConfig = field(default_factory=FdirConfig)
 
 
@@ -90,7 +91,8 @@ class Supervisor:
         self.observer = MomentumObserver(self.n, fd.observer_gain_per_s, config.period_s)
         self.stuck_count = np.zeros(self.k, int)
         self.frozen_count = np.zeros(self.k, int)
-        self.frozen_motion = np.zeros(self.k)
+        self.frozen_motion = np.zeros(self.k)  # counts the prediction moved since the encoder stood still
+        self.frozen_from = np.zeros(self.k)
         self.residual_count = 0
         self.residual_line = -1
         self.device_faults: dict[int, str] = {}
@@ -112,6 +114,8 @@ class Supervisor:
         self.wrong_sign_setpoints = 0
         self.safe_stop_since: float | None = None
         self._started = False
+        self._q_measured = np.zeros(self.n)
+        self._q_measured_s: float | None = None
 
     # -- boot --------------------------------------------------------------------
     def boot(self) -> None:
@@ -154,8 +158,10 @@ class Supervisor:
     def _deflection_estimate(self) -> np.ndarray:
         """Expected mesh deflection from the reported torque (static mesh model)."""
         xi = self.torque_actual
-        push = np.where(self.bidirectional, np.sign(xi), self.sense)
-        return push * (self.half_gap + np.abs(xi) / self.stiffness)
+        # A bidirectional line crosses its gap when its torque reverses; blend the flank
+        # smoothly (over +-10 mN m) so the joint estimate does not jump by b / ratio.
+        push = np.where(self.bidirectional, np.tanh(xi / 0.01), self.sense)
+        return push * self.half_gap + np.where(self.bidirectional, xi, np.abs(xi) * self.sense) / self.stiffness
 
     def _estimate_q(self, use: np.ndarray) -> np.ndarray | None:
         if use.sum() < self.n:
@@ -194,8 +200,10 @@ class Supervisor:
                 predicted = (a[:, i] @ q_others + self._deflection_estimate()[i]) * self.counts_per_rad[i]
                 counts = self.master.links[self.nodes[i]].last_tpdo.position_actual_counts
                 if counts == self.prev_counts[i]:
+                    if self.frozen_count[i] == 0:
+                        self.frozen_from[i] = predicted
                     self.frozen_count[i] += 1
-                    self.frozen_motion[i] = max(self.frozen_motion[i], abs(predicted - counts))
+                    self.frozen_motion[i] = max(self.frozen_motion[i], abs(predicted - self.frozen_from[i]))
                 else:
                     self.frozen_count[i] = 0
                     self.frozen_motion[i] = 0.0
@@ -207,12 +215,19 @@ class Supervisor:
 
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
         fd = self.config.fdir
-        if not self._started or self.mode == SAFE_STOP:
+        # Needs redundancy: with n bidirectional drives every torque reversal crosses a
+        # gap, during which the mesh carries nothing -- indistinguishable from a loss.
+        if not self._started or self.mode != REDUNDANT:
             return []
         a = self.model.structure_matrix(self.q)
         live = [int(i) for i in np.flatnonzero(self.healthy)]
         scale = max(fd.torque_residual_floor_nm, fd.torque_residual_threshold * float(np.linalg.norm(a @ self.xi_cmd)))
         if float(np.linalg.norm(r)) < scale:
+            self.residual_count = 0
+            return []
+        if np.any((self.frozen_count >= 2) & (self.frozen_motion > fd.frozen_counts / 4)):
+            # An encoder that stands still while the others move explains the residual
+            # better than a torque loss: let the encoder detector decide.
             self.residual_count = 0
             return []
         best = isolate_by_column(r, a, live, self.xi_cmd, np.where(self.bidirectional, 0, self.sense), fd.fit_tolerance)
@@ -281,8 +296,11 @@ class Supervisor:
                 self._fail(det)
         q_new = self._estimate_q(self.healthy & fresh)
         if q_new is not None:
-            if self._started:
-                self.qd = 0.7 * self.qd + 0.3 * (q_new - self.q) / cfg.period_s
+            if self._q_measured_s is not None:
+                # Differentiate against the last *measured* q, not an extrapolation.
+                qd_raw = (q_new - self._q_measured) / (self.t_s - self._q_measured_s)
+                self.qd = 0.7 * self.qd + 0.3 * qd_raw
+            self._q_measured, self._q_measured_s = q_new, self.t_s
             self.q = q_new
         else:
             self.q = self.q + self.qd * cfg.period_s
@@ -311,7 +329,8 @@ class Supervisor:
                 self._started = True
                 q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
                 self.q_ref = q_ref
-                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref)
+                scale = 1.0 if self.mode == REDUNDANT else cfg.degraded_gain_scale
+                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale)
                 xi = self._allocate(self.tau, a)
         self._verify(xi)
         self.xi_cmd = xi

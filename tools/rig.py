@@ -50,7 +50,7 @@ class RigConfig:
     sensors: SensorConfig = SensorConfig()
     q0_rad: tuple[float, ...] | None = None
     torque_bandwidth_hz: float = 500.0
-    torque_slew_nm_per_s: float = 200.0
+    torque_slew_nm_per_s: float = 5000.0
     heartbeat_producer_ms: int = 10
     load: LoadFn | None = None
     bus_faults: tuple[BusFault, ...] = ()
@@ -83,6 +83,7 @@ class Rig:
         self.dropped_frames = 0
         self._held: list[tuple[int, can.Message]] = []
         self._rng = {id(f): random.Random(f.seed) for f in config.bus_faults}
+        self.on_cycle: Callable[[], None] | None = None  # e.g. a logger draining a sniffer bus
         self.lock = threading.Lock()  # for real-time serving from another thread
         self._update_encoders()
         for d in self.drives:
@@ -112,11 +113,14 @@ class Rig:
         self.bus.send(msg)
 
     def handle(self, msg: can.Message) -> None:
-        if self._active("loss_burst") is not None:
+        lost = self._active("loss_burst") is not None
+        if lost:
             self.dropped_frames += 1
-            return
         if msg.arbitration_id == cia301.COB_SYNC and not msg.is_extended_id:
-            self._on_sync(msg)
+            # Physical time goes on even when the drives do not hear the SYNC.
+            self._on_sync(msg, deliver=not lost)
+            return
+        if lost:
             return
         for d in self.drives:
             d.on_message(msg, self.t_s)
@@ -137,9 +141,10 @@ class Rig:
                 self.handle(msg)
 
     # -- physics ---------------------------------------------------------------
-    def _on_sync(self, msg: can.Message) -> None:
-        for d in self.drives:
-            d.on_message(msg, self.t_s)  # TPDOs sampled now; targets become effective
+    def _on_sync(self, msg: can.Message, deliver: bool = True) -> None:
+        if deliver:
+            for d in self.drives:
+                d.on_message(msg, self.t_s)  # TPDOs sampled now; targets become effective
         if self._held:
             due = [m for c, m in self._held if c <= self.cycle]
             self._held = [(c, m) for c, m in self._held if c > self.cycle]
@@ -150,6 +155,8 @@ class Rig:
         self.t_s = self.cycle * self.config.period_s
         for d in self.drives:
             d.tick(self.t_s)
+        if self.on_cycle is not None:
+            self.on_cycle()
 
     def _integrate_period(self) -> None:
         dt = self.plant.substep_s

@@ -408,7 +408,7 @@ def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder
     if recorder is not None:
         sv.on_event = lambda ev: recorder.event("mode", ev.t_s, mode=ev.mode, cause=ev.cause, actuator=ev.actuator, node_id=ev.node_id, detail=ev.detail)
         for f in sc.faults:
-            recorder.event("fault_scheduled", f.at_s, target=f.target, kind=f.kind, **f.params)
+            recorder.event("fault_scheduled", f.at_s, target=f.target, fault=f.kind, **f.params)
     sv.boot()
     cycles = int(round(sc.duration_s / sc.period_s))
     startup_cycles = int(round(sv.config.startup_s / sc.period_s))
@@ -418,6 +418,7 @@ def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder
     losses_by_mode = {REDUNDANT: np.zeros(k, int), DEGRADED: np.zeros(k, int), SAFE_STOP: np.zeros(k, int)}
     err_before = err_after = 0.0
     prev_losses = None
+    losses_before_fault = np.zeros(k, int)  # the backlash-free claim: none while every drive is healthy
     interrupted = False
     try:
         for c in range(cycles):
@@ -431,6 +432,8 @@ def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder
                 new = st.contact_losses - prev_losses
                 if new.any():
                     losses_by_mode[sv.mode] += new
+                    if sv.t_s < first_fault_s:
+                        losses_before_fault += new
                 prev_losses = st.contact_losses.copy()
                 if sv.mode != SAFE_STOP:
                     e = float(np.max(np.abs(sv.q_ref - st.q)))
@@ -451,10 +454,10 @@ def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder
             master.collect()
             sv.step()
     wall = time.perf_counter() - wall0
-    return _evaluate(sc, rig, sv, losses_by_mode, err_before, err_after, wall, interrupted)
+    return _evaluate(sc, rig, sv, losses_by_mode, losses_before_fault, err_before, err_after, wall, interrupted)
 
 
-def _evaluate(sc, rig, sv, losses_by_mode, err_before, err_after, wall_s, interrupted) -> RunResult:
+def _evaluate(sc, rig, sv, losses_by_mode, losses_before_fault, err_before, err_after, wall_s, interrupted) -> RunResult:
     cr = sc.criteria
     line_names = [l.name for l in sc.mechanism.lines]
     results: dict[str, dict] = {}
@@ -466,7 +469,9 @@ def _evaluate(sc, rig, sv, losses_by_mode, err_before, err_after, wall_s, interr
     actuator_faults = [f for f in sc.faults if f.kind in ACTUATOR_FAULTS]
     if actuator_faults:
         check("tracking_error_after_fault_rad", err_after, cr.max_tracking_error_after_fault_rad, err_after <= cr.max_tracking_error_after_fault_rad)
-    red = int(losses_by_mode[REDUNDANT].sum())
+    # Losses counted while REDUNDANT and before the first actuator fault: after the onset,
+    # the failed line's own mesh opens before the supervisor can know (and that is the fault).
+    red = int(losses_before_fault.sum()) if sc.mechanism.k > sc.mechanism.n else 0
     check("contact_losses_redundant", red, cr.max_contact_losses_redundant, red <= cr.max_contact_losses_redundant)
     if cr.min_contact_losses:
         total = int(sum(v.sum() for v in losses_by_mode.values()))
@@ -502,6 +507,7 @@ def _evaluate(sc, rig, sv, losses_by_mode, err_before, err_after, wall_s, interr
         "tracking_error_before_fault_rad": err_before,
         "tracking_error_after_fault_rad": err_after,
         "contact_losses": {mode: dict(zip(line_names, v.tolist())) for mode, v in losses_by_mode.items()},
+        "contact_losses_before_fault": dict(zip(line_names, losses_before_fault.tolist())),
         "mesh_reversals": dict(zip(line_names, rig.state.mesh_reversals.tolist())),
         "time_out_of_contact_s": dict(zip(line_names, np.round(rig.state.time_out_of_contact_s, 6).tolist())),
         "modes": modes,

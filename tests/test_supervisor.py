@@ -1,0 +1,90 @@
+"""Supervisor: package boundaries, boot errors, scenario-file errors, CLI exit codes."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import can
+import pytest
+
+import mechanism
+from supervisor.control import Hold
+from supervisor.master import BootError, CanopenMaster, MasterConfig
+from supervisor.supervisor import Supervisor, SupervisorConfig
+from tools.rig import Rig, RigConfig
+from tools.scenario import ScenarioError, load_scenario
+
+
+def _imports(module: str) -> set[str]:
+    code = f"import sys, {module}; print(' '.join(sorted(m.split('.')[0] for m in sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    return set(out.split())
+
+
+def test_supervisor_never_imports_drive_or_plant():
+    mods = _imports("supervisor.supervisor")
+    assert "drive" not in mods and "plant" not in mods
+
+
+def test_plant_never_imports_can_code():
+    mods = _imports("plant")
+    assert not {"can", "protocol", "drive", "supervisor"} & mods
+
+
+def test_boot_reports_the_drive_that_does_not_answer():
+    mech = mechanism.load("arm2")
+    rig_bus = can.Bus(interface="virtual", channel="boot-missing")
+    sv_bus = can.Bus(interface="virtual", channel="boot-missing")
+    try:
+        rig = Rig(RigConfig(mech, (1, 2, 3)), rig_bus)
+        rig.drives[1].inject_fault("power_loss")
+        master = CanopenMaster(sv_bus, MasterConfig((1, 2, 3), boot_timeout_s=0.2), pump=rig.pump)
+        sv = Supervisor(master, SupervisorConfig(mech, (1, 2, 3), Hold((0.0, 0.0)), (100.0, 100.0), (20.0, 20.0)))
+        with pytest.raises(BootError, match=r"node\(s\) \[2\]"):
+            sv.boot()
+    finally:
+        rig_bus.shutdown()
+        sv_bus.shutdown()
+
+
+@pytest.mark.parametrize(
+    "patch,expected",
+    [
+        (("duration_s = 2.5", "duration_s = -1"), "timing.duration_s = -1"),
+        (('mechanism = "arm2"', 'mechanism = "arm9"'), "mechanism = 'arm9'"),
+        (("[timing]", "colour = 3\n[timing]"), "unknown key(s) ['colour']"),
+        (("[control]", '[[faults]]\nat_s = 1.0\ntarget = "m7"\nkind = "torque_loss"\n\n[control]'), "faults[0].target = 'm7'"),
+        (("[control]", '[[faults]]\nat_s = 1.0\ntarget = "m1"\nkind = "melt"\n\n[control]'), "faults[0].kind = 'melt'"),
+        (("amplitude_rad = [0.3, 0.2]", "amplitude_rad = [0.3]"), "trajectory.amplitude_rad = [0.3]: expected 2 amplitudes"),
+    ],
+)
+def test_bad_scenario_files_name_file_key_value_and_expectation(tmp_path, patch, expected):
+    from tools.scenario import SCENARIO_DIR
+
+    text = (SCENARIO_DIR / "arm2_baseline.toml").read_text().replace(*patch)
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(f)
+    assert str(f) in str(err.value) and expected in str(err.value)
+
+
+def test_hil_run_json_and_exit_codes(tmp_path):
+    from tools.scenario import SCENARIO_DIR
+
+    text = (SCENARIO_DIR / "arm2_baseline.toml").read_text().replace("duration_s = 2.5", "duration_s = 0.6")
+    good = tmp_path / "short.toml"
+    good.write_text(text)
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(good), "--json"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["passed"] and result["criteria"]["contact_losses_redundant"]["passed"]
+    strict = tmp_path / "strict.toml"
+    strict.write_text(text.replace("max_tracking_error_rad = 0.02", "max_tracking_error_rad = 1e-9"))
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(strict)], capture_output=True, text=True)
+    assert out.returncode == 1 and "[FAIL] tracking_error_before_fault_rad" in out.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text("mechanism = 3\n")
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(bad)], capture_output=True, text=True)
+    assert out.returncode == 2 and "mechanism = 3" in out.stderr and "Traceback" not in out.stderr

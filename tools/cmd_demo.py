@@ -1,0 +1,26 @@
+"""`hil demo`: arm2 on the embedded virtual bus with a mid-run drive failure."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .runner import run_with_logs, summary_text
+from .scenario import SCENARIO_DIR, load_scenario
+
+DEMO_SCENARIO = SCENARIO_DIR / "demo.toml"
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="arm2 with a mid-run silent torque loss on drive m2: summary, logs and plot")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: ./hil-demo-<date>-<time>)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    sc = load_scenario(DEMO_SCENARIO)
+    folder = Path(args.out or f"hil-demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    plot = folder / "demo.png"
+    result = run_with_logs(sc, folder, can_log="can.log", plot=plot)
+    print(summary_text(result, sc))
+    print(f"\nlogs: {folder}/signals.csv, {folder}/events.jsonl, {folder}/can.log; plot: {plot}")
+    return 0 if result.passed else 1

@@ -1,0 +1,89 @@
+"""Run a scenario with its logs and plot: the shared path of `hil run` and `hil demo`."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import can
+
+from .scenario import RunResult, Scenario, build, _run
+
+
+def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", plot: Path | None = None, show_progress: bool = True) -> RunResult:
+    """Run ``sc`` in lockstep; with ``folder``, write signals.csv, events.jsonl and the CAN log
+    there (kept up to a failure), and a PNG when ``plot`` is given."""
+    rig, master, sv, buses = build(sc)
+    recorder = None
+    try:
+        if folder is not None:
+            from .recording import RunRecorder
+
+            recorder = RunRecorder(folder, sc.mechanism.joint_names, [l.name for l in sc.mechanism.lines], can_log=can_log)
+            # A passive node on the same virtual channel sees every frame, both directions.
+            sniffer = can.Bus(interface="virtual", channel=buses[0].channel_id)
+            buses = (*buses, sniffer)
+            rig.on_cycle = lambda: _drain_into(sniffer, recorder, rig.t_s)
+        progress = _progress_bar(sc) if show_progress else None
+        result = _run(sc, rig, master, sv, recorder, progress)
+        if progress is not None:
+            progress(1.0)
+        if recorder is not None:
+            recorder.event("result", sc.duration_s, passed=result.passed, criteria=result.criteria)
+        return result
+    finally:
+        if recorder is not None:
+            recorder.close()
+            if plot is not None:
+                from .plotting import plot_run
+
+                plot_run(folder, plot, title=f"{sc.name}: {sc.description}")
+        for b in buses:
+            b.shutdown()
+
+
+def _drain_into(bus: can.BusABC, recorder, t_s: float) -> None:
+    msg = bus.recv(0.0)
+    while msg is not None:
+        recorder.on_frame(msg, t_s)
+        msg = bus.recv(0.0)
+
+
+def _progress_bar(sc: Scenario):
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    bar = tqdm(total=100, desc=sc.name, unit="%", leave=False)
+
+    def update(fraction: float) -> None:
+        bar.n = int(fraction * 100)
+        bar.refresh()
+        if fraction >= 1.0:
+            bar.close()
+
+    return update
+
+
+def summary_text(result: RunResult, sc: Scenario) -> str:
+    m = result.metrics
+    lines = [f"scenario {sc.name} ({sc.mechanism.name}, {sc.duration_s:g} s simulated in {m['wall_s']:.2f} s wall, {m['real_time_factor']}x real time)"]
+    lines.append("modes: " + " -> ".join(m["modes"]))
+    for ev in result.events[1:]:
+        who = "" if ev["actuator"] is None else f" drive {sc.mechanism.lines[ev['actuator']].name} (node {ev['node_id']})"
+        lines.append(f"  t = {ev['t_s']:.3f} s  {ev['mode']}: {ev['cause']}{who}  {ev['detail']}")
+    for key, lat in m["detection_latency_s"].items():
+        lines.append(f"detection latency {key.removeprefix('detection_')}: {lat * 1e3:.1f} ms")
+    lines.append(f"tracking error (max |q_ref - q|): before fault {m['tracking_error_before_fault_rad'] * 1e3:.2f} mrad, after {m['tracking_error_after_fault_rad'] * 1e3:.2f} mrad")
+    lines.append("contact losses per line:")
+    for mode, per_line in m["contact_losses"].items():
+        lines.append(f"  {mode:<10} " + "  ".join(f"{name}={v}" for name, v in per_line.items()))
+    lines.append("criteria:")
+    for name, c in result.criteria.items():
+        lines.append(f"  [{'PASS' if c['passed'] else 'FAIL'}] {name}: {c['value']} (limit {c['limit']})")
+    lines.append("RESULT: " + ("PASS" if result.passed else "FAIL"))
+    return "\n".join(lines)
+
+
+def print_json(result: RunResult) -> None:
+    print(json.dumps(result.as_dict(), indent=2, default=str))
