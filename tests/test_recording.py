@@ -73,13 +73,13 @@ def write_synthetic_run(folder: Path, duration_s: float = 2.0, can_log: str | No
         for i, row in enumerate(synthetic_cycles(duration_s, fault_s=fault_s, stop_s=stop_s)):
             t = row[0]
             if i and abs(t - fault_s) < 1e-9:
-                rec.event("fault_injected", t, actuator=2, line="m2", fault="torque_loss")
+                rec.event("fault_injected", t, actuator=1, line="m2", fault="torque_loss")
             if abs(t - (fault_s + 0.012)) < 1e-9:
-                rec.event("detection", t, actuator=2, line="m2", latency_s=0.012)
-                rec.event("mode", t, mode="DEGRADED", cause="torque_loss", actuator=2)
+                rec.event("detection", t, actuator=1, line="m2", latency_s=0.012)
+                rec.event("mode", t, mode="DEGRADED", cause="torque_loss", actuator=1)
             if abs(t - stop_s) < 1e-9:
-                rec.event("fault_injected", t, actuator=3, line="m3", fault="bus_off")
-                rec.event("mode", t, mode="SAFE_STOP", cause="double_failure", actuator=3)
+                rec.event("fault_injected", t, actuator=2, line="m3", fault="bus_off")
+                rec.event("mode", t, mode="SAFE_STOP", cause="double_failure", actuator=2)
             rec.record_cycle(*row)
             for j in range(frames_per_cycle):
                 rec.on_frame(can.Message(timestamp=t + 1e-4 * j, arbitration_id=0x181 + j,

@@ -36,7 +36,7 @@ def test_plot_has_the_expected_panels(tmp_path):
     assert ax_c.get_xlabel() == "time [s]"
     assert "[rad]" in ax_q.get_ylabel() and "[mrad]" in ax_e.get_ylabel()
     assert all("[N·m]" in ax.get_ylabel() for ax in axes[2:2 + k])
-    assert fig._suptitle.get_text() == "arm2 torque loss"
+    assert fig.get_suptitle() == "arm2 torque loss"
     # q_ref and q per joint; error per joint
     assert len(ax_q.get_lines()) >= 2 * len(JOINTS)
     assert [t.get_text() for t in ax_q.get_legend().get_texts()][:2] == list(JOINTS)
@@ -47,9 +47,10 @@ def test_plot_has_the_expected_panels(tmp_path):
         xs = sorted(round(line.get_xdata()[0], 6) for line in ax.get_lines()
                     if len(line.get_xdata()) == 2 and line.get_xdata()[0] == line.get_xdata()[1]
                     and line.get_linestyle() in ("--", ":"))
-        assert xs == [0.8, 0.812, 1.5]          # fault m2, detection, fault m3
-    labels = [t.get_text() for t in ax_q.texts]
-    assert "fault m2: torque_loss" in labels and "detected m2 (12 ms)" in labels
+        assert xs == [0.8, 0.812, 1.5, 1.5]     # fault m2, detection, fault m3 and safe stop
+    labels = sorted(t.get_text() for t in ax_q.texts)
+    assert labels == ["SAFE_STOP: double_failure m3 (+0 ms)", "detected m2 (12 ms) → DEGRADED",
+                      "fault m2: torque_loss", "fault m3: bus_off"]
     mode_legend = [t.get_text() for t in fig.legends[0].get_texts()]
     assert mode_legend[:3] == ["REDUNDANT", "DEGRADED", "SAFE_STOP"]
     # contact raster: one row per line, losses counted in the tick labels
@@ -81,7 +82,7 @@ def test_plot_of_loaded_run_wrist_sized_is_fast(tmp_path):
     print(f"plot_run: {elapsed:.2f} s for 10 000 rows, n=3, k=6")
     assert len(fig.axes) == 2 + 6 + 1
     assert elapsed < 6.0        # ~1 s here; margin for a loaded CI machine
-    assert fig._suptitle.get_text() == "wrist"      # default title: the folder name
+    assert fig.get_suptitle() == "wrist"      # default title: the folder name
 
 
 def test_plot_of_a_run_that_died_at_once(tmp_path):

@@ -16,7 +16,7 @@ Uses matplotlib's Agg canvas directly (no pyplot, no display, no global figure s
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -80,22 +80,77 @@ def _mode_spans(run: RunData) -> list[tuple[float, float, str]]:
     return spans
 
 
-def _event_label(ev: dict[str, Any]) -> str:
-    target = ev.get("line") or ev.get("drive") or ev.get("actuator") or ev.get("target")
-    what = ev.get("fault") or ev.get("cause") or ev.get("kind_detail") or ""
-    if ev["kind"] == "fault_injected":
-        text = "fault"
-        if target is not None:
-            text += f" {target}"
-        if what:
-            text += f": {what}"
-        return text
-    text = "detected"
-    if target is not None:
-        text += f" {target}"
-    if ev.get("latency_s") is not None:
-        text += f" ({1e3 * float(ev['latency_s']):.0f} ms)"
-    return text
+def _shorten(text: str, width: int) -> str:
+    text = " ".join(str(text).splitlines())
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def _target(ev: dict[str, Any], line_names: Sequence[str]) -> str | None:
+    """The drive/line an event is about: ``line``/``target``/``drive`` by name, or ``actuator`` as
+    a 0-based line index (the supervisor's convention)."""
+    for key in ("line", "target", "drive"):
+        value = ev.get(key)
+        if value is not None and value != "":
+            return str(value)
+    a = ev.get("actuator")
+    if isinstance(a, int) and not isinstance(a, bool):
+        return line_names[a] if 0 <= a < len(line_names) else f"actuator {a}"
+    return None if a is None else str(a)
+
+
+def _timeline(run: RunData) -> tuple[list[tuple[float, str]], list[tuple[float, str]]]:
+    """Markers (time, label): faults, and detections / mode changes.
+
+    Faults are ``fault_injected`` and ``fault_scheduled`` events (once per time and target).
+    Detections are ``detection`` events; a mode change (``mode`` event whose mode differs from the
+    previous one) right after a detection is merged into its label, otherwise it gets its own marker.
+    Latencies not given in an event are measured from the last fault on the same target.
+    """
+    names = run.line_names
+    faults: list[tuple[float, str | None, str]] = []
+    seen = set()
+    for ev in run.events:
+        if ev.get("kind") in ("fault_injected", "fault_scheduled"):
+            t, target = float(ev["t_s"]), _target(ev, names)
+            if (round(t, 6), target) in seen:
+                continue
+            seen.add((round(t, 6), target))
+            what = ev.get("fault") or ev.get("fault_kind") or ev.get("cause") or ""
+            label = "fault" + (f" {target}" if target else "") + (f": {what}" if what else "")
+            faults.append((t, target, label))
+    faults.sort(key=lambda f: f[0])
+
+    def latency_ms(t: float, target: str | None) -> float | None:
+        before = [f for f in faults if f[0] <= t + 1e-9]
+        same = [f for f in before if target is not None and f[1] == target]
+        pick = same or before
+        return None if not pick else 1e3 * (t - pick[-1][0])
+
+    detections: list[list] = []
+    for ev in run.events_of("detection"):
+        t, target = float(ev["t_s"]), _target(ev, names)
+        lat = 1e3 * float(ev["latency_s"]) if ev.get("latency_s") is not None else latency_ms(t, target)
+        label = "detected" + (f" {target}" if target else "") + (f" ({lat:.0f} ms)" if lat is not None else "")
+        detections.append([t, label])
+    previous = str(run.mode[0]) if len(run) else None
+    for ev in run.events_of("mode"):
+        mode = str(ev.get("mode"))
+        if mode == previous:
+            continue
+        previous = mode
+        t, target = float(ev["t_s"]), _target(ev, names)
+        near = [d for d in detections if t - 0.002 <= d[0] <= t + 1e-9]
+        if near:
+            near[-1][1] += f" → {mode}"
+            continue
+        lat = latency_ms(t, target)
+        cause = ev.get("cause") or ""
+        label = mode + (f": {cause}" if cause else "") + (f" {target}" if target else "")
+        if lat is not None:
+            label += f" (+{lat:.0f} ms)"
+        detections.append([t, label])
+    detections.sort(key=lambda d: d[0])
+    return [(t, label) for t, _, label in faults], [(t, label) for t, label in detections]
 
 
 def plot_run(folder_or_loaded: Path | str | RunData, out_png: Path | str, title: str = "") -> Figure:
@@ -109,6 +164,8 @@ def plot_run(folder_or_loaded: Path | str | RunData, out_png: Path | str, title:
     t = run.t
     t_end = float(t[-1]) if len(t) else 1.0
     t_start = float(t[0]) if len(t) else 0.0
+    if 0.0 < t_start <= 0.05 * (t_end - t_start):
+        t_start = 0.0          # runs whose first cycle is at t = period: start the axis at 0
 
     fig = Figure(figsize=(16, 12), dpi=100)
     FigureCanvasAgg(fig)
@@ -193,26 +250,25 @@ def plot_run(folder_or_loaded: Path | str | RunData, out_png: Path | str, title:
     ax_c.set_xlim(t_start, t_end)
 
     # --- fault / detection markers across all panels, labelled on top
-    faults = run.events_of("fault_injected")
-    detections = run.events_of("detection")
+    faults, detections = _timeline(run)
     for ax in axes:
-        for ev in faults:
-            ax.axvline(ev["t_s"], color=FAULT_COLOUR, lw=1.4, ls="--", zorder=4)
-        for ev in detections:
-            ax.axvline(ev["t_s"], color=DETECTION_COLOUR, lw=1.4, ls=":", zorder=4)
+        for t_ev, _ in faults:
+            ax.axvline(t_ev, color=FAULT_COLOUR, lw=1.4, ls="--", zorder=4)
+        for t_ev, _ in detections:
+            ax.axvline(t_ev, color=DETECTION_COLOUR, lw=1.4, ls=":", zorder=4)
     label_box = {"boxstyle": "round,pad=0.2", "fc": "white", "alpha": 0.9, "lw": 0.6}
     span = max(t_end - t_start, 1e-9)
-    for ev, colour, right_side in ([(ev, FAULT_COLOUR, False) for ev in faults]
-                                   + [(ev, DETECTION_COLOUR, True) for ev in detections]):
-        # faults labelled left of their line, detections right of it (they usually come in pairs),
+    for t_ev, label, colour, right_side, row in ([(*f, FAULT_COLOUR, False, 0) for f in faults]
+                                                 + [(*d, DETECTION_COLOUR, True, 1) for d in detections]):
+        # faults on the lower row, left of their line; detections on the upper row, right of it;
         # flipped near the ends of the time axis so that labels stay inside the figure
-        where = (ev["t_s"] - t_start) / span
-        if where < 0.12:
+        where = (t_ev - t_start) / span
+        if where < 0.15:
             right_side = True
-        elif where > 0.88:
+        elif where > 0.85:
             right_side = False
-        ax_q.annotate(_event_label(ev), (ev["t_s"], 1.0), xycoords=("data", "axes fraction"),
-                      xytext=(4 if right_side else -4, 4), textcoords="offset points",
+        ax_q.annotate(label, (t_ev, 1.0), xycoords=("data", "axes fraction"),
+                      xytext=(4 if right_side else -4, 4 + 17 * row), textcoords="offset points",
                       ha="left" if right_side else "right", va="bottom", fontsize=9, color=colour,
                       bbox={**label_box, "ec": colour}, annotation_clip=False)
     if len(t) == 0:
@@ -224,24 +280,22 @@ def plot_run(folder_or_loaded: Path | str | RunData, out_png: Path | str, title:
     seen += sorted({s[2] for s in spans} - set(MODES))
     mode_handles = [Patch(color=MODE_COLOURS.get(m, OTHER_MODE_COLOUR), label=m) for m in seen]
     mode_handles += [Line2D([], [], color=FAULT_COLOUR, ls="--", lw=1.4, label="fault injected"),
-                     Line2D([], [], color=DETECTION_COLOUR, ls=":", lw=1.4, label="fault detected")]
-    fig.legend(handles=mode_handles, loc="upper right", bbox_to_anchor=(0.99, 0.998), ncol=len(mode_handles),
-               fontsize=10, frameon=False)
+                     Line2D([], [], color=DETECTION_COLOUR, ls=":", lw=1.4, label="detection / mode change")]
+    fig.legend(handles=mode_handles, loc="upper left", bbox_to_anchor=(0.862, 0.995), ncol=1, fontsize=9,
+               frameon=False)
     modes_seen = [s[2] for s in spans]
     if len(modes_seen) > 8:
         modes_seen = modes_seen[:7] + [f"… ({len(spans)} changes)"]
     summary = [f"modes: {' → '.join(modes_seen) or 'no cycles recorded'}",
-               "contact losses: " + ", ".join(f"{name} {nl}" for name, nl in zip(lines, losses_per_line))]
-    latencies = [f"{ev.get('line') or ev.get('actuator') or '?'} {1e3 * float(ev['latency_s']):.0f} ms"
-                 for ev in detections if ev.get("latency_s") is not None]
-    if latencies:
-        summary.append("detection latency: " + ", ".join(latencies))
-    fig.suptitle(title or run.folder.name, x=0.01, y=0.99, ha="left", fontsize=14, fontweight="bold")
-    fig.text(0.01, 0.948, "    |    ".join(summary), ha="left", fontsize=10)
+               "contact losses: " + ", ".join(f"{name} {nl}" for name, nl in zip(lines, losses_per_line)),
+               f"{len(faults)} fault{'s' if len(faults) != 1 else ''}"]
+    fig.suptitle(_shorten(title or run.folder.name, 140), x=0.01, y=0.988, ha="left", va="top", fontsize=13,
+                 fontweight="bold")
+    fig.text(0.01, 0.958, _shorten("    |    ".join(summary), 220), ha="left", va="top", fontsize=10)
     for ax in axes:
         ax.grid(True, alpha=0.35, lw=0.6)
         ax.set_axisbelow(True)
-    fig.subplots_adjust(left=0.075, right=0.86, top=0.91, bottom=0.05)
+    fig.subplots_adjust(left=0.075, right=0.86, top=0.9, bottom=0.05)
 
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
