@@ -271,15 +271,20 @@ class ParallelTransmission:
         psi = math.atan2(x_dir[1], x_dir[0])
         return np.array([c[0], c[1], psi])
 
-    def forward_kinematics(self, phi: np.ndarray, q_guess, tol: float = 1e-13, max_iter: int = 30) -> np.ndarray:
+    def forward_kinematics(self, phi: np.ndarray, q_guess, lines: Sequence[int] | None = None,
+                           tol: float = 1e-13, max_iter: int = 30) -> np.ndarray:
         """Pose from the motor coordinates of the actuated lines (numerical, Gauss-Newton
-        from ``q_guess``, which selects the assembly mode of a non-redundant set)."""
-        target = np.asarray(phi, dtype=float)
+        from ``q_guess``, which selects the assembly mode of a non-redundant set).
+        ``lines``: use only these lines (at least 3, e.g. the healthy ones); ``phi``
+        is still the full length-k vector."""
+        use = list(range(self.k)) if lines is None else list(lines)
+        if len(use) < 3:
+            raise MechanismError(f"forward kinematics needs at least 3 lines, got {use}")
+        target = np.asarray(phi, dtype=float)[use]
         q = np.array(q_guess, dtype=float)
         for _ in range(max_iter):
-            r = self.phi(q) - target
-            a = self.structure_matrix(q)  # dphi/dq = A^T
-            step = np.linalg.lstsq(a.T, r, rcond=None)[0]
+            r = self.phi(q)[use] - target
+            step = np.linalg.lstsq(self.structure_matrix(q)[:, use].T, r, rcond=None)[0]  # dphi/dq = A^T
             q -= step
             if np.max(np.abs(step)) < tol:
                 break

@@ -102,6 +102,10 @@ def test_ik_fk_round_trip(kind):
                 assert np.allclose(tr.pose_from_joints(tr.joint_coordinates(q)), q, atol=1e-12, rtol=0)
                 guess = q + rng.normal(scale=[3e-3, 3e-3, 1e-2])
                 assert np.allclose(tr.forward_kinematics(tr.phi(q), guess), q, atol=1e-10, rtol=0)
+                if tr.k == 6:  # from the healthy lines only (encoder of line 2 lost)
+                    phi = tr.phi(q)
+                    phi[2] = np.nan
+                    assert np.allclose(tr.forward_kinematics(phi, guess, lines=[0, 1, 3, 4, 5]), q, atol=1e-10, rtol=0)
 
 
 @pytest.mark.parametrize("name", ["rrr3", "rpr3", "rrr3-base", "rpr3-second"])
