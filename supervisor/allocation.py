@@ -482,7 +482,7 @@ class _Cycle:
     """Per-solve data in plain Python lists (k <= 6: faster than numpy)."""
 
     __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
-                 "pin_side", "healthy", "sense", "cols")
+                 "pin_side", "healthy", "sense", "cols", "key")
 
 
 class TorqueAllocator:
@@ -563,6 +563,8 @@ class TorqueAllocator:
         self._static_cache = {}
         self._static_box(None)
         self._ref_model = None
+        self._cf_cache = (None, None)     # closed-form factors of the last A
+        self._as_cache = (None, None)     # scaled columns of the last A
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):
@@ -627,6 +629,7 @@ class TorqueAllocator:
         cyc = _Cycle()
         cyc.t = tau.tolist()
         cyc.rows = A.tolist()
+        cyc.key = A.tobytes()
         cyc.sense = s
         cyc.healthy = h
         cyc.relaxed = ()
@@ -714,19 +717,25 @@ class TorqueAllocator:
         where ``xi is None`` means the interval is empty (infeasible demand)
         and ``state`` marks the drive that limits ``lambda`` (-1 lower, +1 upper).
         """
-        n, m = len(rows), len(rows) + 1
+        key = (cyc.key, cyc.healthy is None or tuple(cyc.healthy))
+        if self._cf_cache[0] == key:       # A unchanged (geared serial mechanisms)
+            ratio, aplus, mu, mu_tol = self._cf_cache[1]
+        else:
+            gram = [[_dotk(ri, rk) for rk in rows] for ri in rows]
+            ratio = _sigma_ratio_from_gram(gram)
+            if ratio < self.rank_tol:
+                return ratio, None, None
+            adj, det = _sym_adjugate(gram)
+            ginv = [[a / det for a in row] for row in adj]
+            # A+ = A^T (A A^T)^-1, stored row by row (one row per drive)
+            aplus = [[_dotk(col, gcol) for gcol in ginv] for col in zip(*rows)]
+            mu = _cofactor_null_vector(rows)
+            mu_tol = 1e-12 * max(map(abs, mu))
+            self._cf_cache = (key, (ratio, aplus, mu, mu_tol))
         dot = self._dot
-        gram = [[_dotk(ri, rk) for rk in rows] for ri in rows]
-        ratio = _sigma_ratio_from_gram(gram)
-        if ratio < self.rank_tol:
-            return ratio, None, None
-        adj, det = _sym_adjugate(gram)
-        v = [dot(adj[i], t) / det for i in range(n)]
-        xp = [sum(rows[i][j] * v[i] for i in range(n)) for j in range(m)]
-        mu = _cofactor_null_vector(rows)
+        xp = [dot(row, t) for row in aplus]
         cols = cyc.cols
         lo, hi, c, q = cyc.lo, cyc.hi, cyc.c, self._q
-        mu_tol = 1e-12 * max(abs(x) for x in mu)
         lam_lo, lam_hi = -math.inf, math.inf
         i_lo = i_hi = -1
         num = den = 0.0
@@ -791,20 +800,25 @@ class TorqueAllocator:
                 x[i] = lo[i]
         v = self._v
         h = [v[r] * (t[r] - _dotk(rows[r], x)) for r in range(n)]
-        cols_a = list(zip(*rows))
-        vs = self._vs
-        cols = [list(map(operator.mul, cols_a[i], vs[i])) for i in movable]
         zl = [(lo[i] - c[i]) / s[i] for i in movable]
         zu = [(hi[i] - c[i]) / s[i] for i in movable]
-        outer_fn = self._outer
-        outer = [outer_fn(col) for col in cols]
-        g_all = list(map(sum, zip(*outer))) if outer else None
-        if ratio is None:
+        key = (cyc.key, tuple(movable))
+        if self._as_cache[0] == key:       # A unchanged (geared serial mechanisms)
+            cols, outer, g_all, ratio_all = self._as_cache[1]
+        else:
+            cols_a = list(zip(*rows))
+            vs = self._vs
+            cols = [list(map(operator.mul, cols_a[i], vs[i])) for i in movable]
+            outer_fn = self._outer
+            outer = [outer_fn(col) for col in cols]
+            g_all = list(map(sum, zip(*outer))) if outer else None
+            ratio_all = None
             if self._uniform and len(movable) == len(cyc.cols):
                 # uniform weights, no healthy drive fixed: cond(A_H) = cond(Ah)
-                ratio = _sigma_ratio_from_gram(_sym_from_upper(g_all, n))
-            else:
-                ratio = _sigma_ratio(rows_h, n)
+                ratio_all = _sigma_ratio_from_gram(_sym_from_upper(g_all, n))
+            self._as_cache = (key, (cols, outer, g_all, ratio_all))
+        if ratio is None:
+            ratio = ratio_all if ratio_all is not None else _sigma_ratio(rows_h, n)
             if ratio < self.rank_tol:
                 return None, False, None, 0, ratio
         dot = self._dot
@@ -1082,34 +1096,39 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
             _axpy(d, -z[ib], cols[ib])
             continue
         for j, i in enumerate(free):
-            z[i] = min(max(zf[j], zl[i]), zu[i])
-        # stationary on this working set: multipliers of the held variables
+            zj = zf[j]
+            z[i] = zl[i] if zj < zl[i] else (zu[i] if zj > zu[i] else zj)
+        # stationary on this working set: multipliers of the held variables;
+        # the gradient must be >= 0 at a lower bound, <= 0 at an upper bound
+        tol2 = 1e-9 * (zscale + scale * max(map(abs, pi))) + 1e-300
+        j = -1
         if spans:
-            e = None               # Ah z = h exactly: stage-1 multipliers are 0
+            # Ah z = h exactly: stage-1 multipliers vanish, stage 2 decides
+            best = -tol2
+            for i in range(m):
+                st = state[i]
+                if st:
+                    g2 = st * (dot(cols[i], pi) - z[i])
+                    if g2 < best:
+                        best, j = g2, i
         else:
             e = [-x for x in h]
             for i in range(m):
-                zi, col = z[i], cols[i]
-                for r in range(n):
-                    e[r] += col[r] * zi
-        pscale = max(map(abs, pi))
-        tol2 = 1e-9 * (zscale + scale * pscale) + 1e-300
-        best1 = best2 = 0.0
-        j1 = j2 = -1
-        for i in range(m):
-            st = state[i]
-            if not st:
-                continue
-            # gradient must be >= 0 at a lower bound, <= 0 at an upper bound
-            g1 = -st * dot(cols[i], e) if e is not None else 0.0
-            if g1 < -tol1:
+                _axpy(e, z[i], cols[i])
+            best1, best2, j2 = -tol1, -tol2, -1
+            for i in range(m):
+                st = state[i]
+                if not st:
+                    continue
+                g1 = -st * dot(cols[i], e)
                 if g1 < best1:
-                    best1, j1 = g1, i
-            elif j1 < 0 and g1 <= tol1:
-                g2 = -st * (z[i] - dot(cols[i], pi))
-                if g2 < -tol2 and g2 < best2:
-                    best2, j2 = g2, i
-        j = j1 if j1 >= 0 else j2
+                    best1, j = g1, i
+                elif j < 0 and g1 <= tol1:
+                    g2 = st * (dot(cols[i], pi) - z[i])
+                    if g2 < best2:
+                        best2, j2 = g2, i
+            if j < 0:
+                j = j2
         if j < 0:
             break
         state[j] = 0
