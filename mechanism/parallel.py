@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -350,6 +350,9 @@ def conditioning(a_h: np.ndarray, length_m: float = PLATFORM_SIDE_M / math.sqrt(
     return float(s[-1] / s[0]), float(s[-1]), float(s[0])
 
 
+# Flag below 1/50: there the force lines are close to a pencil and the drive torques
+# for a given wrench grow ~1/ratio (the 3-RRR base set on the arc reaches ~1e-4;
+# every six- or five-drive set on the paths stays above 0.25).
 NEAR_SINGULAR_RATIO = 0.02
 
 

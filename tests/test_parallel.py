@@ -295,3 +295,25 @@ def test_single_drive_failure_leaves_a_redundant_well_conditioned_machine():
     spiral = PATHS["spiral"]
     five = tr.with_actuated([0, 1, 3, 4, 5])  # b3 failed
     assert not any(r.feasible for r in feasible_sign_patterns(five, spiral.poses, spiral.tau, XI_MAX_NM, 1e-6))
+
+
+def test_ars_moments_match_mao_appendix_c():
+    """Moments d of the ARSs about the base origin, Mao eq. (C-6a) and (C-8a); for the
+    lines through B_i (RRR elbow, RPR prismatic) the printed (C-6b)/(C-8b) mix point
+    coordinates (typos), so the check uses the moment of the B_i W_i line, x_1 e_y - y_1 e_x."""
+    for kind in KINDS:
+        tr = ParallelTransmission(kind)
+        b = tr.base_points_m
+        for q in PATHS["spiral"].poses[::40]:
+            th = tr.joint_coordinates(q)
+            d = tr.ars_matrix(q, about="base")[2]
+            if kind == "RRR":
+                a = th[:3] + th[3:]
+                e2 = b + 0.3 * np.column_stack([np.cos(th[:3]), np.sin(th[:3])])  # elbow points
+                assert np.allclose(d[:3], e2[:, 0] * np.sin(a) - e2[:, 1] * np.cos(a))  # (C-6a)
+            else:
+                w = tr.wrist_points_m(q)
+                a = th[:3] + math.pi / 2
+                assert np.allclose(d[:3], w[:, 0] * np.sin(a) - w[:, 1] * np.cos(a))  # (C-8a)
+            e = tr.ars_directions(q)[3:]
+            assert np.allclose(d[3:], b[:, 0] * e[:, 1] - b[:, 1] * e[:, 0])
