@@ -264,6 +264,26 @@ def test_killed_process_leaves_readable_files(tmp_path, can_log):
         assert back[-1].timestamp == pytest.approx(0.698, abs=1e-6)
 
 
+def test_loader_skips_lines_cut_short(tmp_path):
+    folder = tmp_path / "run"
+    with RunRecorder(folder, JOINTS, LINES, can_log=None) as rec:
+        for row in synthetic_cycles(0.05):
+            rec.record_cycle(*row)
+        rec.event("mode", 0.01, mode="DEGRADED")
+    with open(folder / SIGNALS_FILE, "a") as f:
+        f.write("0.050000,DEGRADED,0.1,0.2")             # a kill in the middle of a write
+    with open(folder / EVENTS_FILE, "a") as f:
+        f.write('{"kind": "detec')
+    run = RunRecorder.load(folder)
+    assert len(run) == 50 and [e["kind"] for e in run.events] == ["mode"]
+    # a malformed row in the middle (not expected, but not fatal either): the slow path keeps the rest
+    lines = (folder / SIGNALS_FILE).read_text().split("\n")
+    lines[10] = lines[10][:20]
+    (folder / SIGNALS_FILE).write_text("\n".join(lines))
+    run = RunRecorder.load(folder)
+    assert len(run) == 49 and run.signals["contact_m1"].dtype.kind == "i"
+
+
 def test_atexit_closes_a_recorder_that_was_never_closed(tmp_path):
     folder = tmp_path / "run"
     code = textwrap.dedent(f"""

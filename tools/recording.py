@@ -497,20 +497,28 @@ def load_run(folder: Path | str) -> RunData:
     if not lines:
         raise ValueError(f"{folder / SIGNALS_FILE}: empty file (no header)")
     header = lines[0].split(",")
-    rows = [line.split(",") for line in lines[1:] if line]
-    rows = [r for r in rows if len(r) == len(header)]
     if "mode" not in header or "t_s" not in header:
         raise ValueError(f"{folder / SIGNALS_FILE}: header lacks t_s/mode columns: {header[:4]}...")
+    body = [line for line in lines[1:] if line]
+    mode_col = header.index("mode")
+    numeric = [i for i, name in enumerate(header) if i != mode_col]
+    try:   # fast path: numpy's C parser
+        if not body:
+            raise ValueError("no rows")
+        values = np.loadtxt(body, delimiter=",", usecols=numeric, dtype=float, ndmin=2)
+        modes = [line.split(",", mode_col + 1)[mode_col] for line in body]
+    except ValueError:   # empty, or a malformed row somewhere: keep the rows that have every field
+        rows = [r for r in (line.split(",") for line in body) if len(r) == len(header)]
+        values = np.array([[float(r[i]) for i in numeric] for r in rows], dtype=float).reshape(len(rows), len(numeric))
+        modes = [r[mode_col] for r in rows]
 
     signals: dict[str, np.ndarray] = {}
     for i, name in enumerate(header):
-        col = [r[i] for r in rows]
-        if name == "mode":
-            signals[name] = np.array(col, dtype=str) if col else np.array([], dtype=str)
-        elif name.startswith("contact_"):
-            signals[name] = np.array(col, dtype=float).astype(int) if col else np.array([], dtype=int)
-        else:
-            signals[name] = np.array(col, dtype=float)
+        if i == mode_col:
+            signals[name] = np.array(modes, dtype=str)
+            continue
+        col = values[:, numeric.index(i)]
+        signals[name] = col.astype(int) if name.startswith("contact_") else col.copy()
 
     joint_names = tuple(meta.get("joint_names") or [c[2:] for c in header if c.startswith("q_") and not c.startswith("q_ref_")])
     line_names = tuple(meta.get("line_names") or [c[len("contact_"):] for c in header if c.startswith("contact_")])
