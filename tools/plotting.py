@@ -2,19 +2,20 @@
 
 ``plot_run(folder_or_run, out_png)`` draws, on one shared time axis,
 
-1. joint tracking: q_ref (dashed) and q (solid) per joint [rad];
+1. joint tracking: q_ref (wide, light) and q (thin) per joint [rad];
 2. tracking error q - q_ref per joint [mrad];
 3. one panel per drive line: commanded torque xi [N·m] inside its allocation bounds
    (lower/upper incl. preload margin, shaded);
 4. contact state per line: + flank / - flank / gap, contact losses marked;
 
 with the supervisor mode as coloured bands behind every panel (REDUNDANT / DEGRADED /
-SAFE_STOP) and vertical markers at fault injections and detections.
+SAFE_STOP) and vertical markers at faults and at detections / mode changes.
 
 Uses matplotlib's Agg canvas directly (no pyplot, no display, no global figure state).
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -57,9 +58,12 @@ def _decimate(t: np.ndarray, *ys: np.ndarray) -> tuple[np.ndarray, ...]:
     out = []
     for y in ys:
         blocks = y[:m].reshape(-1, bucket)
-        with np.errstate(invalid="ignore"):
-            lo = np.nanmin(blocks, axis=1) if np.isnan(blocks).any() else blocks.min(axis=1)
-            hi = np.nanmax(blocks, axis=1) if np.isnan(blocks).any() else blocks.max(axis=1)
+        if np.isnan(blocks).any():
+            with warnings.catch_warnings():      # all-NaN buckets stay NaN (a gap in the line)
+                warnings.simplefilter("ignore", RuntimeWarning)
+                lo, hi = np.nanmin(blocks, axis=1), np.nanmax(blocks, axis=1)
+        else:
+            lo, hi = blocks.min(axis=1), blocks.max(axis=1)
         out.append(np.column_stack((lo, hi)).ravel())
     if m < n:   # keep the tail exactly
         out_t = np.concatenate((out_t, t[m:]))
