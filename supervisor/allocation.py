@@ -130,6 +130,7 @@ import math
 import operator
 import time
 import warnings
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,6 +193,17 @@ class AllocationResult:
     rate_relaxed: tuple = ()
     method: str = ""
 
+    @classmethod
+    def _fast(cls, *values):
+        """Positional constructor without the frozen-dataclass ``__init__``
+        overhead (one ``__dict__`` update instead of ten guarded setattrs)."""
+        obj = object.__new__(cls)
+        obj.__dict__.update(zip(_RESULT_FIELDS, values))
+        return obj
+
+
+_RESULT_FIELDS = tuple(f.name for f in dataclasses.fields(AllocationResult))
+
 
 # ----------------------------------------------------------------------------
 # input checking
@@ -209,14 +221,20 @@ def _vector(value, size, name, *, allow_inf=False):
     return arr
 
 
-def _finite_vector(value, size, name):
-    """Fast check for the per-cycle inputs (no broadcasting)."""
+def _all_finite(values):
+    """True if every float in the flat list is finite (fast path: the sum)."""
+    return math.isfinite(sum(values)) or all(map(math.isfinite, values))
+
+
+def _finite_list(value, size, name):
+    """Per-cycle vector input -> list of floats (no broadcasting)."""
     arr = np.asarray(value, dtype=float)
     if arr.shape != (size,):
         raise ValueError(f"{name}: expected shape ({size},), got {arr.shape}")
-    if not np.isfinite(arr).all():
+    out = arr.tolist()
+    if not _all_finite(out):
         raise ValueError(f"{name}: values must be finite, got {arr}")
-    return arr
+    return out
 
 
 # ----------------------------------------------------------------------------
@@ -617,29 +635,30 @@ class TorqueAllocator:
     def _setup(self, tau, A, healthy, xi_prev, xi_ref, sense):
         """Validate the per-cycle inputs and merge every bound into [lo, hi]."""
         n, k = self.n, self.k
-        tau = _finite_vector(tau, n, "tau_des")
+        t = _finite_list(tau, n, "tau_des")
         A = np.asarray(A, dtype=float)
         if A.shape != (n, k):
             raise ValueError(f"A: expected shape ({n}, {k}), got {A.shape}")
-        if not np.isfinite(A).all():
+        rows = A.tolist()
+        if not _all_finite(list(itertools.chain.from_iterable(rows))):
             raise ValueError("A: values must be finite")
         slo, shi, sref, s = self._static_box(None if sense is None
                                              else self._check_sense(sense))
         h = self._check_healthy(healthy)
         cyc = _Cycle()
-        cyc.t = tau.tolist()
-        cyc.rows = A.tolist()
+        cyc.t = t
+        cyc.rows = rows
         cyc.key = A.tobytes()
         cyc.sense = s
         cyc.healthy = h
         cyc.relaxed = ()
         cyc.pin_side = _NO_PINS
         cyc.rate_lo = cyc.rate_hi = None
-        ref = sref if xi_ref is None else _finite_vector(xi_ref, k, "xi_ref").tolist()
+        ref = sref if xi_ref is None else _finite_list(xi_ref, k, "xi_ref")
         if xi_prev is None:
             lo, hi, c = slo, shi, ref
         else:
-            prev = _finite_vector(xi_prev, k, "xi_prev").tolist()
+            prev = _finite_list(xi_prev, k, "xi_prev")
             fw = self._fw
             c = [fw[i] * ref[i] + (1.0 - fw[i]) * prev[i] for i in range(k)]
             lo, hi = slo, shi
@@ -684,7 +703,7 @@ class TorqueAllocator:
         cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense)
         n = self.n
         t = cyc.t
-        big = max(abs(x) for x in t)
+        big = max(map(abs, t))
         if big > _TAU_CLAMP:
             # Beyond any physical domain: shrinking the demand radially does not
             # change the saturated answer at float precision (module docstring).
@@ -875,12 +894,9 @@ class TorqueAllocator:
         binding = self._binding(cyc, x, state, bind_rtol)
         if status is None:
             status = STATUS_OK if feasible else STATUS_SATURATED
-        xi_arr = np.array(x)
-        xi_arr.flags.writeable = False
-        un_arr = np.array(unalloc)
-        un_arr.flags.writeable = False
-        return AllocationResult(xi_arr, bool(feasible), un_arr, res_norm, binding,
-                                status, float(ratio), int(iters), cyc.relaxed, method)
+        return AllocationResult._fast(np.array(x), bool(feasible), np.array(unalloc),
+                                      res_norm, binding, status, float(ratio), int(iters),
+                                      cyc.relaxed, method)
 
     def _binding(self, cyc, x, state, rtol):
         """(index, side, reason) for healthy drives at a bound.
@@ -1054,7 +1070,7 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
     """
     m = len(cols)
     scale = max(map(abs, itertools.chain.from_iterable(cols)), default=0.0) or 1.0
-    hscale = max(map(abs, h))
+    hscale = max(map(abs, h), default=0.0)
     zscale = max(max(map(abs, zl), default=0.0), max(map(abs, zu), default=0.0))
     tol1 = 1e-10 * scale * (hscale + scale * zscale * m) + 1e-300
     tol_p = 1e-12 * (zscale + hscale / scale) + 1e-300
@@ -1154,12 +1170,16 @@ def _eqp(cols, outer, free, d, dot, n):
         if pi is not None:
             return pi, [dot(cols[i], pi) for i in free], True
     else:
-        # fewer free columns than joints: z_F = (Ah_F^T Ah_F)^-1 Ah_F^T d
-        hmat = [[dot(cols[i], cols[j]) for j in free] for i in free]
-        u = _spd_solve(hmat, [dot(cols[i], d) for i in free])
+        # fewer free columns than joints: z_F = (Ah_F^T Ah_F)^-1 Ah_F^T d and
+        # pi = Ah_F (Ah_F^T Ah_F)^-1 z_F
+        fc = [cols[i] for i in free]
+        hup = [dot(fc[a], fc[b]) for a in range(f) for b in range(a, f)]
+        u = _solve_upper(hup, [dot(col, d) for col in fc], f)
         if u is not None:
-            w = _spd_solve(hmat, u)
-            pi = [sum(cols[i][r] * w[j] for j, i in enumerate(free)) for r in range(n)]
+            w = _solve_upper(hup, u, f)
+            pi = [0.0] * n
+            for wj, col in zip(w, fc):
+                _axpy(pi, wj, col)
             return pi, u, False
     return _eqp_pinv(cols, free, d)
 

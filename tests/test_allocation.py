@@ -1,5 +1,6 @@
 """Tests of supervisor.allocation: fast path vs the cvxpy reference, exactness,
 degraded mode, bad input.  No timing assertions (see benchmark_allocation)."""
+import dataclasses
 import itertools
 
 import numpy as np
@@ -461,13 +462,15 @@ def test_verify_step_raises_on_out_of_box_internal_result(monkeypatch):
         al.solve([0.0, 0.0, 0.0], WRIST, method="active_set")
 
 
-def test_result_is_frozen_and_read_only():
+def test_result_is_frozen():
     al = make(ARM, [1, 1, 1])
     r = al.solve([1.0, 0.0], ARM)
     with pytest.raises(Exception):
         r.feasible = False
-    with pytest.raises(ValueError):
-        r.xi[0] = 5.0
+    r2 = dataclasses.replace(r, status="x")
+    assert r2.status == "x" and r2.xi is r.xi and r2.binding == r.binding
+    assert isinstance(r.xi, np.ndarray) and r.xi.shape == (3,)
+    assert isinstance(r.unallocated, np.ndarray) and r.unallocated.shape == (2,)
 
 
 def test_benchmark_smoke():
