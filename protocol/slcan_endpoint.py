@@ -144,6 +144,7 @@ class SlcanEndpoint:
         self._slave: int | None = None
         self.device_path: str | None = None
         self._write_lock = threading.Lock()
+        self._pending = b""  # unwritten tail of a line the pty took only in part
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
 
@@ -291,7 +292,10 @@ class SlcanEndpoint:
                 log.warning("slcan: bus receive failed: %s", exc)
                 time.sleep(0.1)
                 continue
-            if msg is None or not self.is_open:
+            if msg is None:
+                self._write(b"")  # retry a pending line tail
+                continue
+            if not self.is_open:
                 continue
             line = format_frame(msg)
             if line is None:
@@ -301,24 +305,39 @@ class SlcanEndpoint:
             if self._write(line.encode("ascii") + OK):
                 self.frames_from_bus += 1
 
-    def _write(self, data: bytes) -> bool:
-        """Write one reply/frame line to the pty; drop it if nobody reads."""
+    def _write(self, line: bytes) -> bool:
+        """Write one reply/frame line to the pty without blocking; drop it if nobody reads.
+
+        The reader only ever sees whole lines: when the pty takes part of a
+        line, the rest is kept and written first next time; while that rest
+        cannot be written, new lines are dropped (counted, and reported as
+        overrun by ``F``).  ``_write(b"")`` just retries the pending rest.
+        """
         with self._write_lock:
-            deadline = time.monotonic() + 0.1
-            while data:
-                try:
-                    n = os.write(self._master, data)
-                    data = data[n:]
-                except BlockingIOError:
-                    if time.monotonic() > deadline:
-                        self.frames_dropped += 1
-                        self._overrun = True
-                        return False
-                    select.select([], [self._master], [], 0.01)
-                except OSError as exc:
-                    log.debug("pty write: %s", exc)
-                    return False
-        return True
+            if self._pending:
+                self._pending = self._pending[self._raw_write(self._pending):]
+            if not line:
+                return True
+            if self._pending:
+                self.frames_dropped += 1
+                self._overrun = True
+                return False
+            written = self._raw_write(line)
+            if written == 0:
+                self.frames_dropped += 1
+                self._overrun = True
+                return False
+            self._pending = line[written:]
+            return True
+
+    def _raw_write(self, data: bytes) -> int:
+        try:
+            return os.write(self._master, data)
+        except BlockingIOError:
+            return 0
+        except OSError as exc:
+            log.debug("pty write: %s", exc)
+            return 0
 
 
 def _is_hex(text: str) -> bool:

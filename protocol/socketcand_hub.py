@@ -22,6 +22,9 @@ The protocol subset, as spoken by python-can's client
     client -> hub   < echo >              hub -> < echo >
     client -> hub   < bcmmode >           hub -> < ok >  (stops frame delivery)
 
+Classic CAN data frames only (0..8 bytes): the text protocol has no flags for
+remote, error or FD frames, and python-can's client sends none of them.
+
 Standard identifiers are written with 3 hex digits and extended ones with 8:
 python-can tells them apart by that length only.  Frame data goes out as one
 run of hex digits (python-can parses it with ``bytearray.fromhex``).
@@ -192,6 +195,7 @@ class SocketcandHub:
         lst.listen(64)
         lst.setblocking(False)
         self._listener = lst
+        self._stop_requested = False
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)

@@ -450,6 +450,43 @@ def test_slcan_raw_commands_on_the_pty():
         peer.shutdown()
 
 
+def test_slcan_endpoint_drops_when_nobody_reads_the_pty():
+    channel = f"slcan-drop-{os.getpid()}"
+    bridged = can.Bus(interface="virtual", channel=channel)
+    peer = can.Bus(interface="virtual", channel=channel)
+    endpoint = SlcanEndpoint(bridged).start()
+    fd = os.open(endpoint.device_path, os.O_RDWR | os.O_NOCTTY)
+    try:
+        os.write(fd, b"O\r")
+        deadline = time.monotonic() + 2
+        while not endpoint.is_open and time.monotonic() < deadline:
+            time.sleep(0.01)
+        n = 3000  # ~70 kB of slcan lines, far more than the pty buffers; fd is not read
+        for i in range(n):
+            peer.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=i.to_bytes(8, "little")))
+        deadline = time.monotonic() + 5
+        while endpoint.frames_from_bus + endpoint.frames_dropped < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert endpoint.frames_from_bus + endpoint.frames_dropped == n  # the bridge never stalled
+        assert endpoint.frames_dropped > 0
+        # the reader now catches up: whole lines only, then F reports the overrun
+        received = b""
+        while select.select([fd], [], [], 0.2)[0]:
+            received += os.read(fd, 65536)
+        assert received.endswith(b"\r") and received[:-1].split(b"\r")[1].startswith(b"t1008")
+        assert all(len(line) == 21 for line in received[:-1].split(b"\r")[1:])
+        os.write(fd, b"F\r")
+        reply = b""
+        while not reply.endswith(b"\r") and select.select([fd], [], [], 1)[0]:
+            reply += os.read(fd, 100)
+        assert reply == b"F08\r"
+    finally:
+        os.close(fd)
+        endpoint.stop()
+        bridged.shutdown()
+        peer.shutdown()
+
+
 def test_slcan_codec_round_trip():
     for msg in sample_frames():
         line = slcan_format(msg)

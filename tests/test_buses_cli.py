@@ -91,7 +91,7 @@ def recv_n(bus: can.BusABC, n: int, timeout: float = 5.0) -> list[can.Message]:
 
 
 def test_hil_bus_process_carries_frames_and_stops_on_sigterm(hub_process):
-    hub = hub_process("--port", "0", "-v")
+    hub = hub_process("--port", "0", "-v", "--stats-interval", "0.2")
     port = int(hub.expect(r"listening on 127\.0\.0\.1:(\d+)").group(1))
     assert port > 0
     a, b = join(port), join(port)
@@ -107,6 +107,7 @@ def test_hil_bus_process_carries_frames_and_stops_on_sigterm(hub_process):
                [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent]
         b.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01\x02"))
         assert [m.arbitration_id for m in recv_n(a, 1)] == [0x181]
+        hub.expect(r"frames received 4, forwarded 4, dropped 0, bad commands 0, clients 2 \(2 connected\)")
     finally:
         a.shutdown()
         b.shutdown()

@@ -1,6 +1,6 @@
 """`hil bus`: run the userspace CAN hub (socketcand protocol) in the foreground.
 
-    hil bus [--host 127.0.0.1] [--port 29536] [-c vcan0] [--slcan] [-v]
+    hil bus [--host 127.0.0.1] [--port 29536] [-c vcan0] [--slcan] [--stats-interval S] [-v]
 
 Any python-can program then joins with
 ``can.Bus(interface="socketcand", host=HOST, port=PORT, channel=CHANNEL)``.
@@ -16,6 +16,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 
 from protocol.socketcand_hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandHub
 
@@ -40,6 +41,8 @@ def register(subparsers) -> None:
                    help="per-client send queue limit; beyond it frames to that client are dropped (default 1 MiB)")
     p.add_argument("--slcan", action="store_true",
                    help="also expose the (first) channel as an slcan device on a pseudo-terminal")
+    p.add_argument("--stats-interval", type=float, default=0, metavar="S",
+                   help="print a statistics line every S seconds (default: only at exit)")
     p.add_argument("--json-stats", action="store_true", help="print the final statistics as JSON")
     p.add_argument("--verbose", "-v", action="count", default=0, help="log connections (-v) or everything (-vv)")
     p.set_defaults(func=run)
@@ -80,8 +83,11 @@ def run(args: argparse.Namespace) -> int:
         if args.slcan:
             endpoint, bridge = _start_slcan(host, port, first)
             print(f"  slcan endpoint: {endpoint.device_path}", flush=True)
-        while not stop.wait(0.5):
-            pass
+        last = time.monotonic()
+        while not stop.wait(0.2):
+            if args.stats_interval > 0 and time.monotonic() - last >= args.stats_interval:
+                last = time.monotonic()
+                print("hil bus: " + _summary(hub.stats()), flush=True)
     finally:
         if endpoint is not None:
             endpoint.stop()
@@ -94,10 +100,14 @@ def run(args: argparse.Namespace) -> int:
     if args.json_stats:
         print(json.dumps(stats, indent=2), flush=True)
     else:
-        print("hil bus: stopped: frames received {frames_received}, forwarded {frames_forwarded}, "
-              "dropped {frames_dropped}, bad commands {bad_commands}, clients {clients_total}".format(**stats),
-              flush=True)
+        print("hil bus: stopped: " + _summary(stats), flush=True)
     return 0
+
+
+def _summary(stats: dict) -> str:
+    return ("frames received {frames_received}, forwarded {frames_forwarded}, dropped {frames_dropped}, "
+            "bad commands {bad_commands}, clients {clients_total}".format(**stats)
+            + f" ({len(stats['clients'])} connected)")
 
 
 def _start_slcan(host: str, port: int, channel: str):
