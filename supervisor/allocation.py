@@ -520,11 +520,14 @@ class TorqueAllocator:
         unallocated torque minimised when the demand is infeasible.
     rank_tol : ``sigma_min/sigma_max`` of ``A_H`` below which the demand is
         reported not allocatable.
+    warm_start : start the active-set path from the previous solve's working
+        set when the last two solves ended on the same one (same result,
+        typically one sub-problem per cycle when tracking a trajectory).
     """
 
     def __init__(self, n, k, sense, preload_nm, max_torque_nm, rate_nm_per_s=None,
                  period_s=0.001, weights=None, rho=0.1, torque_weights=None,
-                 rank_tol=1e-6):
+                 rank_tol=1e-6, warm_start=True):
         if int(n) != n or n < 1:
             raise ValueError(f"n: must be a positive integer, got {n!r}")
         if int(k) != k or k < 1:
@@ -583,6 +586,8 @@ class TorqueAllocator:
         self._ref_model = None
         self._cf_cache = (None, None)     # closed-form factors of the last A
         self._as_cache = (None, None)     # scaled columns of the last A
+        self.warm_start = bool(warm_start)
+        self._warm = None                 # (movable drives, working set) of the last solve
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):
@@ -841,12 +846,23 @@ class TorqueAllocator:
             if ratio < self.rank_tol:
                 return None, False, None, 0, ratio
         dot = self._dot
-        z, zstate, spans = _clipped_start(cols, outer, g_all, h, zl, zu, dot, n)
+        # Warm start when the last two solves ended on the same working set
+        # (tracking a trajectory); random demands use the clipped start.
+        warm = self._warm
+        if warm is not None and warm[0] == key[1] and warm[2]:
+            z, zstate, solved = _warm_start(cols, outer, h, zl, zu, dot, n, warm[1])
+            spans = False
+        else:
+            z, zstate, spans = _clipped_start(cols, outer, g_all, h, zl, zu, dot, n)
+            solved = None
         iters = 1
         if not spans:
             z, zstate, spans, more = _lex_active_set(cols, outer, h, zl, zu, dot, n,
-                                                     self._max_iter, z, zstate)
+                                                     self._max_iter, z, zstate, solved)
             iters += more
+        if self.warm_start:
+            stable = warm is not None and warm[0] == key[1] and warm[1] == zstate
+            self._warm = (key[1], zstate, stable)
         state = [0] * k
         for j, i in enumerate(movable):
             st = zstate[j]
@@ -1054,7 +1070,40 @@ def _clipped_start(cols, outer, g_all, h, zl, zu, dot, n):
     return z, state, spans and not clipped
 
 
-def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
+def _warm_start(cols, outer, h, zl, zu, dot, n, prev_state):
+    """Start from the working set of the previous solve (tracking: the active
+    set rarely changes from one cycle to the next).
+
+    Solves the sub-problem of that working set, clips into the box and holds
+    what had to be clipped.  Returns (z, state, solved) with ``solved =
+    (pi, spans)`` when nothing was clipped (z then solves the sub-problem).
+    """
+    m = len(cols)
+    state = list(prev_state)
+    z = [0.0] * m
+    d = list(h)
+    free = []
+    for i in range(m):
+        st = state[i]
+        if st:
+            z[i] = zl[i] if st < 0 else zu[i]
+            _axpy(d, -z[i], cols[i])
+        else:
+            free.append(i)
+    pi, zf, spans = _eqp(cols, outer, free, d, dot, n)
+    clipped = False
+    for j, i in enumerate(free):
+        v = zf[j]
+        if v <= zl[i]:
+            z[i], state[i], clipped = zl[i], -1, True
+        elif v >= zu[i]:
+            z[i], state[i], clipped = zu[i], 1, True
+        else:
+            z[i] = v
+    return z, state, None if clipped else (pi, spans)
+
+
+def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state, solved=None):
     """Primal active-set method for ``lexmin (||Ah z - h||^2, ||z||^2)``, zl <= z <= zu.
 
     ``cols`` are the columns of ``Ah`` (m lists of n floats), ``zl < zu``.
@@ -1066,7 +1115,9 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
     ``M ||Ah z - h||^2 + ||z||^2`` for M -> infinity, i.e. the pair
     ``(g1, g2) = ((Ah^T e)_i, z_i - (Ah^T pi)_i)`` compared lexicographically --
     has the wrong sign.  Starts from a box-feasible ``z`` whose held entries
-    (``state``) sit on their bounds.  Returns (z, state, spans, iterations).
+    (``state``) sit on their bounds; ``solved = (pi, spans)`` says that ``z``
+    already solves the sub-problem of that working set (go straight to the
+    multiplier test).  Returns (z, state, spans, number of sub-problems solved).
     """
     m = len(cols)
     scale = max(map(abs, itertools.chain.from_iterable(cols)), default=0.0) or 1.0
@@ -1082,38 +1133,43 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state):
             _axpy(d, -z[i], cols[i])
     iters = 0
     spans = False
+    pending = solved
     while iters < max_iter:
-        iters += 1
-        free = [i for i in range(m) if not state[i]]
-        pi, zf, spans = _eqp(cols, outer, free, d, dot, n)
-        # step towards the sub-problem solution; stop at the first bound.
-        # Round-off sized moves (|p| <= tol_p) never block: a variable whose
-        # sub-problem value sits on its bound stays free there (degenerate
-        # vertex demands would otherwise cycle drop/re-add at alpha = 0).
-        alpha, block = 1.0, -1
-        for j, i in enumerate(free):
-            p = zf[j] - z[i]
-            if p < -tol_p:
-                a = (zl[i] - z[i]) / p
-            elif p > tol_p:
-                a = (zu[i] - z[i]) / p
-            else:
-                continue
-            if a < alpha:
-                alpha, block = a, j
-        if block >= 0:
-            alpha = max(alpha, 0.0)
-            ib = free[block]
-            side = -1 if zf[block] < z[ib] else 1
+        if pending is not None:
+            # z already solves the sub-problem of this working set (warm start)
+            (pi, spans), pending = pending, None
+        else:
+            iters += 1
+            free = [i for i in range(m) if not state[i]]
+            pi, zf, spans = _eqp(cols, outer, free, d, dot, n)
+            # step towards the sub-problem solution; stop at the first bound.
+            # Round-off sized moves (|p| <= tol_p) never block: a variable whose
+            # sub-problem value sits on its bound stays free there (degenerate
+            # vertex demands would otherwise cycle drop/re-add at alpha = 0).
+            alpha, block = 1.0, -1
             for j, i in enumerate(free):
-                z[i] += alpha * (zf[j] - z[i])
-            z[ib] = zl[ib] if side < 0 else zu[ib]
-            state[ib] = side
-            _axpy(d, -z[ib], cols[ib])
-            continue
-        for j, i in enumerate(free):
-            zj = zf[j]
-            z[i] = zl[i] if zj < zl[i] else (zu[i] if zj > zu[i] else zj)
+                p = zf[j] - z[i]
+                if p < -tol_p:
+                    a = (zl[i] - z[i]) / p
+                elif p > tol_p:
+                    a = (zu[i] - z[i]) / p
+                else:
+                    continue
+                if a < alpha:
+                    alpha, block = a, j
+            if block >= 0:
+                alpha = max(alpha, 0.0)
+                ib = free[block]
+                side = -1 if zf[block] < z[ib] else 1
+                for j, i in enumerate(free):
+                    z[i] += alpha * (zf[j] - z[i])
+                z[ib] = zl[ib] if side < 0 else zu[ib]
+                state[ib] = side
+                _axpy(d, -z[ib], cols[ib])
+                continue
+            for j, i in enumerate(free):
+                zj = zf[j]
+                z[i] = zl[i] if zj < zl[i] else (zu[i] if zj > zu[i] else zj)
         # stationary on this working set: multipliers of the held variables;
         # the gradient must be >= 0 at a lower bound, <= 0 at an upper bound
         tol2 = 1e-9 * (zscale + scale * max(map(abs, pi))) + 1e-300
