@@ -1256,70 +1256,89 @@ def _eqp_pinv(cols, free, d):
 # ----------------------------------------------------------------------------
 
 def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=200,
-                         infeasible_fraction=0.3, rate_nm_per_s=None, period_s=0.001,
-                         seed=0, solver="CLARABEL", **allocator_kwargs):
-    """Time the fast path against cvxpy side by side on random demands.
+                         demands="random", infeasible_fraction=0.3, seed=0,
+                         solver="CLARABEL", block=25, **allocator_kwargs):
+    """Time the fast path against cvxpy side by side; check exactness.
 
-    Demands: ``A xi`` for xi uniform in the static box (feasible) and, for a
-    fraction ``infeasible_fraction``, the same pushed 1.5..4x away from the
-    domain centre (mostly infeasible).  Returns a dict with median/p99 µs of
-    ``solve`` (``fast_*``), of ``solve(method='active_set')`` (``active_set_*``,
-    the general path; equal to the fast path unless k = n + 1), and of the
-    cvxpy reference (``cvxpy_*``), the speed-up of the medians, the maximum box
-    violation of the fast path (exactly 0 after repair) and the maximum
-    relative difference from the reference.
+    ``A``: an (n, k) structure matrix, or a sequence of ``n_samples`` of them
+    (pose-dependent A, e.g. a parallel manipulator along its path -- then no
+    per-A factor can be reused between solves).
+    ``demands``: ``"random"`` -- independent demands ``A xi`` with xi uniform
+    in the box, a fraction ``infeasible_fraction`` of them pushed 1.5..4x away
+    from the domain centre (mostly infeasible); ``"trajectory"`` -- a smooth
+    1 kHz Lissajous path reaching 1.2x the domain half-width (feasible with
+    saturated stretches); or an explicit (n_samples, n) array.
+    Solves are timed one by one with ``time.perf_counter_ns``, in blocks of
+    ``block`` samples alternating fast path / general active set / cvxpy, so
+    machine noise hits all of them alike.  Other keyword arguments go to
+    :class:`TorqueAllocator`.
+
+    Returns a dict: ``fast_median_us``/``fast_p99_us`` (``solve``, closed
+    form when k = n + 1), ``active_set_*`` (``solve(method="active_set")``),
+    ``cvxpy_*`` (``solve_reference``), ``speedup_median``
+    (cvxpy / fast), ``max_violation`` (box, after repair; must be 0.0),
+    ``wrong_sign_count``, ``max_rel_diff`` (max |xi - xi_cvxpy| / (1 +
+    max |xi_cvxpy|) over both fast paths), ``n_feasible``, ``methods``
+    (counts of the path taken by ``solve``), ``mean_iterations``.
     """
-    A = np.asarray(A, dtype=float)
-    n, k = A.shape
-    alloc = TorqueAllocator(n, k, sense, preload_nm, max_torque_nm,
-                            rate_nm_per_s=rate_nm_per_s, period_s=period_s,
-                            **allocator_kwargs)
+    As = np.asarray(A, dtype=float)
+    if As.ndim == 2:
+        As = np.broadcast_to(As, (n_samples,) + As.shape)
+    if As.shape[0] != n_samples:
+        raise ValueError(f"A: expected (n, k) or ({n_samples}, n, k), got {As.shape}")
+    n, k = As.shape[1:]
+    make = lambda: TorqueAllocator(n, k, sense, preload_nm, max_torque_nm,  # noqa: E731
+                                   **allocator_kwargs)
+    fast, general, ref = make(), make(), make()
     rng = np.random.default_rng(seed)
-    lo, hi = alloc.box()
-    centre = A @ (0.5 * (lo + hi))
-    demands = []
-    for i in range(n_samples):
-        tau = A @ rng.uniform(lo, hi)
-        if rng.random() < infeasible_fraction:
-            tau = centre + rng.uniform(1.5, 4.0) * (tau - centre)
-        demands.append(tau)
-    alloc.solve(demands[0], A)
-    alloc.solve_reference(demands[0], A, solver=solver)
-    t_fast, t_as, t_ref = [], [], []
-    max_viol = 0.0
-    max_diff = 0.0
-    n_feasible = 0
-    wrong_sign = 0
+    lo, hi = fast.box()
+    taus = _benchmark_demands(As, lo, hi, n_samples, demands, infeasible_fraction, rng)
+    fast.solve(taus[0], As[0])                       # warm-up (imports, caches)
+    ref.solve_reference(taus[0], As[0], solver=solver)
     clock = time.perf_counter_ns
-    s = alloc.sense
-    for tau in demands:
-        t0 = clock()
-        r = alloc.solve(tau, A)
-        t1 = clock()
-        ra = alloc.solve(tau, A, method="active_set")
-        t2 = clock()
-        rr = alloc.solve_reference(tau, A, solver=solver)
-        t3 = clock()
-        t_fast.append(t1 - t0)
-        t_as.append(t2 - t1)
-        t_ref.append(t3 - t2)
-        max_viol = max(max_viol, float((lo - r.xi).max()), float((r.xi - hi).max()),
-                       float((lo - ra.xi).max()), float((ra.xi - hi).max()))
-        wrong_sign += int(((s * r.xi) < 0).any() or ((s * ra.xi) < 0).any())
-        denom = 1.0 + float(np.abs(rr.xi).max())
-        max_diff = max(max_diff, float(np.abs(r.xi - rr.xi).max()) / denom,
-                       float(np.abs(ra.xi - rr.xi).max()) / denom)
-        n_feasible += int(r.feasible)
+    t_fast, t_gen, t_ref = [], [], []
+    res_fast, res_gen, res_ref = [], [], []
+    for b0 in range(0, n_samples, block):
+        idx = range(b0, min(b0 + block, n_samples))
+        for i in idx:
+            t0 = clock()
+            r = fast.solve(taus[i], As[i])
+            t_fast.append(clock() - t0)
+            res_fast.append(r)
+        for i in idx:
+            t0 = clock()
+            r = general.solve(taus[i], As[i], method="active_set")
+            t_gen.append(clock() - t0)
+            res_gen.append(r)
+        for i in idx:
+            t0 = clock()
+            r = ref.solve_reference(taus[i], As[i], solver=solver)
+            t_ref.append(clock() - t0)
+            res_ref.append(r)
+    s = fast.sense
+    max_viol = 0.0
+    wrong_sign = 0
+    max_diff = 0.0
+    methods = {}
+    for rf, rg, rr in zip(res_fast, res_gen, res_ref):
+        for r in (rf, rg):
+            max_viol = max(max_viol, float((lo - r.xi).max()), float((r.xi - hi).max()))
+            wrong_sign += int(((s * r.xi) < 0).any())
+            denom = 1.0 + float(np.abs(rr.xi).max())
+            max_diff = max(max_diff, float(np.abs(r.xi - rr.xi).max()) / denom)
+        methods[rf.method] = methods.get(rf.method, 0) + 1
 
     def stats(ts):
         a = np.asarray(ts, dtype=float) / 1e3
         return float(np.median(a)), float(np.percentile(a, 99))
 
     fm, fp = stats(t_fast)
-    am, ap = stats(t_as)
+    am, ap = stats(t_gen)
     cm, cp99 = stats(t_ref)
     return {
-        "n": n, "k": k, "n_samples": n_samples, "n_feasible": n_feasible,
+        "n": int(n), "k": int(k), "n_samples": int(n_samples),
+        "demands": demands if isinstance(demands, str) else "explicit",
+        "n_feasible": sum(r.feasible for r in res_fast),
         "fast_median_us": fm, "fast_p99_us": fp,
         "active_set_median_us": am, "active_set_p99_us": ap,
         "cvxpy_median_us": cm, "cvxpy_p99_us": cp99,
@@ -1327,6 +1346,34 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
         "max_violation": max(max_viol, 0.0),
         "wrong_sign_count": wrong_sign,
         "max_rel_diff": max_diff,
-        "closed_form_applies": k == n + 1 and n <= 3,
+        "methods": methods,
+        "mean_iterations": float(np.mean([r.iterations for r in res_fast])),
         "solver": solver,
     }
+
+
+def _benchmark_demands(As, lo, hi, n_samples, demands, infeasible_fraction, rng):
+    n = As.shape[1]
+    if not isinstance(demands, str):
+        taus = np.asarray(demands, dtype=float)
+        if taus.shape != (n_samples, n):
+            raise ValueError(f"demands: expected shape ({n_samples}, {n}), got {taus.shape}")
+        return taus
+    mid = 0.5 * (lo + hi)
+    if demands == "random":
+        taus = np.empty((n_samples, n))
+        for i in range(n_samples):
+            centre = As[i] @ mid
+            tau = As[i] @ rng.uniform(lo, hi)
+            if rng.random() < infeasible_fraction:
+                tau = centre + rng.uniform(1.5, 4.0) * (tau - centre)
+            taus[i] = tau
+        return taus
+    if demands == "trajectory":
+        t = np.arange(n_samples) * 1e-3
+        freqs = 0.5 + np.arange(n)
+        phase = rng.uniform(0, 2 * np.pi, n)
+        wave = np.sin(2 * np.pi * freqs[None, :] * t[:, None] + phase[None, :])
+        half = np.abs(As) @ (0.5 * (hi - lo))       # half-width of the domain's box
+        return np.einsum("sij,j->si", As, mid) + 1.2 * half * wave
+    raise ValueError(f"demands: expected 'random', 'trajectory' or an array, got {demands!r}")
