@@ -161,6 +161,7 @@ class SocketcandHub:
         self.client_sndbuf = client_sndbuf
 
         self._listener: socket.socket | None = None
+        self._address: tuple[str, int] | None = None  # kept after stop()
         self._sel: selectors.BaseSelector | None = None
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
@@ -195,6 +196,7 @@ class SocketcandHub:
         lst.listen(64)
         lst.setblocking(False)
         self._listener = lst
+        self._address = lst.getsockname()[:2]
         self._stop_requested = False
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
@@ -205,14 +207,15 @@ class SocketcandHub:
         return self
 
     @property
-    def port(self) -> int:
-        self.bind()
-        return self._listener.getsockname()[1]
+    def address(self) -> tuple[str, int]:
+        """(host, port) bound; binds first if needed; still valid after stop()."""
+        if self._address is None:
+            self.bind()
+        return self._address
 
     @property
-    def address(self) -> tuple[str, int]:
-        self.bind()
-        return self._listener.getsockname()[:2]
+    def port(self) -> int:
+        return self.address[1]
 
     def start(self) -> "SocketcandHub":
         """Serve in a background (daemon) thread; returns self."""
@@ -225,10 +228,11 @@ class SocketcandHub:
     def request_stop(self) -> None:
         """Ask the loop to end (safe from other threads and signal handlers)."""
         self._stop_requested = True
-        if self._wake_w is not None:
+        wake = self._wake_w
+        if wake is not None:
             try:
-                self._wake_w.send(b"x")
-            except OSError:
+                wake.send(b"x")
+            except OSError:  # already closed: the loop has ended
                 pass
 
     def stop(self, timeout: float = 5.0) -> None:
@@ -257,17 +261,22 @@ class SocketcandHub:
                     elif key.data == "wake":
                         self._drain_wake()
                     else:
-                        client = key.data
-                        if mask & _READ and not client.closed:
-                            self._on_readable(client)
-                        if mask & _WRITE and not client.closed:
-                            self._flush(client)
+                        self._guarded(key.data, mask)
                 while self._dirty:
-                    client = self._dirty.pop()
-                    if not client.closed:
-                        self._flush(client)
+                    self._guarded(self._dirty.pop(), _WRITE)
         finally:
             self._shutdown()
+
+    def _guarded(self, client: _Client, mask: int) -> None:
+        """Serve one client event; a bug triggered by one client drops that client, not the hub."""
+        try:
+            if mask & _READ and not client.closed:
+                self._on_readable(client)
+            if mask & _WRITE and not client.closed:
+                self._flush(client)
+        except Exception:
+            log.exception("client %s: internal error, disconnecting it", client.stats.name)
+            self._close(client, "internal error")
 
     def _shutdown(self) -> None:
         for client in list(self._clients.values()):
