@@ -115,7 +115,9 @@ def _start_slcan(host: str, port: int, channel: str):
     import can
 
     from protocol.slcan_endpoint import SlcanEndpoint
+    from protocol.socketcand_hub import quiet_python_can_socketcand_logging
 
+    quiet_python_can_socketcand_logging()
     bus = can.Bus(interface="socketcand", host=host, port=port, channel=channel, tcp_tune=True)
     return SlcanEndpoint(bus).start(), bus
 
