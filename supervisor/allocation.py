@@ -500,7 +500,7 @@ class _Cycle:
     """Per-solve data in plain Python lists (k <= 6: faster than numpy)."""
 
     __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
-                 "pin_side", "healthy", "sense", "cols", "key")
+                 "pin_side", "healthy", "sense", "cols", "key", "tau", "A")
 
 
 class TorqueAllocator:
@@ -652,6 +652,8 @@ class TorqueAllocator:
         h = self._check_healthy(healthy)
         cyc = _Cycle()
         cyc.t = t
+        cyc.tau = np.array(t)
+        cyc.A = A
         cyc.rows = rows
         cyc.key = A.tobytes()
         cyc.sense = s
@@ -828,7 +830,7 @@ class TorqueAllocator:
         zu = [(hi[i] - c[i]) / s[i] for i in movable]
         key = (cyc.key, tuple(movable))
         if self._as_cache[0] == key:       # A unchanged (geared serial mechanisms)
-            cols, outer, g_all, ratio_all = self._as_cache[1]
+            cols, outer, g_all, ratio_all, scale = self._as_cache[1]
         else:
             cols_a = list(zip(*rows))
             vs = self._vs
@@ -840,25 +842,25 @@ class TorqueAllocator:
             if self._uniform and len(movable) == len(cyc.cols):
                 # uniform weights, no healthy drive fixed: cond(A_H) = cond(Ah)
                 ratio_all = _sigma_ratio_from_gram(_sym_from_upper(g_all, n))
-            self._as_cache = (key, (cols, outer, g_all, ratio_all))
+            scale = max(map(abs, itertools.chain.from_iterable(cols)), default=0.0) or 1.0
+            self._as_cache = (key, (cols, outer, g_all, ratio_all, scale))
         if ratio is None:
             ratio = ratio_all if ratio_all is not None else _sigma_ratio(rows_h, n)
             if ratio < self.rank_tol:
                 return None, False, None, 0, ratio
-        dot = self._dot
+        qp = _ScaledQP(cols, outer, g_all, h, zl, zu, self._dot, n, scale)
         # Warm start when the last two solves ended on the same working set
         # (tracking a trajectory); random demands use the clipped start.
         warm = self._warm
         if warm is not None and warm[0] == key[1] and warm[2]:
-            z, zstate, solved = _warm_start(cols, outer, h, zl, zu, dot, n, warm[1])
+            z, zstate, solved = _warm_start(qp, warm[1])
             spans = False
         else:
-            z, zstate, spans = _clipped_start(cols, outer, g_all, h, zl, zu, dot, n)
+            z, zstate, spans = _clipped_start(qp)
             solved = None
         iters = 1
         if not spans:
-            z, zstate, spans, more = _lex_active_set(cols, outer, h, zl, zu, dot, n,
-                                                     self._max_iter, z, zstate, solved)
+            z, zstate, spans, more = _lex_active_set(qp, z, zstate, solved, self._max_iter)
             iters += more
         if self.warm_start:
             stable = warm is not None and warm[0] == key[1] and warm[1] == zstate
@@ -904,15 +906,14 @@ class TorqueAllocator:
             tol = _VIOLATION_RTOL * max(max(map(abs, lo)), max(map(abs, hi)), 1e-300)
             if not viol <= tol:
                 raise AllocationError(f"setpoint violates its box by {viol:g}: {x}")
-        t = cyc.t
-        unalloc = [t[r] - _dotk(row, x) for r, row in enumerate(cyc.rows)]
-        res_norm = math.hypot(*unalloc)
+        xi = np.array(x)
+        unalloc = cyc.tau - cyc.A @ xi
+        res_norm = math.hypot(*unalloc.tolist())
         binding = self._binding(cyc, x, state, bind_rtol)
         if status is None:
             status = STATUS_OK if feasible else STATUS_SATURATED
-        return AllocationResult._fast(np.array(x), bool(feasible), np.array(unalloc),
-                                      res_norm, binding, status, float(ratio), int(iters),
-                                      cyc.relaxed, method)
+        return AllocationResult._fast(xi, bool(feasible), unalloc, res_norm, binding,
+                                      status, float(ratio), int(iters), cyc.relaxed, method)
 
     def _binding(self, cyc, x, state, rtol):
         """(index, side, reason) for healthy drives at a bound.
@@ -924,16 +925,19 @@ class TorqueAllocator:
         """
         lo, hi, s, h = cyc.lo, cyc.hi, cyc.sense, cyc.healthy
         rate_lo, rate_hi = cyc.rate_lo, cyc.rate_hi
+        if state is None:
+            # no working set known (reference, hold point): detect from the values
+            state = [0] * len(x)
+            for i, xi in enumerate(x):
+                tol = rtol * (abs(lo[i]) + abs(hi[i]))
+                if lo[i] < hi[i]:
+                    state[i] = -1 if xi <= lo[i] + tol else (1 if xi >= hi[i] - tol else 0)
         out = []
-        for i, xi in enumerate(x):
-            if h is not None and not h[i]:
-                continue
-            st = state[i] if state is not None else 0
-            tol = rtol * (abs(lo[i]) + abs(hi[i]))
-            if lo[i] == hi[i]:            # pinned: report the static side
-                st = cyc.pin_side.get(i, -1)
-            elif not st:
-                st = -1 if xi <= lo[i] + tol else (1 if xi >= hi[i] - tol else 0)
+        for i, st in enumerate(state):
+            if lo[i] == hi[i]:
+                if h is not None and not h[i]:
+                    continue              # failed drive: not a binding constraint
+                st = cyc.pin_side.get(i, -1)   # pinned: report the static side
             if st < 0:
                 reason = "rate" if rate_lo is not None and rate_lo[i] else \
                     ("sign" if s[i] > 0 else "max_torque")
@@ -1044,33 +1048,74 @@ class TorqueAllocator:
         return self._finish(cyc, x, feasible, None, ratio, iters, "cvxpy", bind_rtol=1e-7)
 
 
-def _clipped_start(cols, outer, g_all, h, zl, zu, dot, n):
+class _ScaledQP:
+    """One lexicographic box QP in scaled variables (see ``_active_set``):
+    ``lexmin (||Ah z - h||^2, ||z||^2)`` s.t. ``zl <= z <= zu`` (``zl < zu``).
+
+    ``cols`` are the m columns of ``Ah`` (lists of n floats), ``outer`` their
+    outer products (upper triangles), ``g_all`` the sum of those; ``scale``,
+    ``tol1`` (stage-1 multipliers), ``tol_p`` (step size) are round-off
+    tolerances.
+    """
+
+    __slots__ = ("cols", "outer", "g_all", "h", "zl", "zu", "dot", "n", "m",
+                 "scale", "zscale", "tol1", "tol_p")
+
+    def __init__(self, cols, outer, g_all, h, zl, zu, dot, n, scale):
+        self.cols, self.outer, self.g_all = cols, outer, g_all
+        self.h, self.zl, self.zu, self.dot, self.n = h, zl, zu, dot, n
+        self.m = m = len(cols)
+        self.scale = scale
+        hscale = max(map(abs, h), default=0.0)
+        self.zscale = zscale = max(max(map(abs, zl), default=0.0),
+                                   max(map(abs, zu), default=0.0))
+        self.tol1 = 1e-10 * scale * (hscale + scale * zscale * m) + 1e-300
+        self.tol_p = 1e-12 * (zscale + hscale / scale) + 1e-300
+
+    def demand_left(self, z, state):
+        """d = h - Ah_W z_W: the demand left to the free variables."""
+        d = list(self.h)
+        cols = self.cols
+        for i, st in enumerate(state):
+            if st:
+                _axpy(d, -z[i], cols[i])
+        return d
+
+    def clip(self, z, state, free, zf):
+        """z_F := zf clipped into the box, clipped ones held; True if any."""
+        zl, zu = self.zl, self.zu
+        clipped = False
+        for j, i in enumerate(free):
+            v = zf[j]
+            if v <= zl[i]:
+                z[i], state[i], clipped = zl[i], -1, True
+            elif v >= zu[i]:
+                z[i], state[i], clipped = zu[i], 1, True
+            else:
+                z[i] = v
+        return clipped
+
+
+def _clipped_start(qp):
     """Start point: the unconstrained minimum-norm solution clipped into the box,
     clipped variables held at their bound.  Returns (z, state, spans); if
     nothing was clipped z is already optimal and ``spans`` tells whether
     ``Ah z = h`` holds exactly.
     """
-    m = len(cols)
-    pi = _solve_upper(g_all, h, n) if m >= n else None
+    m, n, dot = qp.m, qp.n, qp.dot
+    free = list(range(m))
+    pi = _solve_upper(qp.g_all, qp.h, n) if m >= n else None
     if pi is not None:
-        zf, spans = [dot(col, pi) for col in cols], True
+        zf, spans = [dot(col, pi) for col in qp.cols], True
     else:
-        pi, zf, spans = _eqp(cols, outer, list(range(m)), h, dot, n)
+        pi, zf, spans = _eqp(qp, free, qp.h)
     z = [0.0] * m
     state = [0] * m
-    clipped = False
-    for i in range(m):
-        v = zf[i]
-        if v <= zl[i]:
-            z[i], state[i], clipped = zl[i], -1, True
-        elif v >= zu[i]:
-            z[i], state[i], clipped = zu[i], 1, True
-        else:
-            z[i] = v
+    clipped = qp.clip(z, state, free, zf)
     return z, state, spans and not clipped
 
 
-def _warm_start(cols, outer, h, zl, zu, dot, n, prev_state):
+def _warm_start(qp, prev_state):
     """Start from the working set of the previous solve (tracking: the active
     set rarely changes from one cycle to the next).
 
@@ -1078,35 +1123,18 @@ def _warm_start(cols, outer, h, zl, zu, dot, n, prev_state):
     what had to be clipped.  Returns (z, state, solved) with ``solved =
     (pi, spans)`` when nothing was clipped (z then solves the sub-problem).
     """
-    m = len(cols)
+    zl, zu = qp.zl, qp.zu
     state = list(prev_state)
-    z = [0.0] * m
-    d = list(h)
-    free = []
-    for i in range(m):
-        st = state[i]
-        if st:
-            z[i] = zl[i] if st < 0 else zu[i]
-            _axpy(d, -z[i], cols[i])
-        else:
-            free.append(i)
-    pi, zf, spans = _eqp(cols, outer, free, d, dot, n)
-    clipped = False
-    for j, i in enumerate(free):
-        v = zf[j]
-        if v <= zl[i]:
-            z[i], state[i], clipped = zl[i], -1, True
-        elif v >= zu[i]:
-            z[i], state[i], clipped = zu[i], 1, True
-        else:
-            z[i] = v
+    z = [zl[i] if st < 0 else (zu[i] if st > 0 else 0.0) for i, st in enumerate(state)]
+    free = [i for i, st in enumerate(state) if not st]
+    pi, zf, spans = _eqp(qp, free, qp.demand_left(z, state))
+    clipped = qp.clip(z, state, free, zf)
     return z, state, None if clipped else (pi, spans)
 
 
-def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state, solved=None):
-    """Primal active-set method for ``lexmin (||Ah z - h||^2, ||z||^2)``, zl <= z <= zu.
+def _lex_active_set(qp, z, state, solved, max_iter):
+    """Primal active-set method for the lexicographic box QP ``qp``.
 
-    ``cols`` are the columns of ``Ah`` (m lists of n floats), ``zl < zu``.
     Working set = variables held at a bound (``state`` -1 lower / +1 upper).
     For a working set the free variables solve the equality sub-problem of
     :func:`_eqp` (exact ``Ah z = h`` when the free columns span R^n, else
@@ -1119,18 +1147,10 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state, solved=N
     already solves the sub-problem of that working set (go straight to the
     multiplier test).  Returns (z, state, spans, number of sub-problems solved).
     """
-    m = len(cols)
-    scale = max(map(abs, itertools.chain.from_iterable(cols)), default=0.0) or 1.0
-    hscale = max(map(abs, h), default=0.0)
-    zscale = max(max(map(abs, zl), default=0.0), max(map(abs, zu), default=0.0))
-    tol1 = 1e-10 * scale * (hscale + scale * zscale * m) + 1e-300
-    tol_p = 1e-12 * (zscale + hscale / scale) + 1e-300
+    cols, h, zl, zu, dot, m = qp.cols, qp.h, qp.zl, qp.zu, qp.dot, qp.m
+    tol1, tol_p, zscale, scale = qp.tol1, qp.tol_p, qp.zscale, qp.scale
     z, state = list(z), list(state)
-    # d = h - Ah_W z_W, the demand left to the free variables (kept up to date)
-    d = list(h)
-    for i in range(m):
-        if state[i]:
-            _axpy(d, -z[i], cols[i])
+    d = qp.demand_left(z, state)      # kept up to date as the working set changes
     iters = 0
     spans = False
     pending = solved
@@ -1141,7 +1161,7 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state, solved=N
         else:
             iters += 1
             free = [i for i in range(m) if not state[i]]
-            pi, zf, spans = _eqp(cols, outer, free, d, dot, n)
+            pi, zf, spans = _eqp(qp, free, d)
             # step towards the sub-problem solution; stop at the first bound.
             # Round-off sized moves (|p| <= tol_p) never block: a variable whose
             # sub-problem value sits on its bound stays free there (degenerate
@@ -1177,8 +1197,7 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state, solved=N
         if spans:
             # Ah z = h exactly: stage-1 multipliers vanish, stage 2 decides
             best = -tol2
-            for i in range(m):
-                st = state[i]
+            for i, st in enumerate(state):
                 if st:
                     g2 = st * (dot(cols[i], pi) - z[i])
                     if g2 < best:
@@ -1188,8 +1207,7 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state, solved=N
             for i in range(m):
                 _axpy(e, z[i], cols[i])
             best1, best2, j2 = -tol1, -tol2, -1
-            for i in range(m):
-                st = state[i]
+            for i, st in enumerate(state):
                 if not st:
                     continue
                 g1 = -st * dot(cols[i], e)
@@ -1210,7 +1228,7 @@ def _lex_active_set(cols, outer, h, zl, zu, dot, n, max_iter, z, state, solved=N
     return z, state, spans, iters
 
 
-def _eqp(cols, outer, free, d, dot, n):
+def _eqp(qp, free, d):
     """Equality sub-problem on the free columns ``Ah_F``.
 
     Returns ``(pi, z_F, spans)`` with ``pi = pinv(G) d``, ``G = Ah_F Ah_F^T``,
@@ -1218,10 +1236,12 @@ def _eqp(cols, outer, free, d, dot, n):
     ``Ah_F z_F = d``) and ``spans`` = the free columns span R^n (then
     ``Ah_F z_F = d`` holds exactly).
     """
+    n, dot, cols = qp.n, qp.dot, qp.cols
     f = len(free)
     if f == 0:
         return [0.0] * n, [], False
     if f >= n:
+        outer = qp.outer
         pi = _solve_upper(list(map(sum, zip(*[outer[i] for i in free]))), d, n)
         if pi is not None:
             return pi, [dot(cols[i], pi) for i in free], True
@@ -1266,8 +1286,8 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
     ``demands``: ``"random"`` -- independent demands ``A xi`` with xi uniform
     in the box, a fraction ``infeasible_fraction`` of them pushed 1.5..4x away
     from the domain centre (mostly infeasible); ``"trajectory"`` -- a smooth
-    1 kHz Lissajous path reaching 1.2x the domain half-width (feasible with
-    saturated stretches); or an explicit (n_samples, n) array.
+    1 kHz Lissajous path reaching 0.7x the per-joint half-width of the domain
+    (mostly feasible, with saturated stretches near the corners); or an explicit (n_samples, n) array.
     Solves are timed one by one with ``time.perf_counter_ns``, in blocks of
     ``block`` samples alternating fast path / general active set / cvxpy, so
     machine noise hits all of them alike.  Other keyword arguments go to
@@ -1375,5 +1395,5 @@ def _benchmark_demands(As, lo, hi, n_samples, demands, infeasible_fraction, rng)
         phase = rng.uniform(0, 2 * np.pi, n)
         wave = np.sin(2 * np.pi * freqs[None, :] * t[:, None] + phase[None, :])
         half = np.abs(As) @ (0.5 * (hi - lo))       # half-width of the domain's box
-        return np.einsum("sij,j->si", As, mid) + 1.2 * half * wave
+        return np.einsum("sij,j->si", As, mid) + 0.7 * half * wave
     raise ValueError(f"demands: expected 'random', 'trajectory' or an array, got {demands!r}")
