@@ -388,7 +388,11 @@ def test_slcan_client_through_pty_endpoint(slcan_pair):
         peer.send(msg)
     got = recv_all(client, len(frames))
     assert [(key(m), m.is_remote_frame) for m in got] == [(key(m), m.is_remote_frame) for m in frames]
-    assert endpoint.frames_to_bus == len(frames) and endpoint.frames_from_bus == len(frames)
+    # the endpoint's counters are bumped just after the frame went through: allow it a moment
+    deadline = time.monotonic() + 2
+    while endpoint.frames_from_bus < len(frames) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert (endpoint.frames_to_bus, endpoint.frames_from_bus, endpoint.frames_dropped) == (len(frames), len(frames), 0)
 
 
 def test_slcan_fd_frames(slcan_pair):
