@@ -45,27 +45,45 @@ the static box, ``xi_ref_i = s_i p_i`` (0 for bidirectional or failed drives).
 With the default ``W = I`` the allocator therefore keeps the antagonistic
 (internal, null-space) torque as small as the preload margins allow -- least
 heating, most headroom -- rather than pulling to zero, which unidirectional
-drives cannot reach anyway.  ``rho`` (default 0.1) adds smoothness against
-``xi_prev``; when ``xi_prev`` is omitted it is taken equal to ``xi_ref`` and no
-rate limit applies.
+drives cannot reach anyway.  ``rho`` (default 0.1) adds a mild pull towards
+``xi_prev`` (10 % of the pull towards ``xi_ref`` with ``W = I``): it damps
+null-space chatter without making the result depend much on history; the rate
+limit, not ``rho``, is the hard smoothness guarantee.  When ``xi_prev`` is
+omitted it is taken equal to ``xi_ref`` and no rate limit applies.  There is
+no "equality weight" to tune: the equality is exact whenever attainable
+(lexicographic order), ``torque_weights`` only say which joints keep their
+torque first when saturating.
 
 Algorithms
 ----------
-``solve`` (the per-cycle path) is exact up to floating point:
+``solve`` (the per-cycle path) is exact up to floating point; plain Python
+float arithmetic on lists throughout (numpy costs ~1 µs per call on arrays
+this small):
 
 * ``k_H = n + 1`` healthy drives, ``n <= 3``: closed form of Chang & Tsai,
   ``xi = A+ tau + lambda mu``; the box becomes an interval on the scalar
-  ``lambda``, the objective is quadratic in ``lambda`` -> clamp.  Plain Python
-  float arithmetic (faster than numpy on 3x4 arrays).  If the interval is empty
-  the demand is infeasible and the general path takes over.
+  ``lambda``, the objective is quadratic in ``lambda`` -> clamp.  If the
+  interval is empty the demand is infeasible and the general path takes over.
 * otherwise (and for every infeasible demand): a dense primal active-set method
-  for the box-constrained problem in scaled variables
-  ``z = sqrt(q) (xi - c)`` with the lexicographic objective
-  ``(||A^ z - h||^2, ||z||^2)``.  Each working set gives a closed-form
-  equality-constrained step through an ``n x n`` Gram matrix (minimum-norm
-  least squares when the free columns cannot span ``R^n``); multipliers are
-  pairs (stage-1, stage-2) compared lexicographically.  Finite: the
-  lexicographic objective decreases strictly between working sets.
+  for the box-constrained problem in scaled variables ``z = sqrt(q) (xi - c)``
+  (``q = w^2 + rho``, ``c = (w^2 xi_ref + rho xi_prev) / q``) with the
+  lexicographic objective ``(||Ah z - h||^2, ||z||^2)``.  Each working set
+  gives a closed-form equality-constrained step through an ``n x n`` Gram
+  matrix (minimum-norm least squares when the free columns cannot span
+  ``R^n``); multipliers are pairs (stage 1, stage 2) compared
+  lexicographically -- the M -> infinity limit of the box QP with penalty
+  ``M ||Ah z - h||^2``.  Finite: the objective decreases strictly between
+  working sets; a round-off guard keeps degenerate (vertex) demands from
+  cycling.  Start: the unconstrained solution clipped into the box, or -- when
+  the last two solves ended on the same working set (tracking) -- that working
+  set (typically one sub-problem per cycle).
+* factors that depend on ``A`` only (``A+``, ``mu``, scaled columns, Gram
+  matrix, conditioning) are reused while ``A`` is unchanged (constant
+  structure matrices of geared serial mechanisms); a pose-dependent ``A``
+  simply recomputes them.
+* demands larger than 1e150 are shrunk radially first: far outside the domain
+  this leaves the saturated answer unchanged at float precision and keeps
+  every intermediate finite.
 
 Every result then goes through a verify-and-clip step: values are clipped into
 ``[lo, hi]`` (a clip into a box that lies on one side of zero cannot produce a
@@ -73,13 +91,16 @@ wrong sign); a pre-clip violation larger than round-off raises
 :class:`AllocationError` (a bug, never a tolerance).
 
 ``solve_reference`` solves the same problem with cvxpy (written once with
-``cp.Parameter``; DPP-compliant) and Clarabel: hard problem first; if
-infeasible, stage 1 then stage 2 with ``tau := A xi_stage1``.
+``cp.Parameter``, DPP-compliant, parameters A, tau, xi_ref, xi_prev, lo, hi --
+the healthy mask, senses and rate limits all enter through lo/hi) and
+Clarabel with tight tolerances: the hard problem first; if infeasible, stage 1
+(least residual over the box), then stage 2 with ``tau := A xi_stage1``.
 
 Public API
 ----------
 ``TorqueAllocator(n, k, sense, preload_nm, max_torque_nm, rate_nm_per_s=None,
-period_s=0.001, weights=None, rho=0.1, torque_weights=None, rank_tol=1e-6)``
+period_s=0.001, weights=None, rho=0.1, torque_weights=None, rank_tol=1e-6,
+warm_start=True)``
     ``sense`` (k,) of +1/-1/0; ``preload_nm``, ``max_torque_nm``,
     ``rate_nm_per_s`` scalars or (k,) arrays (rate None or inf = unlimited);
     ``weights`` = diagonal of W (k,); ``torque_weights`` = diagonal of V (n,).
@@ -90,8 +111,10 @@ sense=None, method="auto") -> AllocationResult``
     constructor senses for this call (degraded mode passes 0 for the remaining
     drives); ``method`` = "auto" | "active_set" (skip the closed form).
 
-``TorqueAllocator.solve_reference(...)`` -- same arguments and result type,
-    from the cvxpy model (tests, benchmark; ~ms per call).
+``TorqueAllocator.solve_reference(..., solver="CLARABEL", **solver_opts)`` --
+    same arguments and result type, from the cvxpy model (tests, benchmark;
+    ~1-2 ms per call).  ``TorqueAllocator.reference_problems`` -> the two cvxpy
+    problems (main, residual).
 
 ``TorqueAllocator.box(xi_prev=None, healthy=None, sense=None) -> (lo, hi)``
     the merged per-drive bounds used by ``solve``.
@@ -106,9 +129,10 @@ sense=None, method="auto") -> AllocationResult``
     ``'not_allocatable'`` (fewer than n healthy drives or
     ``sigma_min_ratio < rank_tol``; ``xi`` is then the reference clipped into
     the box -- a safe, sign-correct hold point, the caller goes to safe stop),
-    ``sigma_min_ratio`` = sigma_min / sigma_max of ``A_H``, ``iterations``,
-    ``rate_relaxed`` (indices), ``method`` ('closed_form', 'active_set',
-    'cvxpy', 'none').
+    ``sigma_min_ratio`` = sigma_min / sigma_max of ``A_H`` (accurate to ~1e-8
+    absolute), ``iterations`` (equality sub-problems solved; 1 for the closed
+    form), ``rate_relaxed`` (indices), ``method`` ('closed_form',
+    'active_set', 'cvxpy', 'none').
 
 ``null_space_vector(A, sense=None) -> ndarray`` -- for ``k = n + 1``: the
     unit-2-norm null vector (generalised cross product of the rows); sign chosen
@@ -117,8 +141,9 @@ sense=None, method="auto") -> AllocationResult``
     ``[75, 75, 16] / norm``.
 
 ``benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0,
-n_samples=200, ...) -> dict`` -- fast path vs cvxpy side by side (median/p99
-    µs, max violation, max difference); used by ``hil bench``.
+n_samples=200, demands="random", ...) -> dict`` -- fast path, general active
+    set and cvxpy timed side by side (median/p99 µs), max violation, wrong
+    signs, max difference; used by ``hil bench``.
 
 Errors: bad input (NaN/inf, wrong sizes, negative limits, ...) raises
 ``ValueError`` naming the argument.  Huge but finite demands saturate.
@@ -240,10 +265,6 @@ def _finite_list(value, size, name):
 # ----------------------------------------------------------------------------
 # small dense linear algebra in plain Python (n <= 3)
 # ----------------------------------------------------------------------------
-
-def _det2(a, b, c, d):
-    return a * d - b * c
-
 
 def _det3(m):
     (a, b, c), (d, e, f), (g, h, i) = m

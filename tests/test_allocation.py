@@ -482,3 +482,68 @@ def test_benchmark_smoke():
     assert out["max_violation"] == 0.0
     assert out["wrong_sign_count"] == 0
     assert out["max_rel_diff"] <= RTOL
+
+
+# ------------------------------------------------- warm start and caches
+
+def lissajous(A, lo, hi, steps, amp=0.7, seed=0):
+    rng = np.random.default_rng(seed)
+    n = A.shape[0]
+    t = np.arange(steps) * 1e-3
+    phase = rng.uniform(0, 2 * np.pi, n)
+    wave = np.sin(2 * np.pi * (0.5 + np.arange(n))[None, :] * t[:, None] + phase)
+    return A @ (0.5 * (lo + hi)) + amp * (np.abs(A) @ (0.5 * (hi - lo))) * wave
+
+
+def test_warm_start_tracks_with_one_subproblem_and_same_result():
+    rng = np.random.default_rng(12)
+    A = random_3x6(rng)
+    warm = make(A, [1] * 6, rate_nm_per_s=100.0)
+    cold = make(A, [1] * 6, rate_nm_per_s=100.0, warm_start=False)
+    lo, hi = warm.box()
+    prev = None
+    iters = []
+    taus = lissajous(A, lo, hi, 600)
+    for step, tau in enumerate(taus):
+        rw = warm.solve(tau, A, xi_prev=prev)
+        rc = cold.solve(tau, A, xi_prev=prev)
+        np.testing.assert_allclose(rw.xi, rc.xi, rtol=0, atol=1e-12)
+        assert rw.feasible == rc.feasible and rw.binding == rc.binding
+        if step % 100 == 0:
+            cross_check(warm, A, tau, xi_prev=prev)
+        prev = rw.xi
+        iters.append(rw.iterations)
+    assert np.mean(iters) < 1.5          # iteration count, not time
+
+
+def test_changing_A_invalidates_cached_factors():
+    rng = np.random.default_rng(13)
+    mats = [ARM, ARM * np.array([1.0, 1.1, 0.9]), ARM[:, [1, 0, 2]] * [-1, -1, 1]]
+    al = make(ARM, [1, 1, 1])
+    lo, hi = al.box()
+    for step in range(30):
+        A = mats[step % 3]
+        tau = A @ rng.uniform(lo, hi)
+        fresh = make(ARM, [1, 1, 1])
+        for method in ("auto", "active_set"):
+            r, rf = al.solve(tau, A, method=method), fresh.solve(tau, A, method=method)
+            np.testing.assert_array_equal(r.xi, rf.xi)
+            assert r.sigma_min_ratio == rf.sigma_min_ratio
+        # mutating the caller's array in place must not hit a stale cache
+        B = A.copy()
+        r1 = al.solve(tau, B)
+        B[0, 0] *= 1.5
+        r2 = al.solve(tau, B)
+        np.testing.assert_array_equal(r2.xi, make(ARM, [1, 1, 1]).solve(tau, B).xi)
+        assert r1.method in ("closed_form", "active_set")
+
+
+def test_benchmark_pose_dependent_A_and_trajectory():
+    rng = np.random.default_rng(14)
+    A0 = random_3x6(rng)
+    As = np.array([A0 + 0.2 * np.sin(0.01 * i) for i in range(8)])
+    out = benchmark_allocation(As, [1] * 6, preload_nm=0.05, n_samples=8, demands="trajectory")
+    assert out["k"] == 6 and out["max_violation"] == 0.0 and out["wrong_sign_count"] == 0
+    assert out["max_rel_diff"] <= RTOL
+    with pytest.raises(ValueError, match="demands"):
+        benchmark_allocation(ARM, [1, 1, 1], n_samples=4, demands="sideways")
