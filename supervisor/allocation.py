@@ -1307,8 +1307,9 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
     ``demands``: ``"random"`` -- independent demands ``A xi`` with xi uniform
     in the box, a fraction ``infeasible_fraction`` of them pushed 1.5..4x away
     from the domain centre (mostly infeasible); ``"trajectory"`` -- a smooth
-    1 kHz Lissajous path reaching 0.7x the per-joint half-width of the domain
-    (mostly feasible, with saturated stretches near the corners); or an explicit (n_samples, n) array.
+    1 kHz path: each drive on its own sinusoid inside its box, the resulting
+    torque scaled by 1.15 about the domain centre (mostly feasible, with
+    saturated stretches); or an explicit (n_samples, n) array.
     Solves are timed one by one with ``time.perf_counter_ns``, in blocks of
     ``block`` samples alternating fast path / general active set / cvxpy, so
     machine noise hits all of them alike.  Other keyword arguments go to
@@ -1411,10 +1412,13 @@ def _benchmark_demands(As, lo, hi, n_samples, demands, infeasible_fraction, rng)
             taus[i] = tau
         return taus
     if demands == "trajectory":
+        # every drive on its own sinusoid inside its box -> a feasible demand,
+        # then 15 % larger about the domain centre -> saturated stretches
+        k = As.shape[2]
         t = np.arange(n_samples) * 1e-3
-        freqs = 0.5 + np.arange(n)
-        phase = rng.uniform(0, 2 * np.pi, n)
-        wave = np.sin(2 * np.pi * freqs[None, :] * t[:, None] + phase[None, :])
-        half = np.abs(As) @ (0.5 * (hi - lo))       # half-width of the domain's box
-        return np.einsum("sij,j->si", As, mid) + 0.7 * half * wave
+        freqs = 0.3 + 0.4 * np.arange(k)
+        phase = rng.uniform(0, 2 * np.pi, k)
+        xi = mid + 0.5 * (hi - lo) * np.sin(2 * np.pi * freqs * t[:, None] + phase)
+        centre = np.einsum("sij,j->si", As, mid)
+        return centre + 1.15 * (np.einsum("sij,sj->si", As, xi) - centre)
     raise ValueError(f"demands: expected 'random', 'trajectory' or an array, got {demands!r}")

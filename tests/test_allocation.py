@@ -547,3 +547,16 @@ def test_benchmark_pose_dependent_A_and_trajectory():
     assert out["max_rel_diff"] <= RTOL
     with pytest.raises(ValueError, match="demands"):
         benchmark_allocation(ARM, [1, 1, 1], n_samples=4, demands="sideways")
+
+
+@pytest.mark.parametrize("n,k", [(1, 3), (2, 5), (4, 5), (4, 6)])
+def test_other_sizes_vs_reference(n, k):
+    """The general path is not limited to n <= 3 (no closed form there)."""
+    rng = np.random.default_rng(15 + n * 10 + k)
+    A = rng.normal(size=(n, k)) * 5
+    v = rng.uniform(0.5, 1.5, k)
+    A[:, -1] = -(A[:, :-1] @ v[:-1]) / v[-1]      # a positive null direction
+    al = make(A, [1] * k, preload=0.05)
+    lo, hi = al.box()
+    for tau in random_demands(A, lo, hi, rng, 8):
+        cross_check(al, A, tau)
