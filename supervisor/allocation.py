@@ -445,6 +445,13 @@ def _axpy(y, a, x):
         y[r] += a * xr
 
 
+def _axpy3(y, a, x):
+    """:func:`_axpy` unrolled for length 3 (the parallel-manipulator case)."""
+    y[0] += a * x[0]
+    y[1] += a * x[1]
+    y[2] += a * x[2]
+
+
 def _outer_fn(n):
     """col -> upper triangle (row major) of ``col col^T`` (unrolled for n <= 3)."""
     if n == 1:
@@ -1079,12 +1086,13 @@ class _ScaledQP:
     tolerances.
     """
 
-    __slots__ = ("cols", "outer", "g_all", "h", "zl", "zu", "dot", "n", "m",
+    __slots__ = ("cols", "outer", "g_all", "h", "zl", "zu", "dot", "axpy", "n", "m",
                  "scale", "zscale", "tol1", "tol_p")
 
     def __init__(self, cols, outer, g_all, h, zl, zu, dot, n, scale):
         self.cols, self.outer, self.g_all = cols, outer, g_all
         self.h, self.zl, self.zu, self.dot, self.n = h, zl, zu, dot, n
+        self.axpy = _axpy3 if n == 3 else _axpy
         self.m = m = len(cols)
         self.scale = scale
         hscale = max(map(abs, h), default=0.0)
@@ -1096,10 +1104,10 @@ class _ScaledQP:
     def demand_left(self, z, state):
         """d = h - Ah_W z_W: the demand left to the free variables."""
         d = list(self.h)
-        cols = self.cols
+        cols, axpy = self.cols, self.axpy
         for i, st in enumerate(state):
             if st:
-                _axpy(d, -z[i], cols[i])
+                axpy(d, -z[i], cols[i])
         return d
 
     def clip(self, z, state, free, zf):
@@ -1168,7 +1176,7 @@ def _lex_active_set(qp, z, state, solved, max_iter):
     already solves the sub-problem of that working set (go straight to the
     multiplier test).  Returns (z, state, spans, number of sub-problems solved).
     """
-    cols, h, zl, zu, dot, m = qp.cols, qp.h, qp.zl, qp.zu, qp.dot, qp.m
+    cols, h, zl, zu, dot, m, axpy = qp.cols, qp.h, qp.zl, qp.zu, qp.dot, qp.m, qp.axpy
     tol1, tol_p, zscale, scale = qp.tol1, qp.tol_p, qp.zscale, qp.scale
     z, state = list(z), list(state)
     d = qp.demand_left(z, state)      # kept up to date as the working set changes
@@ -1206,7 +1214,7 @@ def _lex_active_set(qp, z, state, solved, max_iter):
                     z[i] += alpha * (zf[j] - z[i])
                 z[ib] = zl[ib] if side < 0 else zu[ib]
                 state[ib] = side
-                _axpy(d, -z[ib], cols[ib])
+                axpy(d, -z[ib], cols[ib])
                 continue
             for j, i in enumerate(free):
                 zj = zf[j]
@@ -1226,7 +1234,7 @@ def _lex_active_set(qp, z, state, solved, max_iter):
         else:
             e = [-x for x in h]
             for i in range(m):
-                _axpy(e, z[i], cols[i])
+                axpy(e, z[i], cols[i])
             best1, best2, j2 = -tol1, -tol2, -1
             for i, st in enumerate(state):
                 if not st:
@@ -1243,7 +1251,7 @@ def _lex_active_set(qp, z, state, solved, max_iter):
         if j < 0:
             break
         state[j] = 0
-        _axpy(d, z[j], cols[j])
+        axpy(d, z[j], cols[j])
     else:
         spans = False      # iteration limit (never observed): let the caller check
     return z, state, spans, iters
