@@ -13,6 +13,7 @@ import sys
 COMMAND_MODULES = [
     "tools.cmd_demo",
     "tools.cmd_run",
+    "tools.cmd_campaign",
     "tools.cmd_bus",
     "tools.cmd_analyze",
     "tools.cmd_enumerate",
