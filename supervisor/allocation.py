@@ -263,7 +263,7 @@ def _finite_list(value, size, name):
 
 
 # ----------------------------------------------------------------------------
-# small dense linear algebra in plain Python (n <= 3)
+# small dense linear algebra in plain Python (unrolled for n <= 3)
 # ----------------------------------------------------------------------------
 
 def _det3(m):
@@ -353,11 +353,9 @@ def _sym_adjugate(g):
 
 
 def _spd_solve(g, d):
-    """Solve ``g x = d`` for a symmetric positive definite nested list.
-
-    Returns None when ``g`` is (numerically) singular: determinant below
-    ``_SINGULAR_RTOL`` times ``(trace/n)^n`` for n <= 3, or a non-positive
-    Cholesky pivot below ``_SINGULAR_RTOL`` times the trace otherwise.
+    """Solve ``g x = d`` for a symmetric positive definite nested list (any n)
+    by Cholesky; None when a pivot falls below ``_SINGULAR_RTOL`` times the
+    trace (numerically singular).
     """
     n = len(g)
     tr = 0.0
@@ -365,11 +363,6 @@ def _spd_solve(g, d):
         tr += g[i][i]
     if not tr > 0.0:
         return None
-    if n <= 3:
-        adj, det = _sym_adjugate(g)
-        if not det > _SINGULAR_RTOL * (tr / n) ** n:
-            return None
-        return [sum(a * b for a, b in zip(row, d)) / det for row in adj]
     L = [[0.0] * n for _ in range(n)]
     for i in range(n):
         for j in range(i + 1):
@@ -390,10 +383,11 @@ def _spd_solve(g, d):
 
 
 def _solve_upper(u, d, n):
-    """:func:`_spd_solve` for a matrix given by its upper triangle ``u``.
+    """Solve ``G x = d``, G symmetric PSD given by its upper triangle ``u``.
 
-    Unrolled adjugate solves for n <= 3 (the hot path); same singularity
-    test as :func:`_spd_solve`.
+    Unrolled adjugate solves for n <= 3 (the hot path): None when
+    ``det(G) <= _SINGULAR_RTOL (trace/n)^n``; Cholesky (:func:`_spd_solve`)
+    for larger n.
     """
     if n == 3:
         a, b, c, dd, e, f = u
@@ -525,7 +519,15 @@ _NO_PINS = {}
 
 
 class _Cycle:
-    """Per-solve data in plain Python lists (k <= 6: faster than numpy)."""
+    """Per-solve data, in plain Python lists (k <= 6: faster than numpy).
+
+    t, tau: demand (list, array); rows, A: structure matrix (nested list,
+    array), key: its bytes (cache key); lo, hi: merged box; c: target point of
+    the secondary objective; rate_lo/rate_hi: bound came from the rate window
+    (None without rate limit); relaxed, pin_side: drives pinned because the
+    rate window missed the static box, and on which side; healthy: list of
+    bools or None (all healthy); cols: healthy indices; sense: list.
+    """
 
     __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
                  "pin_side", "healthy", "sense", "cols", "key", "tau", "A")
