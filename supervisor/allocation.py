@@ -670,6 +670,7 @@ class TorqueAllocator:
     def _setup(self, tau, A, healthy, xi_prev, xi_ref, sense):
         """Validate the per-cycle inputs and merge every bound into [lo, hi]."""
         n, k = self.n, self.k
+        tau = np.asarray(tau, dtype=float)
         t = _finite_list(tau, n, "tau_des")
         A = np.asarray(A, dtype=float)
         if A.shape != (n, k):
@@ -682,7 +683,7 @@ class TorqueAllocator:
         h = self._check_healthy(healthy)
         cyc = _Cycle()
         cyc.t = t
-        cyc.tau = np.array(t)
+        cyc.tau = tau
         cyc.A = A
         cyc.rows = rows
         cyc.key = A.tobytes()
