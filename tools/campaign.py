@@ -33,6 +33,7 @@ import itertools
 import json
 import os
 import signal
+import socket
 import sys
 import time
 from collections import Counter
@@ -52,6 +53,7 @@ SWEEP_AXES = ("fault_time_s", "drive", "fault_kind", "seed")
 FAULT_AXES = {"fault_time_s": "at_s", "drive": "target", "fault_kind": "kind"}
 # Which scenario key an axis writes, to name the axis in a validation error.
 AXIS_OF_KEY = {"faults[0].at_s": "fault_time_s", "faults[0].target": "drive", "faults[0].kind": "fault_kind", "noise.seed": "seed"}
+DASK_CONNECT_TIMEOUT_S = 10
 RESULTS_JSONL, RESULTS_CSV, RESULTS_JSON = "results.jsonl", "results.csv", "results.json"
 MODES = ("REDUNDANT", "DEGRADED", "SAFE_STOP")
 CSV_FIELDS = [
@@ -241,7 +243,8 @@ def _check_unique(variants: list[Variant], where: Path) -> None:
 def run_variant(variant: Variant) -> dict:
     """Parse and run one variant; the results-file entry. Runs in a worker process."""
     t0 = time.perf_counter()
-    entry = {"run_id": variant.run_id, "name": variant.name, "source": variant.source, "params": variant.params}
+    entry = {"run_id": variant.run_id, "name": variant.name, "source": variant.source, "params": variant.params,
+             "worker": f"{socket.gethostname()}:{os.getpid()}"}  # fmt: skip
     try:
         result = run_scenario(parse_scenario(variant.data, Path(variant.path))).as_dict()
         entry.update(passed=bool(result["passed"]), error=None, result=result)
@@ -335,7 +338,7 @@ def _run_dask(variants: list[Variant], address: str):
     except ImportError:
         raise CampaignError("--scheduler needs dask.distributed: pip install 'redundant-hil[dist]'") from None
     try:
-        client = Client(address, timeout=10)
+        client = Client(address, timeout=DASK_CONNECT_TIMEOUT_S)
     except (OSError, TimeoutError) as exc:
         raise CampaignError(f"--scheduler {address}: cannot connect: {exc}") from None
     futures = [client.submit(run_variant, v, key=f"hil-campaign-{v.run_id}", pure=False) for v in variants]
