@@ -79,7 +79,7 @@ def test_folder_expands_to_every_toml_with_stable_ids(tmp_path):
     variants = expand(tmp_path)
     assert [v.name for v in variants] == ["short", "short_m2"]
     assert [v.params["drive"] for v in variants] == ["m1", "m2"]
-    assert variants[0].params == {"fault_time_s": "0.4", "drive": "m1", "fault_kind": "torque_loss", "seed": 0}
+    assert variants[0].params == {"fault_time_s": 0.4, "drive": "m1", "fault_kind": "torque_loss", "seed": 0}
     assert [v.run_id for v in expand(tmp_path)] == [v.run_id for v in variants]  # stable
     assert len({v.run_id for v in variants}) == 2
     write(tmp_path / "a.toml", SHORT_BASE.replace("at_s = 0.4", "at_s = 0.45"))

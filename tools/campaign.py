@@ -124,12 +124,15 @@ def _read_toml(path: Path, what: str) -> dict:
 
 
 def _describe(sc) -> dict:
-    """Campaign parameters of a parsed scenario: its faults and noise seed."""
-    faults = [f for f in sc.faults]
+    """Campaign parameters of a parsed scenario: its fault (several joined by "+") and noise seed."""
+    faults = sc.faults
+    if len(faults) == 1:
+        f = faults[0]
+        return {"fault_time_s": f.at_s, "drive": f.target, "fault_kind": f.kind, "seed": sc.sensors.seed}
     return {
-        "fault_time_s": "+".join(f"{f.at_s:g}" for f in faults) if faults else "",
-        "drive": "+".join(f.target for f in faults) if faults else "-",
-        "fault_kind": "+".join(f.kind for f in faults) if faults else "none",
+        "fault_time_s": "+".join(f"{f.at_s:g}" for f in faults),
+        "drive": "+".join(f.target for f in faults) or "-",
+        "fault_kind": "+".join(f.kind for f in faults) or "none",
         "seed": sc.sensors.seed,
     }
 
@@ -397,11 +400,11 @@ def run_campaign(
                 bar.set_postfix(failed=sum(1 for e in entries.values() if not e["passed"]))
     except KeyboardInterrupt:
         interrupted = True
-    finally:
+    finally:  # also when a worker died (BrokenProcessPool) or the cluster went away: keep the outputs
         bar.close()
         results_file.close()
-    result = CampaignResult(out, variants, entries, ran, skipped, interrupted)
-    write_outputs(result)
+        result = CampaignResult(out, variants, entries, ran, skipped, interrupted)
+        write_outputs(result)
     return result
 
 

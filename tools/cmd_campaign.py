@@ -18,7 +18,7 @@ from .campaign import CampaignError, csv_row, expand, run_campaign, summary_rows
 def register(sub) -> None:
     p = sub.add_parser("campaign", help="many scenarios or a parameter sweep, resumable, on a process pool or a Dask cluster")
     p.add_argument("source", metavar="DIR_OR_SWEEP", help="a folder of scenario .toml files, or a sweep .toml file (base + [sweep] axes)")
-    p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: the number of CPUs)")
+    p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: the number of CPUs; with --scheduler the cluster decides)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster, e.g. tcp://127.0.0.1:8786")
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./campaign-NAME); a rerun resumes from it")
     p.add_argument("--max-runs", type=int, metavar="N", help="run at most N of the pending runs, then stop (resume later)")
