@@ -89,11 +89,15 @@ def twin1() -> Mechanism:
     # Eq. (1): phi_i = -(Nf / N_i) theta, Nf = 60, N1 = N2 = 20; null vector [N1, -N2]
     # so D1 pushes clockwise (+) and D2 counter-clockwise (-).
     a = ((-3.0, -3.0),)
+    # A 3:1 reduction reflects little stiffness to the follower, so the meshes are
+    # stiffer than the servo template (50 N m/rad) to keep the mesh mode (~50 Hz)
+    # well above the tracking bandwidth.
+    lines = tuple(replace(line, stiffness_nm_per_rad=50.0, damping_nms_per_rad=_mesh_damping(50.0, line.rotor_inertia_kgm2)) for line in _lines([1, -1]))
     return Mechanism(
         name="twin1",
         transmission=LinearTransmission(a),
         body=DiagonalInertia((0.01,)),
-        lines=_lines([1, -1]),
+        lines=lines,
         joint_names=("follower",),
         substep_s=1.0e-4,
         source="Chang & Tsai, Fig. 1 and eq. (1)-(3); Nf = 60, N1 = N2 = 20",

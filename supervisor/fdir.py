@@ -29,15 +29,16 @@ import numpy as np
 @dataclass(frozen=True)
 class FdirConfig:
     silent_cycles: int = 3
-    torque_stuck_threshold_nm: float = 0.02
+    torque_stuck_threshold_nm: float = 0.0005  # 5 quanta of 0x6077 (per mille of a 0.1 N m rating)
     torque_stuck_cycles: int = 3
     frozen_cycles: int = 6
     frozen_counts: float = 30.0
     observer_gain_per_s: float = 100.0
     torque_residual_threshold: float = 0.25  # relative: |r| / |A| per unit line torque, see TorqueResidual
-    torque_residual_floor_nm: float = 0.3  # joint N m, absolute floor of the detection threshold
+    torque_residual_floor_nm: float = 0.15  # joint N m, absolute floor of the detection threshold
     torque_cycles: int = 8
     fit_tolerance: float = 0.35  # max relative misfit of r to one column
+    min_conditioning: float = 0.1  # sigma_min / sigma_max of A_H below which degraded tracking is refused
 
 
 @dataclass(frozen=True)
@@ -72,12 +73,15 @@ class TorqueLagModel:
         self.alpha = 1.0 - math.exp(-2.0 * math.pi * bandwidth_hz * period_s)
         self.expected = np.zeros(k)
         self.applied = np.zeros(k)  # command made effective at the last SYNC
+        self.history = [np.zeros(k), np.zeros(k)]  # TPDO values expected now and one SYNC ago
 
-    def sync(self) -> np.ndarray:
-        """Advance to a new SYNC: returns the torque expected in this SYNC's TPDO."""
+    def sync(self) -> tuple[np.ndarray, np.ndarray]:
+        """Advance to a new SYNC: the torque expected in this SYNC's TPDO and in the
+        previous one (a TPDO that arrives one period late must not look stuck)."""
         previous = self.expected.copy()
         self.expected = self.expected + self.alpha * (self.applied - self.expected)
-        return previous
+        self.history = [previous, self.history[0]]
+        return self.history[0], self.history[1]
 
     def command(self, xi_nm: np.ndarray) -> None:
         self.applied = xi_nm.copy()

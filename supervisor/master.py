@@ -51,6 +51,7 @@ class DriveLink:
     booted: bool = False
     last_tpdo: pdo.Tpdo1 | None = None
     tpdo_cycle: int = -1  # cycle in which the last TPDO arrived
+    tpdos_this_cycle: int = 0  # > 1: late frames caught up (the bus delayed them)
     heartbeat_time_s: float | None = None
     nmt_state: int | None = None
     emcy: list[cia301.Emcy] = field(default_factory=list)
@@ -93,6 +94,7 @@ class CanopenMaster:
             link = self.links[nid]
             try:
                 link.last_tpdo = pdo.decode_tpdo1(msg.data)
+                link.tpdos_this_cycle = link.tpdos_this_cycle + 1 if link.tpdo_cycle == self.cycle else 1
                 link.tpdo_cycle = self.cycle
             except cia301.FrameError:
                 link.bad_frames += 1
@@ -265,9 +267,21 @@ class CanopenMaster:
         self.pump()
         self.drain()
 
+    def wait_for_tpdos(self, node_ids: Sequence[int], timeout_s: float) -> bool:
+        """Receive until every node in ``node_ids`` has sent its TPDO of the current cycle
+        or the wall-clock ``timeout_s`` passes (across processes: there is no pump).
+        Returns True when all arrived; frames that came before them are dispatched too."""
+        nodes = tuple(node_ids)
+        return self._wait_for(lambda: all(self.links[n].tpdo_cycle == self.cycle for n in nodes), timeout_s)
+
     def fresh(self, nid: int) -> bool:
         """True when the drive's TPDO of the current cycle arrived."""
         return self.links[nid].tpdo_cycle == self.cycle
+
+    def late_frames(self, nid: int) -> bool:
+        """True when more than one TPDO of the drive arrived in this cycle (some were late)."""
+        link = self.links[nid]
+        return link.tpdo_cycle == self.cycle and link.tpdos_this_cycle > 1
 
     def send_targets(self, targets: Sequence[tuple[int, int, float]]) -> None:
         """RPDO1 per drive: (node_id, controlword, target torque in N m)."""

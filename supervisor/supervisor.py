@@ -74,6 +74,8 @@ class Supervisor:
         self.counts_per_rad = model.array("encoder_counts_per_rev") / (2 * math.pi)
         self.half_gap = model.array("clearance_rad") / 2
         self.stiffness = model.array("stiffness_nm_per_rad")
+        self.viscous = model.array("viscous_friction_nms_per_rad")
+        self.coulomb = model.array("coulomb_friction_nm")
         self.allocator = TorqueAllocator(
             n=self.n, k=self.k, sense=self.sense, preload_nm=config.preload_margin_nm, max_torque_nm=self.max_torque,
             period_s=config.period_s,
@@ -116,6 +118,7 @@ class Supervisor:
         self._started = False
         self._q_measured = np.zeros(self.n)
         self._q_measured_s: float | None = None
+        self._gap_before = False
 
     # -- boot --------------------------------------------------------------------
     def boot(self) -> None:
@@ -155,6 +158,13 @@ class Supervisor:
                 self.device_faults.setdefault(i, f"statusword 0x{tp.statusword:04X} ({state.value})")
         return fresh
 
+    def _mesh_torque_estimate(self, a: np.ndarray) -> np.ndarray:
+        """Torque each healthy line hands to its mesh: reported motor torque less the
+        model's motor friction (Coulomb smoothed over 0.05 rad/s)."""
+        phid = a.T @ self.qd
+        friction = self.viscous * phid + self.coulomb * np.tanh(phid / 0.05)
+        return np.where(self.healthy, self.torque_actual - friction, 0.0)
+
     def _deflection_estimate(self) -> np.ndarray:
         """Expected mesh deflection from the reported torque (static mesh model)."""
         xi = self.torque_actual
@@ -181,10 +191,10 @@ class Supervisor:
             if self.healthy[i]:
                 found.append(Detection(i, "drive_fault", cycle, why))
         fd = self.config.fdir
-        expected = self.lag.sync()
+        expected, expected_before = self.lag.sync()
         live = self.healthy & fresh
         # Torque stuck: the drive's own torque actual departs from the lagged command.
-        err = np.abs(self.torque_actual - expected)
+        err = np.minimum(np.abs(self.torque_actual - expected), np.abs(self.torque_actual - expected_before))
         self.stuck_count = np.where(live & (err > fd.torque_stuck_threshold_nm), self.stuck_count + 1, np.where(live, 0, self.stuck_count))
         for i in np.flatnonzero(self.stuck_count >= fd.torque_stuck_cycles):
             found.append(Detection(int(i), "torque_stuck", cycle, f"torque actual off the command by {err[i]:.4f} N m"))
@@ -257,8 +267,12 @@ class Supervisor:
         self.observer.reset()
         remaining = int(self.healthy.sum())
         a_h = self.model.structure_matrix(self.q)[:, self.healthy]
-        if remaining < self.n or np.linalg.matrix_rank(a_h) < self.n:
-            self._enter_safe_stop(det)
+        sv = np.linalg.svd(a_h, compute_uv=False) if remaining >= self.n else np.zeros(1)
+        conditioning = float(sv[-1] / sv[0]) if remaining >= self.n and sv[0] > 0 else 0.0
+        if remaining < self.n or conditioning < self.config.fdir.min_conditioning:
+            # Too few lines, or a near-singular remainder: through backlash its joint
+            # estimate and torques are too weak to track with; stop under control.
+            self._enter_safe_stop(Detection(det.line, det.kind, det.cycle, f"{det.detail}; remaining lines: sigma_min/sigma_max = {conditioning:.3f}"))
             return
         if remaining == self.n:
             # No antagonism left: the remaining drives must push both ways.
@@ -291,22 +305,29 @@ class Supervisor:
         cfg = self.config
         self.t_s = self.master.cycle * cfg.period_s
         fresh = self._measure()
+        # A measurement gap: several drives silent at once, or frames that arrive late in a
+        # bunch (bus delay) -- the timing of these samples cannot be trusted.
+        gap = (self.healthy & ~fresh).sum() >= 2 or any(self.master.late_frames(nid) for nid in self.nodes)
+        if gap or self._gap_before:
+            self.observer.reset()  # a measurement gap (bus fault): restart the momentum balance
         for det in self._detect(fresh):
             if self.mode != SAFE_STOP:
                 self._fail(det)
         q_new = self._estimate_q(self.healthy & fresh)
         if q_new is not None:
-            if self._q_measured_s is not None:
-                # Differentiate against the last *measured* q, not an extrapolation.
+            if self._q_measured_s is not None and not self._gap_before:
+                # Differentiate against the last *measured* q, not an extrapolation; skip the
+                # first sample after a gap (a late frame is older than its arrival time).
                 qd_raw = (q_new - self._q_measured) / (self.t_s - self._q_measured_s)
                 self.qd = 0.7 * self.qd + 0.3 * qd_raw
             self._q_measured, self._q_measured_s = q_new, self.t_s
             self.q = q_new
         else:
             self.q = self.q + self.qd * cfg.period_s
+        self._gap_before = gap
         m = self.model.reflected_mass_matrix(self.q)
         a = self.model.structure_matrix(self.q)
-        r = self.observer.update(m, self.qd, a @ np.where(self.healthy, self.torque_actual, 0.0), self.model.bias_nm(self.q, self.qd))
+        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a), self.model.bias_nm(self.q, self.qd))
         for det in self._detect_torque_loss(r):
             if self.mode != SAFE_STOP:
                 self._fail(det)

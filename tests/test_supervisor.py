@@ -88,3 +88,22 @@ def test_hil_run_json_and_exit_codes(tmp_path):
     bad.write_text("mechanism = 3\n")
     out = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(bad)], capture_output=True, text=True)
     assert out.returncode == 2 and "mechanism = 3" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_hil_allocate_reports_setpoints_saturation_and_failures():
+    from tools.cmd_allocate import allocate
+
+    ok = allocate("arm2", "2,0.5", [], None, 0.02)
+    xi = list(ok["xi_nm"].values())
+    assert ok["feasible"] and all(v >= 0.02 - 1e-12 for v in xi)
+    assert abs(ok["allocated_tau_nm"][0] - 2.0) < 1e-9 and abs(ok["allocated_tau_nm"][1] - 0.5) < 1e-9
+    huge = allocate("arm2", "200,0.5", [], None, 0.02)
+    assert not huge["feasible"] and huge["unallocated_nm"][0] > 100
+    assert all(v >= 0.02 - 1e-12 for v in huge["xi_nm"].values())  # saturated, never a wrong sign
+    assert any(b["line"] == "m1" and b["side"] == "upper" for b in huge["binding"])
+    degraded = allocate("arm2", "2,0.5", ["m2"], None, 0.02)
+    assert degraded["xi_nm"]["m2"] == 0.0 and degraded["feasible"]
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "allocate", "arm2", "--tau", "nan,1"], capture_output=True, text=True)
+    assert out.returncode == 2 and "tau" in out.stderr and "Traceback" not in out.stderr
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "allocate", "arm2", "--tau", "1,2,3"], capture_output=True, text=True)
+    assert out.returncode == 2 and "expected 2" in out.stderr

@@ -13,8 +13,11 @@ import sys
 COMMAND_MODULES = [
     "tools.cmd_demo",
     "tools.cmd_run",
+    "tools.cmd_allocate",
     "tools.cmd_campaign",
     "tools.cmd_bus",
+    "tools.cmd_rig",
+    "tools.cmd_supervisor",
     "tools.cmd_analyze",
     "tools.cmd_enumerate",
     "tools.cmd_export",
