@@ -18,14 +18,24 @@ mesh mode, which the built-in step keeps below 0.1. Velocity-dependent terms
 (damping, friction, Coriolis) are evaluated with the latest velocity. It is
 deterministic: pure float arithmetic in a fixed order, no adaptive steps, no
 random numbers (sensor noise lives in plant.sensors with its own seed).
+
+Two implementations of :meth:`Plant.step`: this numpy code is the reference and
+covers every mechanism; ``plant.kernel`` is a numba-compiled copy of the same
+scheme for constant-A transmissions with a diagonal or planar-2R body, picked
+automatically (``Plant(..., kernel="reference")`` or the environment variable
+``HIL_PLANT_KERNEL=reference`` forces the reference).
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from mechanism import Mechanism
+from mechanism import DiagonalInertia, LinearTransmission, Mechanism, Planar2R
+
+# "reference" forces the numpy path everywhere; anything else (or unset) = automatic.
+KERNEL_ENV = "HIL_PLANT_KERNEL"
 
 
 @dataclass
@@ -60,7 +70,9 @@ class Plant:
     Outputs: the state (q, phi, velocities), mesh torques and contact statistics.
     """
 
-    def __init__(self, mechanism: Mechanism, substep_s: float | None = None):
+    def __init__(self, mechanism: Mechanism, substep_s: float | None = None, kernel: str | None = None):
+        """``kernel``: None = automatic (compiled when the mechanism is covered, unless
+        $HIL_PLANT_KERNEL=reference), "reference" = numpy, "numba" = compiled or an error."""
         self.mechanism = mechanism
         self.substep_s = float(substep_s or mechanism.substep_s)
         m = mechanism
@@ -75,6 +87,8 @@ class Plant:
         # enough that its slope F_c / w_eps stays explicit-stable at this step.
         self._coulomb_vel = np.maximum(1e-3, 4.0 * self._coulomb * self.substep_s * self._inv_rotor)
         self._zero_k = np.zeros(self.k)
+        self._fast = _fast_path(self, kernel)
+        self.kernel = "reference" if self._fast is None else "numba"
 
     # -- state -----------------------------------------------------------------
     def initial_state(self, q0=None, xi_preload_nm=None) -> PlantState:
@@ -127,6 +141,23 @@ class Plant:
 
     def step(self, state: PlantState, xi_nm, tau_ext_nm=None, n_substeps: int = 1) -> PlantState:
         """Advance ``n_substeps`` fixed steps with constant inputs (in place; returns state)."""
+        if self._fast is not None:
+            return self._fast.step(state, np.asarray(xi_nm, dtype=np.float64).reshape(1, self.k), tau_ext_nm, n_substeps)
+        return self._step_reference(state, xi_nm, tau_ext_nm, n_substeps)
+
+    def step_period(self, state: PlantState, xi_per_substep_nm, tau_ext_nm=None) -> PlantState:
+        """One sub-step per row of ``xi_per_substep_nm`` (shape (n_substeps, k)): the motor
+        torques change every sub-step (the drives' torque loops), the load does not."""
+        xi_rows = np.asarray(xi_per_substep_nm, dtype=np.float64)
+        if xi_rows.ndim != 2 or xi_rows.shape[1] != self.k:
+            raise ValueError(f"xi_per_substep_nm: expected shape (n_substeps, {self.k}), got {xi_rows.shape}")
+        if self._fast is not None:
+            return self._fast.step(state, xi_rows, tau_ext_nm, xi_rows.shape[0])
+        for xi in xi_rows:
+            self._step_reference(state, xi, tau_ext_nm, 1)
+        return state
+
+    def _step_reference(self, state: PlantState, xi_nm, tau_ext_nm=None, n_substeps: int = 1) -> PlantState:
         xi = np.asarray(xi_nm, dtype=float)
         tau_ext = np.zeros(self.n) if tau_ext_nm is None else np.asarray(tau_ext_nm, dtype=float)
         dt = self.substep_s
@@ -174,3 +205,87 @@ class Plant:
         if tau_ext_nm is not None:
             potential -= float(np.dot(tau_ext_nm, state.q))
         return float(kinetic + potential)
+
+
+# -- compiled fast path ----------------------------------------------------------
+def kernel_covers(mechanism: Mechanism) -> bool:
+    """True when plant.kernel implements this mechanism (constant A, diagonal or 2R body)."""
+    return isinstance(mechanism.transmission, LinearTransmission) and isinstance(mechanism.body, (DiagonalInertia, Planar2R))
+
+
+def _fast_path(plant: Plant, kernel: str | None) -> "_FastStep | None":
+    if kernel not in (None, "reference", "numba"):
+        raise ValueError(f"kernel = {kernel!r}: expected None, 'reference' or 'numba'")
+    if kernel == "reference" or (kernel is None and os.environ.get(KERNEL_ENV, "").strip().lower() == "reference"):
+        return None
+    if not kernel_covers(plant.mechanism):
+        if kernel == "numba":
+            raise ValueError(f"kernel='numba': mechanism {plant.mechanism.name!r} is not covered (needs a LinearTransmission "
+                             "and a DiagonalInertia or Planar2R body)")
+        return None
+    return _FastStep(plant)
+
+
+class _FastStep:
+    """Packs a Plant's parameters once, in the fixed dtypes of the single compiled
+    specialization of plant.kernel.integrate_period, and runs it on a PlantState."""
+
+    def __init__(self, plant: Plant):
+        from . import kernel  # imported here: numba's import is not free and only this path needs it
+
+        self._integrate = kernel.integrate_period
+        self.plant = plant
+        mech = plant.mechanism
+        self.a = np.ascontiguousarray(mech.transmission.structure_matrix(np.zeros(plant.n)), dtype=np.float64)
+        line = np.empty((kernel.LINE_ROWS, plant.k))
+        line[kernel.ROW_HALF_GAP] = plant._half_gap
+        line[kernel.ROW_STIFFNESS] = plant._stiffness
+        line[kernel.ROW_DAMPING] = plant._damping
+        line[kernel.ROW_INV_ROTOR] = plant._inv_rotor
+        line[kernel.ROW_VISCOUS] = plant._viscous
+        line[kernel.ROW_COULOMB] = plant._coulomb
+        line[kernel.ROW_COULOMB_VEL] = plant._coulomb_vel
+        self.line = line
+        body = mech.body
+        if isinstance(body, Planar2R):
+            self.body_kind = kernel.BODY_PLANAR_2R
+            self.body_params = np.array([float(getattr(body, name)) for name in kernel.PLANAR_2R_PARAMS])
+        else:
+            self.body_kind = kernel.BODY_DIAGONAL
+            self.body_params = np.array(body.inertia_kgm2, dtype=np.float64)
+        self._zero_n = np.zeros(plant.n)
+
+    def step(self, state: PlantState, xi_rows: np.ndarray, tau_ext_nm, n_substeps: int) -> PlantState:
+        # Position/velocity/flank/torque arrays are replaced by new ones (as the reference
+        # does: callers may hold the old arrays); the counters are updated in place.
+        f64, i64 = np.float64, np.int64
+        q = np.array(state.q, dtype=f64)
+        qd = np.array(state.qd, dtype=f64)
+        phi = np.array(state.phi, dtype=f64)
+        phid = np.array(state.phid, dtype=f64)
+        mesh = np.array(state.mesh_torque_nm, dtype=f64)
+        side = np.array(state.contact_side, dtype=i64)
+        flank = np.array(state.last_flank, dtype=i64)
+        losses = _inplace(state.contact_losses, i64)
+        regains = _inplace(state.contact_regains, i64)
+        reversals = _inplace(state.mesh_reversals, i64)
+        out_s = _inplace(state.time_out_of_contact_s, f64)
+        tau_ext = self._zero_n if tau_ext_nm is None else np.ascontiguousarray(tau_ext_nm, dtype=f64)
+        if n_substeps > 0:
+            state.t_s = self._integrate(
+                self.a, self.line, self.body_kind, self.body_params, np.ascontiguousarray(xi_rows), tau_ext,
+                float(self.plant.substep_s), int(n_substeps), float(state.t_s),
+                q, qd, phi, phid, mesh, side, flank, losses, regains, reversals, out_s,
+            )  # fmt: skip
+        state.q, state.qd, state.phi, state.phid = q, qd, phi, phid
+        state.mesh_torque_nm, state.contact_side, state.last_flank = mesh, side, flank
+        state.contact_losses, state.contact_regains, state.mesh_reversals = losses, regains, reversals
+        state.time_out_of_contact_s = out_s
+        return state
+
+
+def _inplace(array, dtype) -> np.ndarray:
+    """The array itself when the kernel can update it in place, else a converted copy."""
+    if isinstance(array, np.ndarray) and array.dtype == dtype and array.flags.c_contiguous and array.flags.writeable:
+        return array
+    return np.array(array, dtype=dtype)

@@ -159,15 +159,17 @@ class Rig:
             self.on_cycle()
 
     def _integrate_period(self) -> None:
-        dt = self.plant.substep_s
-        k = len(self.drives)
-        xi = np.empty(k)
+        # A torque loop does not depend on the plant state, so each drive first produces
+        # its torques for every sub-step of the period (one call per drive), then the
+        # plant integrates the whole period in one call (one compiled kernel call on the
+        # fast path) with row s of xi_rows_nm applied during sub-step s.
+        dt_s = self.plant.substep_s
+        xi_rows_nm = np.empty((self.substeps, len(self.drives)))
+        for i, d in enumerate(self.drives):
+            xi_rows_nm[:, i] = d.advance_period(dt_s, self.substeps)
         tau_ext = None if self.config.load is None else np.asarray(self.config.load(self.t_s), float)
-        for _ in range(self.substeps):
-            for i, d in enumerate(self.drives):
-                xi[i] = d.advance(dt)
-            self.plant.step(self.state, xi, tau_ext)
-        self.xi_applied = xi.copy()
+        self.plant.step_period(self.state, xi_rows_nm, tau_ext)
+        self.xi_applied = xi_rows_nm[-1].copy()
         self._update_encoders()
 
     def _update_encoders(self) -> None:
