@@ -482,7 +482,7 @@ def write_outputs(result: CampaignResult) -> None:
 
 
 def summary_rows(result: CampaignResult) -> list[dict]:
-    """Pass/fail counts per (fault kind, drive), in first-seen order."""
+    """Pass/fail counts per (fault kind, drive), by fault kind then drive, in first-seen order."""
     groups: dict[tuple, dict] = {}
     for v in result.variants:
         key = (str(v.params.get("fault_kind", "")), str(v.params.get("drive", "")))
@@ -490,7 +490,9 @@ def summary_rows(result: CampaignResult) -> list[dict]:
         g["runs"] += 1
         e = result.entries.get(v.run_id)
         g["pending" if e is None else "passed" if e["passed"] else "failed"] += 1
-    return list(groups.values())
+    kinds = list(dict.fromkeys(k for k, _ in groups))
+    drives = list(dict.fromkeys(d for _, d in groups))
+    return [groups[key] for key in sorted(groups, key=lambda kd: (kinds.index(kd[0]), drives.index(kd[1])))]
 
 
 def summary_text(result: CampaignResult) -> str:
@@ -503,7 +505,8 @@ def summary_text(result: CampaignResult) -> str:
     lines.append(f"{'total':<{wk}}  {'':<{wd}}  {len(result.variants):>5} {result.passed:>6} {result.failed:>6} {result.pending:>7}")
     failed = [e["name"] for v in result.variants if (e := result.entries.get(v.run_id)) and not e["passed"]]
     if failed:
-        lines.append("failed: " + ", ".join(failed))
+        more = f" and {len(failed) - 10} more (see {RESULTS_CSV})" if len(failed) > 10 else ""
+        lines.append("failed: " + ", ".join(failed[:10]) + more)
     state = "interrupted; " if result.interrupted else ""
     lines.append(f"{state}{result.ran} run(s) now, {result.skipped} already finished; results in {result.out_dir}/ ({RESULTS_CSV}, {RESULTS_JSON}, {RESULTS_JSONL})")
     return "\n".join(lines)
