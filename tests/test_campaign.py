@@ -148,6 +148,7 @@ BAD_SWEEPS = {
     "no_base": ("[sweep]\nseed = [1]\n", ["bad.toml", "base = None"]),
     "base_missing": ('base = "nope.toml"\n[sweep]\nseed = [1]\n', ["nope.toml", "not found", "bad.toml"]),
     "no_sweep": ('base = "short.toml"\n', ["bad.toml", "[sweep]"]),
+    "a_scenario": (SHORT_BASE, ["bad.toml", "a scenario file, not a sweep"]),
     "not_toml": ("base = \n", ["bad.toml", "not valid TOML"]),
 }
 

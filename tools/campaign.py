@@ -15,7 +15,9 @@ from a sweep file::
 
 When any fault axis is given, each run's faults are replaced by one fault
 (``at_s`` = fault_time_s, ``target`` = drive, ``kind`` = fault_kind; an axis left
-out takes its value from the base's first fault). ``seed`` sets ``noise.seed``.
+out takes its value from the base's first fault; the base fault's extra, kind-specific
+parameters are not carried over). ``seed`` sets ``noise.seed``. Errors name the sweep
+file and the axis and value (``sweep.drive = 'm9': ...``).
 
 :func:`run_campaign` runs the pending variants on a local process pool or on a
 Dask cluster and appends every finished run at once to ``results.jsonl`` in the
@@ -166,6 +168,8 @@ def expand_folder(folder: Path) -> list[Variant]:
 def expand_sweep(sweep_path: Path) -> list[Variant]:
     spec = _read_toml(sweep_path, "sweep file")
     unknown = sorted(set(spec) - set(SWEEP_KEYS))
+    if unknown and "base" not in spec and "mechanism" in spec:
+        raise CampaignError(f"{sweep_path}: a scenario file, not a sweep: give its folder, or a sweep file with base = {sweep_path.name!r}")
     if unknown:
         raise CampaignError(f"{sweep_path}: unknown key(s) {unknown}; known: {list(SWEEP_KEYS)}")
     base_rel = spec.get("base")
