@@ -14,6 +14,7 @@ COMMAND_MODULES = [
     "tools.cmd_demo",
     "tools.cmd_run",
     "tools.cmd_allocate",
+    "tools.cmd_campaign",
     "tools.cmd_bus",
     "tools.cmd_analyze",
     "tools.cmd_enumerate",
