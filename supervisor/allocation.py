@@ -428,6 +428,11 @@ def _dot_fn(n):
     return lambda a, b: sum(map(operator.mul, a, b))
 
 
+def _absmax(x):
+    """max |x_i| of a list (0 for an empty one); faster than max(map(abs, x))."""
+    return max(max(x), -min(x)) if x else 0.0
+
+
 def _dotk(a, b):
     """Dot product of two sequences of any (small) length."""
     return sum(map(operator.mul, a, b))
@@ -741,7 +746,7 @@ class TorqueAllocator:
         cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense)
         n = self.n
         t = cyc.t
-        big = max(map(abs, t))
+        big = _absmax(t)
         if big > _TAU_CLAMP:
             # Beyond any physical domain: shrinking the demand radially does not
             # change the saturated answer at float precision (module docstring).
@@ -914,10 +919,10 @@ class TorqueAllocator:
                 zj = z[j]
                 for r in range(n):
                     e[r] += col[r] * zj
-            hscale = max(map(abs, h))
-            size = sum(max(map(abs, col)) * max(abs(zl[j]), abs(zu[j]))
+            hscale = _absmax(h)
+            size = sum(_absmax(col) * max(abs(zl[j]), abs(zu[j]))
                        for j, col in enumerate(cols))
-            feasible = max(map(abs, e)) <= _FEAS_RTOL * (hscale + size) + 1e-300
+            feasible = _absmax(e) <= _FEAS_RTOL * (hscale + size) + 1e-300
         return x, feasible, state, iters, ratio
 
     # ----------------------------------------------------------- result making
@@ -1098,9 +1103,8 @@ class _ScaledQP:
         self.axpy = _axpy3 if n == 3 else _axpy
         self.m = m = len(cols)
         self.scale = scale
-        hscale = max(map(abs, h), default=0.0)
-        self.zscale = zscale = max(max(map(abs, zl), default=0.0),
-                                   max(map(abs, zu), default=0.0))
+        hscale = _absmax(h)
+        self.zscale = zscale = max(_absmax(zl), _absmax(zu))
         self.tol1 = 1e-10 * scale * (hscale + scale * zscale * m) + 1e-300
         self.tol_p = 1e-12 * (zscale + hscale / scale) + 1e-300
 
@@ -1224,7 +1228,7 @@ def _lex_active_set(qp, z, state, solved, max_iter):
                 z[i] = zl[i] if zj < zl[i] else (zu[i] if zj > zu[i] else zj)
         # stationary on this working set: multipliers of the held variables;
         # the gradient must be >= 0 at a lower bound, <= 0 at an upper bound
-        tol2 = 1e-9 * (zscale + scale * max(map(abs, pi))) + 1e-300
+        tol2 = 1e-9 * (zscale + scale * _absmax(pi)) + 1e-300
         j = -1
         if spans:
             # Ah z = h exactly: stage-1 multipliers vanish, stage 2 decides
