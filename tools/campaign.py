@@ -416,7 +416,7 @@ def campaign_throughput(paths_or_variants: Iterable[str | Path | Variant], worke
     """Runs per wall second of the given runs on a local pool of ``workers`` (for `hil bench`).
 
     Accepts scenario files, folders, sweep files or :class:`Variant` s. The pool is
-    started and warmed up (one import per worker) before the clock starts; nothing
+    started and warmed up (a 50 ms run per worker) before the clock starts; nothing
     is written.
     """
     variants: list[Variant] = []
@@ -433,7 +433,7 @@ def campaign_throughput(paths_or_variants: Iterable[str | Path | Variant], worke
     if not variants:
         raise CampaignError("campaign_throughput: no runs given")
     with cf.ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint) as ex:
-        list(ex.map(_warm_up, [0.2] * workers))  # every worker started, project imported
+        list(ex.map(_warm_up, [variants[0]] * workers))  # every worker started and warm
         t0 = time.perf_counter()
         entries = list(ex.map(run_variant, variants))
         elapsed = time.perf_counter() - t0
@@ -443,10 +443,12 @@ def campaign_throughput(paths_or_variants: Iterable[str | Path | Variant], worke
     return len(variants) / elapsed
 
 
-def _warm_up(seconds: float) -> None:
-    from . import scenario  # noqa: F401  (imports the project in the worker)
-
-    time.sleep(seconds)
+def _warm_up(variant: Variant) -> None:
+    """A 50 ms run of ``variant``: imports, JIT caches and first-call costs paid before the clock."""
+    data = copy.deepcopy(variant.data)
+    data.setdefault("timing", {})["duration_s"] = 0.05
+    run_scenario(parse_scenario(data, Path(variant.path)))
+    time.sleep(0.2)  # hold this worker so the next warm-up goes to another one
 
 
 # ---------------------------------------------------------------------------- outputs
