@@ -301,6 +301,27 @@ class Mechanism:
         jm = np.array([line.rotor_inertia_kgm2 for line in self.lines])
         return self.mass_matrix(q) + (a * jm) @ a.T
 
+    def reflected_bias_nm(self, q: np.ndarray, qd: np.ndarray, step: float = 1e-6) -> np.ndarray:
+        """Rigid-limit bias of :meth:`reflected_mass_matrix`: body bias plus the Coriolis
+        terms of the rotor inertia seen through a pose-dependent A(q),
+        c_r = (dM_r/dt) qd - 1/2 d/dq (qd^T M_r qd), by central differences (zero for a
+        linear transmission, whose M_r is constant)."""
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
+        bias = self.bias_nm(q, qd)
+        if isinstance(self.transmission, LinearTransmission):
+            return bias
+        jm = self.array("rotor_inertia_kgm2")
+        c = np.zeros(self.n)
+        for j in range(self.n):
+            dq = np.zeros(self.n)
+            dq[j] = step
+            a_p, a_m = self.structure_matrix(q + dq), self.structure_matrix(q - dq)
+            d_mr = ((a_p * jm) @ a_p.T - (a_m * jm) @ a_m.T) / (2 * step)
+            c += qd[j] * (d_mr @ qd)
+            c[j] -= 0.5 * qd @ d_mr @ qd
+        return bias + c
+
     def array(self, field_name: str) -> np.ndarray:
         """Per-line parameter as an array, e.g. ``mech.array('clearance_rad')``."""
         return np.array([getattr(line, field_name) for line in self.lines], dtype=float)

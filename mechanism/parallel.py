@@ -149,6 +149,12 @@ class ParallelTransmission:
     def platform_radius_m(self) -> float:
         return self.platform_side_m / math.sqrt(3.0)
 
+    @property
+    def conditioning_row_scale(self) -> np.ndarray:
+        """Row scaling that makes A's rows commensurate (N, N, N m / platform radius):
+        used by the supervisor's conditioning check, as in :func:`conditioning`."""
+        return np.array([1.0, 1.0, 1.0 / self.platform_radius_m])
+
     def wrist_offsets_m(self, q) -> np.ndarray:
         """R(psi) p_i: wrist positions relative to the platform centre, (3, 2)."""
         a = self._gamma + q[2]

@@ -103,7 +103,7 @@ class JointTracker:
     def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0) -> np.ndarray:
         """``gain_scale`` s scales the loop to kp s^2, kd s (same damping ratio, s x bandwidth)."""
         accel = qdd_ref + (gain_scale**2 * self.kp) * (q_ref - q) + (gain_scale * self.kd) * (qd_ref - qd)
-        return self.model.reflected_mass_matrix(q) @ accel + self.model.bias_nm(q, qd)
+        return self.model.reflected_mass_matrix(q) @ accel + self.model.reflected_bias_nm(q, qd)
 
     def damping_torque(self, q, qd) -> np.ndarray:
         """Braking torque used during a safe stop: drive the joint velocities to zero."""

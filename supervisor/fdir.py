@@ -29,13 +29,13 @@ import numpy as np
 @dataclass(frozen=True)
 class FdirConfig:
     silent_cycles: int = 3
-    torque_stuck_threshold_nm: float = 0.0005  # 5 quanta of 0x6077 (per mille of a 0.1 N m rating)
+    torque_stuck_quanta: float = 5.0  # threshold in units of 0x6077's resolution (1 per mille of rated torque)
     torque_stuck_cycles: int = 3
     frozen_cycles: int = 6
     frozen_counts: float = 30.0
     observer_gain_per_s: float = 100.0
     torque_residual_threshold: float = 0.25  # relative: |r| / |A| per unit line torque, see TorqueResidual
-    torque_residual_floor_nm: float = 0.15  # joint N m, absolute floor of the detection threshold
+    torque_residual_floor: float = 0.008  # floor of the threshold, as a fraction of sigma_max(A) x mean max drive torque
     torque_cycles: int = 8
     fit_tolerance: float = 0.35  # max relative misfit of r to one column
     min_conditioning: float = 0.1  # sigma_min / sigma_max of A_H below which degraded tracking is refused

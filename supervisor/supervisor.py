@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from mechanism import Mechanism
+from mechanism import LinearTransmission, Mechanism, MechanismError
 from protocol import cia402, units
 
 from .allocation import STATUS_NOT_ALLOCATABLE, TorqueAllocator
@@ -74,6 +74,9 @@ class Supervisor:
         self.counts_per_rad = model.array("encoder_counts_per_rev") / (2 * math.pi)
         self.half_gap = model.array("clearance_rad") / 2
         self.stiffness = model.array("stiffness_nm_per_rad")
+        self._row_scale = np.asarray(getattr(model.transmission, "conditioning_row_scale", np.ones(self.n)), float)
+        self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 3
+        self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
         self.viscous = model.array("viscous_friction_nms_per_rad")
         self.coulomb = model.array("coulomb_friction_nm")
         self.allocator = TorqueAllocator(
@@ -105,7 +108,9 @@ class Supervisor:
         self.prev_counts = np.zeros(self.k, np.int64)
         self.torque_actual = np.zeros(self.k)
         self.xi_cmd = np.zeros(self.k)
-        self.q = np.zeros(self.n)
+        # Start of the trajectory = the pose the machine is homed at: the initial guess of
+        # the (possibly nonlinear) joint estimate.
+        self.q = np.array(config.trajectory.sample(0.0)[0], float)
         self.qd = np.zeros(self.n)
         self.q_ref = np.zeros(self.n)
         self.tau = np.zeros(self.n)
@@ -173,13 +178,30 @@ class Supervisor:
         push = np.where(self.bidirectional, np.tanh(xi / 0.01), self.sense)
         return push * self.half_gap + np.where(self.bidirectional, xi, np.abs(xi) * self.sense) / self.stiffness
 
-    def _estimate_q(self, use: np.ndarray) -> np.ndarray | None:
+    def _estimate_q(self, use: np.ndarray, q_guess: np.ndarray | None = None) -> np.ndarray | None:
+        """Joint estimate from the motor encoders of the lines in ``use``: least squares
+        of h_use(q) = phi - delta (Gauss-Newton; one step is exact for a linear h)."""
         if use.sum() < self.n:
             return None
-        a = self.model.structure_matrix(self.q)[:, use]
-        rhs = (self.phi - self._deflection_estimate())[use]
-        q, *_ = np.linalg.lstsq(a.T, rhs, rcond=None)
+        target = (self.phi - self._deflection_estimate())[use]
+        q = (self.q if q_guess is None else q_guess).copy()
+        try:
+            for _ in range(self._gauss_newton_steps):
+                a = self.model.structure_matrix(q)[:, use]
+                q += np.linalg.lstsq(a.T, target - self.model.phi(q)[use], rcond=None)[0]
+        except MechanismError:
+            return None  # out of the model's reach: no estimate this cycle
         return q
+
+    def conditioning(self, a: np.ndarray, lines: np.ndarray) -> float:
+        """sigma_min / sigma_max of the healthy columns, rows made commensurate and
+        columns normalised: how far the remaining lines are from losing a direction."""
+        if lines.sum() < self.n:
+            return 0.0
+        a_h = a[:, lines] * self._row_scale[:, None]
+        a_h = a_h / np.linalg.norm(a_h, axis=0)
+        s = np.linalg.svd(a_h, compute_uv=False)
+        return float(s[-1] / s[0]) if s[0] > 0 else 0.0
 
     # -- FDIR ------------------------------------------------------------------
     def _detect(self, fresh: np.ndarray) -> list[Detection]:
@@ -195,7 +217,8 @@ class Supervisor:
         live = self.healthy & fresh
         # Torque stuck: the drive's own torque actual departs from the lagged command.
         err = np.minimum(np.abs(self.torque_actual - expected), np.abs(self.torque_actual - expected_before))
-        self.stuck_count = np.where(live & (err > fd.torque_stuck_threshold_nm), self.stuck_count + 1, np.where(live, 0, self.stuck_count))
+        quantum = np.array([self.master.links[nid].rated_torque_nm for nid in self.nodes]) / 1000.0
+        self.stuck_count = np.where(live & (err > fd.torque_stuck_quanta * quantum), self.stuck_count + 1, np.where(live, 0, self.stuck_count))
         for i in np.flatnonzero(self.stuck_count >= fd.torque_stuck_cycles):
             found.append(Detection(int(i), "torque_stuck", cycle, f"torque actual off the command by {err[i]:.4f} N m"))
         # Encoder frozen: counts still while the other lines say it moved.
@@ -203,11 +226,10 @@ class Supervisor:
             for i in np.flatnonzero(live):
                 others = live.copy()
                 others[i] = False
-                q_others = self._estimate_q(others)
+                q_others = self._estimate_q(others, self.q)
                 if q_others is None:
                     continue
-                a = self.model.structure_matrix(q_others)
-                predicted = (a[:, i] @ q_others + self._deflection_estimate()[i]) * self.counts_per_rad[i]
+                predicted = (self.model.phi(q_others)[i] + self._deflection_estimate()[i]) * self.counts_per_rad[i]
                 counts = self.master.links[self.nodes[i]].last_tpdo.position_actual_counts
                 if counts == self.prev_counts[i]:
                     if self.frozen_count[i] == 0:
@@ -231,7 +253,9 @@ class Supervisor:
             return []
         a = self.model.structure_matrix(self.q)
         live = [int(i) for i in np.flatnonzero(self.healthy)]
-        scale = max(fd.torque_residual_floor_nm, fd.torque_residual_threshold * float(np.linalg.norm(a @ self.xi_cmd)))
+        # The floor scales with the machine: joint torque per unit drive torque times drive size.
+        floor = fd.torque_residual_floor * float(np.linalg.norm(a, 2)) * float(np.mean(self.max_torque))
+        scale = max(floor, fd.torque_residual_threshold * float(np.linalg.norm(a @ self.xi_cmd)))
         if float(np.linalg.norm(r)) < scale:
             self.residual_count = 0
             return []
@@ -266,9 +290,7 @@ class Supervisor:
         self.healthy[det.line] = False
         self.observer.reset()
         remaining = int(self.healthy.sum())
-        a_h = self.model.structure_matrix(self.q)[:, self.healthy]
-        sv = np.linalg.svd(a_h, compute_uv=False) if remaining >= self.n else np.zeros(1)
-        conditioning = float(sv[-1] / sv[0]) if remaining >= self.n and sv[0] > 0 else 0.0
+        conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)
         if remaining < self.n or conditioning < self.config.fdir.min_conditioning:
             # Too few lines, or a near-singular remainder: through backlash its joint
             # estimate and torques are too weak to track with; stop under control.
@@ -280,7 +302,9 @@ class Supervisor:
                 if not self.bidirectional[i]:
                     self.bidirectional[i] = True
                     self.master.set_torque_window(self.nodes[i], *self._window_nm(int(i)))
-        self._set_mode(DEGRADED, det.kind, det.line, det.detail)
+        spare = remaining - self.n
+        note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
+        self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
 
     def _enter_safe_stop(self, det: Detection | None, cause: str = "") -> None:
         self.safe_stop_since = self.t_s
@@ -327,7 +351,7 @@ class Supervisor:
         self._gap_before = gap
         m = self.model.reflected_mass_matrix(self.q)
         a = self.model.structure_matrix(self.q)
-        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a), self.model.bias_nm(self.q, self.qd))
+        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a), self.model.reflected_bias_nm(self.q, self.qd))
         for det in self._detect_torque_loss(r):
             if self.mode != SAFE_STOP:
                 self._fail(det)
@@ -360,6 +384,12 @@ class Supervisor:
         self.compute_time_s.append(time.perf_counter() - t0)
 
     def _allocate(self, tau: np.ndarray, a: np.ndarray) -> np.ndarray:
+        if self._pose_dependent and self._started:
+            c = self.conditioning(a, self.healthy)
+            if c < self.config.fdir.min_conditioning:
+                # A force-uncertainty pose (Mao ch. 3): never drive into it blindly.
+                self._enter_safe_stop(None, f"near-singular pose: sigma_min/sigma_max = {c:.3f} at q = {np.round(self.q, 4).tolist()}")
+                return self._safe_stop_torque(a)
         sense = np.where(self.bidirectional, 0, self.sense)
         res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense)
         self.last_allocation = res
