@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from tools.campaign import (
-    CampaignError, Variant, campaign_throughput, expand, load_results, run_campaign, run_variant,
+    CampaignError, Variant, _ResultsFile, campaign_throughput, expand, load_results, run_campaign, run_variant,
 )  # fmt: skip
 from tools.cli import main
 from tools.scenario import SCENARIO_DIR, shipped_scenarios
@@ -189,6 +189,10 @@ def test_crashed_and_torn_entries_are_not_finished(tmp_path):
     path = tmp_path / "results.jsonl"
     path.write_text(json.dumps(entry) + "\n" + json.dumps(good) + "\n" + '{"run_id": "t1", "na')
     assert list(load_results(path)) == ["g1"]  # the crash is rerun, the torn line ignored
+    results = _ResultsFile(path)
+    results.append({**good, "run_id": "g2"})
+    results.close()
+    assert list(load_results(path)) == ["g1", "g2"]  # appended on a fresh line after the torn one
 
 
 # ---------------------------------------------------------------------------- running
