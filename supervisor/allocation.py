@@ -656,8 +656,8 @@ class TorqueAllocator:
 
     def box(self, xi_prev=None, healthy=None, sense=None):
         """Merged per-drive bounds ``(lo, hi)`` used by :meth:`solve`."""
-        cyc = self._setup(np.zeros(self.n), np.zeros((self.n, self.k)), healthy, xi_prev,
-                          None, sense)
+        cyc = _Cycle()
+        self._merge_bounds(cyc, healthy, xi_prev, None, sense)
         return np.array(cyc.lo), np.array(cyc.hi)
 
     def _check_healthy(self, healthy):
@@ -683,15 +683,21 @@ class TorqueAllocator:
         rows = A.tolist()
         if not _all_finite(list(itertools.chain.from_iterable(rows))):
             raise ValueError("A: values must be finite")
-        slo, shi, sref, s = self._static_box(None if sense is None
-                                             else self._check_sense(sense))
-        h = self._check_healthy(healthy)
         cyc = _Cycle()
         cyc.t = t
         cyc.tau = tau
         cyc.A = A
         cyc.rows = rows
         cyc.key = A.tobytes()
+        self._merge_bounds(cyc, healthy, xi_prev, xi_ref, sense)
+        return cyc
+
+    def _merge_bounds(self, cyc, healthy, xi_prev, xi_ref, sense):
+        """Fill ``cyc`` with the box of sign/preload, limits, rate, failures."""
+        k = self.k
+        slo, shi, sref, s = self._static_box(None if sense is None
+                                             else self._check_sense(sense))
+        h = self._check_healthy(healthy)
         cyc.sense = s
         cyc.healthy = h
         cyc.relaxed = ()
@@ -735,7 +741,6 @@ class TorqueAllocator:
             cyc.cols = [i for i in range(k) if h[i]]
             cyc.relaxed = tuple(i for i in cyc.relaxed if h[i])
         cyc.lo, cyc.hi, cyc.c = lo, hi, c
-        return cyc
 
     # ------------------------------------------------------------------ solve
     def solve(self, tau_des, A, healthy=None, xi_prev=None, xi_ref=None, sense=None,
