@@ -20,7 +20,7 @@ import numpy as np
 from mechanism import LinearTransmission, Mechanism, MechanismError
 from protocol import cia402, units
 
-from .allocation import STATUS_NOT_ALLOCATABLE, TorqueAllocator
+from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
 from .fdir import Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, isolate_by_column
 from .master import CanopenMaster
@@ -77,6 +77,8 @@ class Supervisor:
         self._row_scale = np.asarray(getattr(model.transmission, "conditioning_row_scale", np.ones(self.n)), float)
         self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 3
         self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
+        self._pinv: dict[bytes, np.ndarray] = {}  # constant A: pseudo-inverse per line set
+        self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
         self.coulomb = model.array("coulomb_friction_nm")
         self.allocator = TorqueAllocator(
@@ -85,7 +87,8 @@ class Supervisor:
         )  # fmt: skip
         self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s)
         self.healthy = np.ones(self.k, bool)
-        self.bidirectional = self.sense == 0
+        self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
+        self._relaxed = np.zeros(self.k, bool)  # opened for a spare set that lost its sign-feasible domain
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
         self.events: list[ModeEvent] = [ModeEvent(0.0, self.mode, "start", None, None)]
         self.detections: list[Detection] = []
@@ -107,6 +110,7 @@ class Supervisor:
         self.phi = np.zeros(self.k)
         self.prev_counts = np.zeros(self.k, np.int64)
         self.torque_actual = np.zeros(self.k)
+        self._delta = np.zeros(self.k)
         self.xi_cmd = np.zeros(self.k)
         # Start of the trajectory = the pose the machine is homed at: the initial guess of
         # the (possibly nonlinear) joint estimate.
@@ -183,7 +187,14 @@ class Supervisor:
         of h_use(q) = phi - delta (Gauss-Newton; one step is exact for a linear h)."""
         if use.sum() < self.n:
             return None
-        target = (self.phi - self._deflection_estimate())[use]
+        target = (self.phi - self._delta)[use]
+        if not self._pose_dependent:
+            # Constant A: the least-squares solve is one cached pseudo-inverse per line set.
+            key = use.tobytes()
+            pinv = self._pinv.get(key)
+            if pinv is None:
+                pinv = self._pinv[key] = np.linalg.pinv(self.model.structure_matrix()[:, use].T)
+            return pinv @ target
         q = (self.q if q_guess is None else q_guess).copy()
         try:
             for _ in range(self._gauss_newton_steps):
@@ -229,7 +240,7 @@ class Supervisor:
                 q_others = self._estimate_q(others, self.q)
                 if q_others is None:
                     continue
-                predicted = (self.model.phi(q_others)[i] + self._deflection_estimate()[i]) * self.counts_per_rad[i]
+                predicted = (self.model.phi(q_others)[i] + self._delta[i]) * self.counts_per_rad[i]
                 counts = self.master.links[self.nodes[i]].last_tpdo.position_actual_counts
                 if counts == self.prev_counts[i]:
                     if self.frozen_count[i] == 0:
@@ -254,7 +265,8 @@ class Supervisor:
         a = self.model.structure_matrix(self.q)
         live = [int(i) for i in np.flatnonzero(self.healthy)]
         # The floor scales with the machine: joint torque per unit drive torque times drive size.
-        floor = fd.torque_residual_floor * float(np.linalg.norm(a, 2)) * float(np.mean(self.max_torque))
+        a_norm = self._a_norm if not self._pose_dependent else float(np.linalg.norm(a, 2))
+        floor = fd.torque_residual_floor * a_norm * float(np.mean(self.max_torque))
         scale = max(floor, fd.torque_residual_threshold * float(np.linalg.norm(a @ self.xi_cmd)))
         if float(np.linalg.norm(r)) < scale:
             self.residual_count = 0
@@ -329,6 +341,7 @@ class Supervisor:
         cfg = self.config
         self.t_s = self.master.cycle * cfg.period_s
         fresh = self._measure()
+        self._delta = self._deflection_estimate()  # once per cycle, from this cycle's torques
         # A measurement gap: several drives silent at once, or frames that arrive late in a
         # bunch (bus delay) -- the timing of these samples cannot be trusted.
         gap = (self.healthy & ~fresh).sum() >= 2 or any(self.master.late_frames(nid) for nid in self.nodes)
@@ -390,14 +403,35 @@ class Supervisor:
                 # A force-uncertainty pose (Mao ch. 3): never drive into it blindly.
                 self._enter_safe_stop(None, f"near-singular pose: sigma_min/sigma_max = {c:.3f} at q = {np.round(self.q, 4).tolist()}")
                 return self._safe_stop_torque(a)
-        sense = np.where(self.bidirectional, 0, self.sense)
+        # Lines opened only because the spare set could not hold a demand keep preferring
+        # their preload sense: the sign-constrained solve is tried first every cycle.
+        sense = np.where(self.bidirectional & ~self._relaxed, 0, self.sense)
         res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense)
+        if res.status == STATUS_SATURATED and self.mode == DEGRADED and self.healthy.sum() > self.n:
+            # Still redundant, but the remaining unidirectional lines cannot produce this
+            # demand: let them reverse (backlash shows) rather than lose the trajectory.
+            zero = np.zeros(self.k, int)
+            relaxed = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=zero)
+            if relaxed.feasible:
+                self._relax_preload(relaxed)
+                res, sense = relaxed, zero
         self.last_allocation = res
         self.bounds = self.allocator.box(healthy=self.healthy, sense=sense)
         if res.status == STATUS_NOT_ALLOCATABLE:
             self._enter_safe_stop(None, "not allocatable: " + f"sigma_min/sigma_max = {res.sigma_min_ratio:.2e}")
             return self._safe_stop_torque(a)
         return np.asarray(res.xi, float)
+
+    def _relax_preload(self, res) -> None:
+        opening = self.healthy & ~self.bidirectional
+        if not opening.any():
+            return
+        for i in np.flatnonzero(opening):
+            self.bidirectional[i] = True
+            self.master.set_torque_window(self.nodes[i], *self._window_nm(int(i)))
+        self._relaxed |= opening
+        binding = ", ".join(f"line {i + 1} {side} ({why})" for i, side, why in res.binding) or "none"
+        self._set_mode(DEGRADED, "preload relaxed", None, f"the sign-constrained domain of the spare lines no longer holds the demand; torque windows opened on {[self.model.lines[i].name for i in np.flatnonzero(opening)]}; binding: {binding}")
 
     def _safe_stop_torque(self, a: np.ndarray) -> np.ndarray:
         """Brake the joints with whatever lines are healthy (least squares, bidirectional)."""
