@@ -267,12 +267,13 @@ class CanopenMaster:
         self.pump()
         self.drain()
 
-    def wait_for_tpdos(self, node_ids: Sequence[int], timeout_s: float) -> bool:
-        """Receive until every node in ``node_ids`` has sent its TPDO of the current cycle
-        or the wall-clock ``timeout_s`` passes (across processes: there is no pump).
-        Returns True when all arrived; frames that came before them are dispatched too."""
+    def wait_for_tpdos(self, node_ids: Sequence[int], timeout_s: float, at_least: int | None = None) -> bool:
+        """Receive until every node in ``node_ids`` (or ``at_least`` of them) has sent its TPDO
+        of the current cycle, or the wall-clock ``timeout_s`` passes (across processes: there
+        is no pump). Returns True when they arrived; frames that came before are dispatched too."""
         nodes = tuple(node_ids)
-        return self._wait_for(lambda: all(self.links[n].tpdo_cycle == self.cycle for n in nodes), timeout_s)
+        need = len(nodes) if at_least is None else at_least
+        return self._wait_for(lambda: sum(self.links[n].tpdo_cycle == self.cycle for n in nodes) >= need, timeout_s)
 
     def fresh(self, nid: int) -> bool:
         """True when the drive's TPDO of the current cycle arrived."""

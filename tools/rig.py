@@ -7,9 +7,15 @@ bus-level faults (frame loss bursts, delays) are applied to the rig's traffic.
 Time follows SYNC (lockstep): on every SYNC the drives sample and send their
 TPDOs, make the RPDO targets effective, then the plant integrates one period in
 fixed sub-steps with the drives' torque loops advanced per sub-step.
+
+Across processes in lockstep (``defer_sync_output``), the frames a SYNC produces
+go out together once the period is integrated, TPDOs last: a supervisor that has
+every TPDO of the cycle has then also every EMCY and heartbeat of it, as the
+in-process supervisor has after ``pump()``.
 """
 from __future__ import annotations
 
+import copy
 import math
 import random
 import threading
@@ -85,6 +91,8 @@ class Rig:
         self._rng = {id(f): random.Random(f.seed) for f in config.bus_faults}
         self.on_cycle: Callable[[], None] | None = None  # e.g. a logger draining a sniffer bus
         self.lock = threading.Lock()  # for real-time serving from another thread
+        self.defer_sync_output = False  # lockstep across processes (see the module docstring)
+        self._deferred: list[can.Message] | None = None
         self._update_encoders()
         for d in self.drives:
             d.start(0.0)
@@ -100,8 +108,7 @@ class Rig:
         if self._active("loss_burst") is not None:
             self.dropped_frames += 1
             return
-        is_tpdo = 0x180 <= msg.arbitration_id < 0x580 and msg.arbitration_id & 0x7F in self.config.node_ids
-        if is_tpdo:
+        if self._is_tpdo(msg):
             lossy = self._active("random_loss")
             if lossy is not None and self._rng[id(lossy)].random() < lossy.probability:
                 self.dropped_frames += 1
@@ -110,7 +117,21 @@ class Rig:
             if delay is not None:
                 self._held.append((self.cycle + delay.delay_cycles, msg))
                 return
-        self.bus.send(msg)
+        self._emit(msg)
+
+    def _is_tpdo(self, msg: can.Message) -> bool:
+        return 0x180 <= msg.arbitration_id < 0x580 and msg.arbitration_id & 0x7F in self.config.node_ids
+
+    def _emit(self, msg: can.Message) -> None:
+        if self._deferred is not None:
+            self._deferred.append(msg)
+        else:
+            self.bus.send(msg)
+
+    def _flush_deferred(self) -> None:
+        frames, self._deferred = self._deferred, None
+        for m in [m for m in frames if not self._is_tpdo(m)] + [m for m in frames if self._is_tpdo(m)]:
+            self.bus.send(m)
 
     def handle(self, msg: can.Message) -> None:
         lost = self._active("loss_burst") is not None
@@ -142,6 +163,18 @@ class Rig:
 
     # -- physics ---------------------------------------------------------------
     def _on_sync(self, msg: can.Message, deliver: bool = True) -> None:
+        if self.defer_sync_output:
+            self._deferred = []
+            try:
+                self._sync_period(msg, deliver)
+            finally:
+                self._flush_deferred()
+        else:
+            self._sync_period(msg, deliver)
+        if self.on_cycle is not None:
+            self.on_cycle()
+
+    def _sync_period(self, msg: can.Message, deliver: bool) -> None:
         if deliver:
             for d in self.drives:
                 d.on_message(msg, self.t_s)  # TPDOs sampled now; targets become effective
@@ -149,14 +182,12 @@ class Rig:
             due = [m for c, m in self._held if c <= self.cycle]
             self._held = [(c, m) for c, m in self._held if c > self.cycle]
             for m in due:
-                self.bus.send(m)
+                self._emit(m)
         self._integrate_period()
         self.cycle += 1
         self.t_s = self.cycle * self.config.period_s
         for d in self.drives:
             d.tick(self.t_s)
-        if self.on_cycle is not None:
-            self.on_cycle()
 
     def _integrate_period(self) -> None:
         # A torque loop does not depend on the plant state, so each drive first produces
@@ -175,6 +206,13 @@ class Rig:
     def _update_encoders(self) -> None:
         for d, counts in zip(self.drives, self.sensors.motor_counts(self.state)):
             d.set_encoder(int(counts))
+
+    def warm_up(self) -> None:
+        """Run the plant once on a scratch copy of the state (compiles or loads a JIT kernel,
+        fills caches), so that the first SYNC is answered as promptly as the others; the
+        rig's own state is untouched. For a rig serving another process."""
+        scratch = copy.deepcopy(self.state)
+        self.plant.step(scratch, np.zeros(len(self.drives)))
 
     # -- faults ----------------------------------------------------------------
     def inject(self, line: int, kind: str, at_s: float, **params) -> None:

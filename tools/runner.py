@@ -74,10 +74,20 @@ def summary_text(result: RunResult, sc: Scenario) -> str:
         lines.append(f"  t = {ev['t_s']:.3f} s  {ev['mode']}: {ev['cause']}{who}  {ev['detail']}")
     for key, lat in m["detection_latency_s"].items():
         lines.append(f"detection latency {key.removeprefix('detection_')}: {lat * 1e3:.1f} ms")
-    lines.append(f"tracking error (max |q_ref - q|): before fault {m['tracking_error_before_fault_rad'] * 1e3:.2f} mrad, after {m['tracking_error_after_fault_rad'] * 1e3:.2f} mrad")
-    lines.append("contact losses per line:")
-    for mode, per_line in m["contact_losses"].items():
-        lines.append(f"  {mode:<10} " + "  ".join(f"{name}={v}" for name, v in per_line.items()))
+    of = f" of the {m['tracking_error_of']}" if "tracking_error_of" in m else ""
+    lines.append(f"tracking error{of} (max |q_ref - q|): before fault {m['tracking_error_before_fault_rad'] * 1e3:.2f} mrad, after {m['tracking_error_after_fault_rad'] * 1e3:.2f} mrad")
+    if m["contact_losses"] is None:
+        lines.append("contact losses per line: unknown (no plant truth)")
+    else:
+        lines.append("contact losses per line:")
+        for mode, per_line in m["contact_losses"].items():
+            lines.append(f"  {mode:<10} " + "  ".join(f"{name}={v}" for name, v in per_line.items()))
+    t = m.get("timing")
+    if t is not None:
+        ct = t["cycle_time"]
+        lines.append(f"timing ({t['mode']}): {t['cycles']} cycles at {t['achieved_rate_hz']} Hz; cycle time p50/p99/max "
+                     f"{ct['p50_us']}/{ct['p99_us']}/{ct['max_us']} us; overruns {t['overruns']}, skipped slots {t['skipped_slots']}, "
+                     f"cycles with TPDOs missing at the deadline {t['late_tpdo_cycles']}")
     lines.append("criteria:")
     for name, c in result.criteria.items():
         lines.append(f"  [{'PASS' if c['passed'] else 'FAIL'}] {name}: {c['value']} (limit {c['limit']})")

@@ -1,8 +1,15 @@
-"""Scenario files (TOML) and the in-process lockstep run of supervisor + rig.
+"""Scenario files (TOML), the in-process lockstep run of supervisor + rig, and the
+one evaluation of a run against its criteria.
 
 A scenario names the mechanism, the bus, timing, trajectory, loads, noise and
 model errors, faults, and pass criteria. Every error names the file, the key,
 the bad value and what was expected; unknown keys are errors.
+
+The evaluation (``Evaluation`` fed cycle by cycle, then ``evaluate``) is shared by
+the in-process run (fed live from the supervisor and the rig) and the
+cross-process run (fed from the supervisor's record and the rig's report, see
+tools/crossprocess.py). This module imports the rig (drive/, plant dynamics)
+only inside ``build_rig``, so the supervisor side can load scenarios without it.
 """
 from __future__ import annotations
 
@@ -25,8 +32,6 @@ from supervisor.control import Hold, Piecewise, Quintic, Sine
 from supervisor.fdir import FdirConfig
 from supervisor.master import CanopenMaster, MasterConfig
 from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, Supervisor, SupervisorConfig
-
-from .rig import BusFault, Rig, RigConfig
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -368,29 +373,44 @@ def _load_fn(sc: Scenario):
     return lambda t: const + amp * math.sin(w * t)
 
 
-def build(sc: Scenario, channel: str | None = None):
-    """Rig + master + supervisor on an embedded virtual bus (lockstep, one process)."""
-    channel = channel or f"hil-{sc.name}-{next(_channel_counter)}-{time.monotonic_ns()}"
-    rig_bus = can.Bus(interface="virtual", channel=channel, bitrate=sc.bus["bitrate"])
-    sv_bus = can.Bus(interface="virtual", channel=channel, bitrate=sc.bus["bitrate"])
+def build_rig(sc: Scenario, bus: can.BusABC):
+    """The emulated hardware of ``sc`` (drives + plant + its injected faults) on ``bus``."""
+    from .rig import BusFault, Rig, RigConfig  # drive/ and plant/: only the rig side needs them
+
     bus_faults = [BusFault(at_s=f.at_s, kind=f.kind, **f.params) for f in sc.faults if f.target == "bus"]
     if sc.tpdo_loss > 0:
         bus_faults.append(BusFault(at_s=0.0, kind="random_loss", probability=sc.tpdo_loss, seed=sc.sensors.seed))
     rig = Rig(
         RigConfig(mechanism=sc.mechanism, node_ids=sc.node_ids, period_s=sc.period_s, sensors=sc.sensors, q0_rad=sc.q0_rad,
                   load=_load_fn(sc), bus_faults=tuple(bus_faults)),
-        rig_bus,
+        bus,
     )  # fmt: skip
     line_index = {line.name: i for i, line in enumerate(sc.mechanism.lines)}
     for f in sc.faults:
         if f.target != "bus":
             rig.inject(line_index[f.target], f.kind, at_s=f.at_s, **f.params)
-    master = CanopenMaster(sv_bus, MasterConfig(node_ids=sc.node_ids, period_s=sc.period_s), pump=rig.pump)
+    return rig
+
+
+def build_supervisor(sc: Scenario, bus: can.BusABC, pump=None) -> tuple[CanopenMaster, Supervisor]:
+    """Master + supervisor of ``sc`` on ``bus``; ``pump`` runs an in-process rig (lockstep)."""
+    master_config = MasterConfig(node_ids=sc.node_ids, period_s=sc.period_s)
+    master = CanopenMaster(bus, master_config) if pump is None else CanopenMaster(bus, master_config, pump=pump)
     sv = Supervisor(
         master,
         SupervisorConfig(model=sc.model, node_ids=sc.node_ids, trajectory=sc.trajectory, kp_per_s2=sc.kp_per_s2, kd_per_s=sc.kd_per_s,
                          period_s=sc.period_s, preload_margin_nm=sc.preload_margin_nm, fdir=sc.fdir),
     )  # fmt: skip
+    return master, sv
+
+
+def build(sc: Scenario, channel: str | None = None):
+    """Rig + master + supervisor on an embedded virtual bus (lockstep, one process)."""
+    channel = channel or f"hil-{sc.name}-{next(_channel_counter)}-{time.monotonic_ns()}"
+    rig_bus = can.Bus(interface="virtual", channel=channel, bitrate=sc.bus["bitrate"])
+    sv_bus = can.Bus(interface="virtual", channel=channel, bitrate=sc.bus["bitrate"])
+    rig = build_rig(sc, rig_bus)
+    master, sv = build_supervisor(sc, sv_bus, pump=rig.pump)
     return rig, master, sv, (rig_bus, sv_bus)
 
 
@@ -403,7 +423,7 @@ def run_scenario(sc: Scenario, recorder=None, progress: Callable[[float], None] 
             b.shutdown()
 
 
-def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder, progress) -> RunResult:
+def _run(sc: Scenario, rig, master: CanopenMaster, sv: Supervisor, recorder, progress) -> RunResult:
     wall0 = time.perf_counter()
     if recorder is not None:
         sv.on_event = lambda ev: recorder.event("mode", ev.t_s, mode=ev.mode, cause=ev.cause, actuator=ev.actuator, node_id=ev.node_id, detail=ev.detail)
@@ -411,14 +431,7 @@ def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder
             recorder.event("fault_scheduled", f.at_s, target=f.target, fault=f.kind, **f.params)
     sv.boot()
     cycles = int(round(sc.duration_s / sc.period_s))
-    startup_cycles = int(round(sv.config.startup_s / sc.period_s))
-    k = sc.mechanism.k
-    actuator_faults = [f for f in sc.faults if f.kind in ACTUATOR_FAULTS]
-    first_fault_s = min((f.at_s for f in actuator_faults), default=math.inf)
-    losses_by_mode = {REDUNDANT: np.zeros(k, int), DEGRADED: np.zeros(k, int), SAFE_STOP: np.zeros(k, int)}
-    err_before = err_after = 0.0
-    prev_losses = None
-    losses_before_fault = np.zeros(k, int)  # the backlash-free claim: none while every drive is healthy
+    ev = Evaluation(sc, sv.config.startup_s)
     interrupted = False
     try:
         for c in range(cycles):
@@ -426,21 +439,7 @@ def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder
             master.collect()
             sv.step()
             st = rig.state
-            if c == startup_cycles:
-                prev_losses = st.contact_losses.copy()  # engagement at start-up is not a loss in operation
-            if prev_losses is not None:
-                new = st.contact_losses - prev_losses
-                if new.any():
-                    losses_by_mode[sv.mode] += new
-                    if sv.t_s < first_fault_s:
-                        losses_before_fault += new
-                prev_losses = st.contact_losses.copy()
-                if sv.mode != SAFE_STOP:
-                    e = float(np.max(np.abs(sv.q_ref - st.q)))
-                    if sv.t_s < first_fault_s:
-                        err_before = max(err_before, e)
-                    else:
-                        err_after = max(err_after, e)
+            ev.cycle(c, sv.t_s, sv.mode, sv.q_ref, st.q, st.contact_losses)
             if recorder is not None:
                 lo, hi = sv.bounds
                 recorder.record_cycle(sv.t_s, sv.mode, sv.q_ref, st.q, sv.tau, sv.xi_cmd, lo, hi, st.contact_side, st.mesh_torque_nm)
@@ -454,51 +453,135 @@ def _run(sc: Scenario, rig: Rig, master: CanopenMaster, sv: Supervisor, recorder
             master.collect()
             sv.step()
     wall = time.perf_counter() - wall0
-    return _evaluate(sc, rig, sv, losses_by_mode, losses_before_fault, err_before, err_after, wall, interrupted)
+    return evaluate(sc, ev, supervisor_summary(sv), plant_summary(rig), wall, interrupted)
 
 
-def _evaluate(sc, rig, sv, losses_by_mode, losses_before_fault, err_before, err_after, wall_s, interrupted) -> RunResult:
+# ---------------------------------------------------------------------------- evaluation
+def first_actuator_fault_s(sc: Scenario) -> float:
+    return min((f.at_s for f in sc.faults if f.kind in ACTUATOR_FAULTS), default=math.inf)
+
+
+class Evaluation:
+    """The per-cycle part of the criteria: tracking error before/after the first actuator
+    fault and contact losses per mode. Fed once per control cycle ``c`` (0-based; the
+    supervisor's time ``t_s`` and ``mode`` after its step, its reference ``q_ref``, the
+    joint angles ``q`` -- the plant's truth, or the supervisor's estimate when the truth
+    is not available -- and the plant's cumulative ``contact_losses`` per line, or None)."""
+
+    def __init__(self, sc: Scenario, startup_s: float):
+        k = sc.mechanism.k
+        self.startup_cycles = int(round(startup_s / sc.period_s))
+        self.first_fault_s = first_actuator_fault_s(sc)
+        self.losses_by_mode = {REDUNDANT: np.zeros(k, int), DEGRADED: np.zeros(k, int), SAFE_STOP: np.zeros(k, int)}
+        self.losses_before_fault = np.zeros(k, int)  # the backlash-free claim: none while every drive is healthy
+        self.err_before = 0.0
+        self.err_after = 0.0
+        self.has_truth = True  # False once fed without contact losses (supervisor-only evaluation)
+        self._prev_losses = None
+        self._started = False
+
+    def cycle(self, c: int, t_s: float, mode: str, q_ref, q, contact_losses) -> None:
+        if c == self.startup_cycles:
+            self._started = True  # engagement at start-up is not a loss in operation
+            if contact_losses is not None:
+                self._prev_losses = np.array(contact_losses, int)
+        if not self._started:
+            return
+        if contact_losses is None:
+            self.has_truth = False
+        else:
+            losses = np.asarray(contact_losses, int)
+            new = losses - self._prev_losses
+            if new.any():
+                self.losses_by_mode[mode] += new
+                if t_s < self.first_fault_s:
+                    self.losses_before_fault += new
+            self._prev_losses = losses.copy()
+        if mode != SAFE_STOP:
+            e = float(np.max(np.abs(np.asarray(q_ref) - np.asarray(q))))
+            if t_s < self.first_fault_s:
+                self.err_before = max(self.err_before, e)
+            else:
+                self.err_after = max(self.err_after, e)
+
+
+def supervisor_summary(sv: Supervisor) -> dict:
+    """What the evaluation needs from the supervisor, as plain (JSON) data."""
+    return {
+        "startup_s": sv.config.startup_s,
+        "events": [dataclasses.asdict(e) for e in sv.events],
+        "detections": [{"line": int(d.line), "kind": d.kind, "cycle": int(d.cycle), "detail": d.detail} for d in sv.detections],
+        "wrong_sign_setpoints": int(sv.wrong_sign_setpoints),
+        "bus_suspect_cycles": int(sv.silence.bus_suspect_cycles),
+        "compute_p50_us": round(float(np.median(sv.compute_time_s)) * 1e6, 1) if sv.compute_time_s else None,
+        "overruns": int(sv.overruns),
+    }
+
+
+def plant_summary(rig) -> dict:
+    """What the evaluation needs from the rig at the end of a run, as plain (JSON) data."""
+    st = rig.state
+    return {
+        "mesh_reversals": st.mesh_reversals.tolist(),
+        "time_out_of_contact_s": np.round(st.time_out_of_contact_s, 6).tolist(),
+        "dropped_frames": int(rig.dropped_frames),
+    }
+
+
+def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s: float, interrupted: bool,
+             timing: dict | None = None) -> RunResult:
+    """The pass criteria of ``sc`` from the per-cycle ``ev``, the ``supervisor_summary`` and the
+    ``plant_summary`` (None: no plant truth, contact-loss criteria are not evaluated). ``timing``
+    (cross-process runs): in real time, its ``overruns`` are checked against ``max_overruns``."""
     cr = sc.criteria
     line_names = [l.name for l in sc.mechanism.lines]
+    truth = plant is not None and ev.has_truth
     results: dict[str, dict] = {}
 
     def check(name, value, limit, ok):
         results[name] = {"value": value, "limit": limit, "passed": bool(ok)}
 
+    err_before, err_after = ev.err_before, ev.err_after
     check("tracking_error_before_fault_rad", err_before, cr.max_tracking_error_rad, err_before <= cr.max_tracking_error_rad)
     actuator_faults = [f for f in sc.faults if f.kind in ACTUATOR_FAULTS]
     if actuator_faults:
         check("tracking_error_after_fault_rad", err_after, cr.max_tracking_error_after_fault_rad, err_after <= cr.max_tracking_error_after_fault_rad)
-    # Losses counted while REDUNDANT and before the first actuator fault: after the onset,
-    # the failed line's own mesh opens before the supervisor can know (and that is the fault).
-    red = int(losses_before_fault.sum()) if sc.mechanism.k > sc.mechanism.n else 0
-    check("contact_losses_redundant", red, cr.max_contact_losses_redundant, red <= cr.max_contact_losses_redundant)
-    if cr.min_contact_losses:
-        total = int(sum(v.sum() for v in losses_by_mode.values()))
-        check("contact_losses_min", total, cr.min_contact_losses, total >= cr.min_contact_losses)
-    check("wrong_sign_setpoints", sv.wrong_sign_setpoints, 0, sv.wrong_sign_setpoints == 0)
-    modes = [sv.events[0].mode] + [e.mode for e in sv.events[1:] if e.mode != sv.events[0].mode]
+    if truth:
+        # Losses counted while REDUNDANT and before the first actuator fault: after the onset,
+        # the failed line's own mesh opens before the supervisor can know (and that is the fault).
+        red = int(ev.losses_before_fault.sum()) if sc.mechanism.k > sc.mechanism.n else 0
+        check("contact_losses_redundant", red, cr.max_contact_losses_redundant, red <= cr.max_contact_losses_redundant)
+        if cr.min_contact_losses:
+            total = int(sum(v.sum() for v in ev.losses_by_mode.values()))
+            check("contact_losses_min", total, cr.min_contact_losses, total >= cr.min_contact_losses)
+    check("wrong_sign_setpoints", sup["wrong_sign_setpoints"], 0, sup["wrong_sign_setpoints"] == 0)
+    events = sup["events"]
+    modes = [events[0]["mode"]] + [e["mode"] for e in events[1:] if e["mode"] != events[0]["mode"]]
     modes = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
-    expected = list(cr.expected_modes) if cr.expected_modes else ([sv.events[0].mode] if not actuator_faults else None)
+    expected = list(cr.expected_modes) if cr.expected_modes else ([events[0]["mode"]] if not actuator_faults else None)
     if expected is not None:
         check("mode_sequence", modes, expected, modes == expected)
+    detections = sup["detections"]
     latencies = {}
     for f in actuator_faults:
         line = line_names.index(f.target)
-        det = next((d for d in sv.detections if d.line == line), None)
+        det = next((d for d in detections if d["line"] == line), None)
         budget = cr.max_detection_latency_s or LATENCY_BUDGET_CYCLES[f.kind] * sc.period_s
         key = f"detection_{f.target}_{f.kind}"
         if det is None:
             check(key, None, budget, False)
             continue
-        latency = det.cycle * sc.period_s - f.at_s
+        latency = det["cycle"] * sc.period_s - f.at_s
         latencies[key] = latency
         check(key + "_latency_s", round(latency, 9), budget, -1e-9 <= latency <= budget + 1e-9)
-    isolated = sorted(line_names[d.line] for d in sv.detections)
+    isolated = sorted(line_names[d["line"]] for d in detections)
     wanted = sorted({f.target for f in actuator_faults})
     check("isolated_actuators", isolated, wanted, isolated == wanted)
+    if timing is not None and timing.get("mode") == "realtime":
+        check("overruns", timing["overruns"], cr.max_overruns, timing["overruns"] <= cr.max_overruns)
     if interrupted:
         check("completed", False, True, False)
+    per_line = lambda values: None if values is None else dict(zip(line_names, values))  # noqa: E731
     metrics = {
         "mechanism": sc.mechanism.name,
         "duration_s": sc.duration_s,
@@ -506,17 +589,20 @@ def _evaluate(sc, rig, sv, losses_by_mode, losses_before_fault, err_before, err_
         "real_time_factor": round(sc.duration_s / wall_s, 2) if wall_s > 0 else None,
         "tracking_error_before_fault_rad": err_before,
         "tracking_error_after_fault_rad": err_after,
-        "contact_losses": {mode: dict(zip(line_names, v.tolist())) for mode, v in losses_by_mode.items()},
-        "contact_losses_before_fault": dict(zip(line_names, losses_before_fault.tolist())),
-        "mesh_reversals": dict(zip(line_names, rig.state.mesh_reversals.tolist())),
-        "time_out_of_contact_s": dict(zip(line_names, np.round(rig.state.time_out_of_contact_s, 6).tolist())),
+        "contact_losses": {mode: dict(zip(line_names, v.tolist())) for mode, v in ev.losses_by_mode.items()} if truth else None,
+        "contact_losses_before_fault": dict(zip(line_names, ev.losses_before_fault.tolist())) if truth else None,
+        "mesh_reversals": per_line(plant["mesh_reversals"]) if plant else None,
+        "time_out_of_contact_s": per_line(plant["time_out_of_contact_s"]) if plant else None,
         "modes": modes,
         "detection_latency_s": latencies,
-        "detections": [{"line": line_names[d.line], "kind": d.kind, "t_s": d.cycle * sc.period_s, "detail": d.detail} for d in sv.detections],
-        "bus_suspect_cycles": sv.silence.bus_suspect_cycles,
-        "rig_dropped_frames": rig.dropped_frames,
-        "compute_p50_us": round(float(np.median(sv.compute_time_s)) * 1e6, 1) if sv.compute_time_s else None,
-        "overruns": sv.overruns,
+        "detections": [{"line": line_names[d["line"]], "kind": d["kind"], "t_s": d["cycle"] * sc.period_s, "detail": d["detail"]} for d in detections],
+        "bus_suspect_cycles": sup["bus_suspect_cycles"],
+        "rig_dropped_frames": plant["dropped_frames"] if plant else None,
+        "compute_p50_us": sup["compute_p50_us"],
+        "overruns": sup["overruns"],
     }
-    events = [dataclasses.asdict(e) for e in sv.events]
+    if not truth:
+        metrics["tracking_error_of"] = "supervisor estimate (no plant truth)"
+    if timing is not None:
+        metrics["timing"] = timing
     return RunResult(sc.name, all(r["passed"] for r in results.values()), results, metrics, events)

@@ -1,0 +1,60 @@
+"""Bus options of `hil rig` / `hil supervisor`, following python-can's own CLI conventions.
+
+``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--fd``, ``--data-bitrate`` and
+``--bus-kwargs key=value ...`` mean what they mean for ``python -m can.logger``; the bus is
+opened by python-can's public ``can.cli.create_bus_from_namespace``, so options left out
+fall back to python-can's configuration (environment, ``~/.canrc``) as there.
+
+python-can's ``add_bus_arguments`` cannot be reused as is: it also defines ``--timing``
+(bit timing), which these commands use for lockstep / real time. Bit timing, where an
+interface needs it, goes through ``--bus-kwargs``.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+
+import can
+from can.cli import create_bus_from_namespace
+from can.util import cast_from_string
+
+
+class _BusKwargs(argparse.Action):
+    """``key=value`` words -> dict; values cast as python-can casts them (int, float, bool)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        kwargs = {}
+        for word in values:
+            m = re.match(r"^(?P<name>[_a-zA-Z][_a-zA-Z0-9-]*)=(?P<value>\S*)$", word)
+            if not m:
+                raise argparse.ArgumentError(self, f"cannot parse bus keyword argument {word!r}: expected key=value")
+            kwargs[m["name"].replace("-", "_")] = cast_from_string(m["value"])
+        setattr(namespace, self.dest, kwargs)
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("bus arguments (as python -m can.logger)")
+    group.add_argument("-c", "--channel", default=argparse.SUPPRESS, metavar="CHANNEL",
+                       help='channel, e.g. "vcan0" (socketcand hub of `hil bus`, socketcan) or a serial port (slcan)')
+    group.add_argument("-i", "--interface", default=argparse.SUPPRESS, choices=sorted(can.VALID_INTERFACES),
+                       help="python-can interface (left out: python-can's configuration file / environment)")
+    group.add_argument("-b", "--bitrate", type=int, default=argparse.SUPPRESS, metavar="BITRATE", help="CAN bitrate")
+    group.add_argument("--fd", action="store_true", default=argparse.SUPPRESS, help="CAN FD")
+    group.add_argument("--data-bitrate", type=int, default=argparse.SUPPRESS, metavar="DATA_BITRATE", help="CAN FD data-phase bitrate")
+    group.add_argument("--bus-kwargs", action=_BusKwargs, nargs="+", default=argparse.SUPPRESS, metavar="KEY=VALUE",
+                       help="keyword arguments for the bus, e.g. --bus-kwargs host=127.0.0.1 port=29536 tcp_tune=True")
+
+
+def open_bus(args: argparse.Namespace) -> can.BusABC:
+    """The bus named by the options (python-can's ``create_bus_from_namespace``)."""
+    if getattr(args, "interface", None) == "socketcand":
+        from protocol.socketcand_hub import quiet_python_can_socketcand_logging
+
+        quiet_python_can_socketcand_logging()  # routine read-boundary warnings under load
+    return create_bus_from_namespace(args)
+
+
+def describe(args: argparse.Namespace) -> str:
+    parts = [f"{k}={getattr(args, k)}" for k in ("interface", "channel", "bitrate") if k in args]
+    parts += [f"{k}={v}" for k, v in getattr(args, "bus_kwargs", {}).items()]
+    return " ".join(parts) or "python-can configuration"

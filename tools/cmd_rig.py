@@ -1,0 +1,68 @@
+"""`hil rig SCENARIO -i IFACE -c CHANNEL [--bus-kwargs ...] [--timing lockstep|realtime] [--report FILE]`
+
+The emulated hardware of a scenario (drives + plant + its injected faults) on any
+python-can bus, for a supervisor in another process (`hil supervisor`) or on another
+machine. Time advances one period per SYNC received. Prints ``hil rig: ready`` once it
+listens; ends on NMT stop (all nodes), SIGINT/SIGTERM, or when no SYNC came for
+``--idle-timeout`` seconds after the first (the supervisor is gone), and then writes the
+plant truth (true q per cycle, contact losses, mesh reversals) to ``--report`` as JSON.
+See tools/crossprocess.py for how the two sides keep time.
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+
+from . import busargs
+from .crossprocess import JOIN_SETTLE_S, TIMINGS, serve_rig, write_json
+from .scenario import ScenarioError, load_scenario
+
+
+def register(sub) -> None:
+    p = sub.add_parser("rig", help="the emulated drives + plant of a scenario on a python-can bus (cross-process)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
+    busargs.add_bus_arguments(p)
+    p.add_argument("--timing", choices=TIMINGS, default="lockstep",
+                   help="lockstep: the SYNC's frames leave together once the period is integrated (TPDOs last); "
+                        "realtime: TPDOs leave at once on SYNC, as a drive sends them (default lockstep)")
+    p.add_argument("--report", metavar="FILE", help="write the plant-truth report (JSON) here at exit")
+    p.add_argument("--idle-timeout", type=float, default=3.0, metavar="S",
+                   help="end when no SYNC came for S seconds after the first (default 3)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .cmd_run import resolve
+
+    try:
+        sc = load_scenario(resolve(args.scenario))
+    except ScenarioError as exc:
+        print(f"hil rig: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        bus = busargs.open_bus(args)
+    except Exception as exc:  # python-can raises many kinds; name the bus and the cause
+        print(f"hil rig: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def ready() -> None:
+        time.sleep(JOIN_SETTLE_S)
+        print(f"hil rig: ready, {sc.name} ({sc.mechanism.name}, nodes {list(sc.node_ids)}) on {busargs.describe(args)}, {args.timing}", flush=True)
+
+    try:
+        report = serve_rig(sc, bus, args.timing, stop=stop, idle_timeout_s=args.idle_timeout, on_ready=ready)
+    finally:
+        bus.shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    if args.report:
+        write_json(args.report, report)
+    print(f"hil rig: stopped ({report['stop_reason']}) after {report['cycles']} cycles; "
+          f"contact losses {report['contact_loss_changes'][-1][1] if report['contact_loss_changes'] else report['initial_contact_losses']}", flush=True)
+    return 0

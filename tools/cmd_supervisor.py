@@ -1,0 +1,96 @@
+"""`hil supervisor SCENARIO -i IFACE -c CHANNEL [--bus-kwargs ...] [--timing lockstep|realtime] [--json]`
+
+The supervisor side of a scenario only (CANopen master, control, allocation, FDIR, modes)
+on any python-can bus: against `hil rig` in another process, or against real drives. It
+boots the drives, runs the scenario's cycles, applies its reactions, and at the end
+quick-stops the drives and sends NMT stop. Ctrl-C / SIGTERM: controlled safe stop
+(brake, then every drive quick-stopped) before it exits.
+
+It evaluates the scenario's criteria from what it knows (modes, detections, latencies,
+tracking error of its own estimate); with ``--rig-report FILE`` (the rig's ``--report``)
+it waits for that file and evaluates with the plant truth, exactly as in-process.
+Exit code 0 only when the criteria hold. See tools/crossprocess.py.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from supervisor.master import BootError
+
+from . import busargs
+from .crossprocess import LOCKSTEP_RIG_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, TIMINGS, combine, run_supervisor, write_json
+from .scenario import ScenarioError, load_scenario
+
+
+def register(sub) -> None:
+    p = sub.add_parser("supervisor", help="the supervisor side of a scenario on a python-can bus (cross-process, real drives)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
+    busargs.add_bus_arguments(p)
+    p.add_argument("--timing", choices=TIMINGS, default=None,
+                   help="lockstep: step when every healthy drive's TPDO is in (or after --tpdo-timeout); "
+                        "realtime: SYNC at the wall-clock period (default: the scenario's timing.mode)")
+    p.add_argument("--tpdo-timeout", type=float, default=LOCKSTEP_TPDO_TIMEOUT_S, metavar="S",
+                   help=f"lockstep: once a cycle's first TPDO is in, longest wait for the others (default {LOCKSTEP_TPDO_TIMEOUT_S:g} s)")
+    p.add_argument("--rig-timeout", type=float, default=LOCKSTEP_RIG_TIMEOUT_S, metavar="S",
+                   help=f"lockstep: longest wait for a cycle's first TPDO (default {LOCKSTEP_RIG_TIMEOUT_S:g} s)")
+    p.add_argument("--json", action="store_true", help="print machine-readable results")
+    p.add_argument("--out", metavar="FILE", help="write the supervisor report (JSON: events, detections, per-cycle record, timing)")
+    p.add_argument("--rig-report", metavar="FILE", help="the rig's --report: wait for it at the end and evaluate with the plant truth")
+    p.add_argument("--rig-report-timeout", type=float, default=10.0, metavar="S", help="how long to wait for --rig-report (default 10 s)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .cmd_run import resolve
+    from .runner import print_json, summary_text
+
+    try:
+        sc = load_scenario(resolve(args.scenario))
+    except ScenarioError as exc:
+        print(f"hil supervisor: error: {exc}", file=sys.stderr)
+        return 2
+    timing = args.timing or sc.timing_mode
+    rig_report = Path(args.rig_report) if args.rig_report else None
+    if rig_report is not None and rig_report.exists():
+        rig_report.unlink()  # a report from an earlier run must not be taken for this one's
+    try:
+        bus = busargs.open_bus(args)
+    except Exception as exc:
+        print(f"hil supervisor: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        sup = run_supervisor(sc, bus, timing, stop=stop, tpdo_timeout_s=args.tpdo_timeout, rig_timeout_s=args.rig_timeout)
+    except BootError as exc:
+        print(f"hil supervisor: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        bus.shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    if args.out:
+        write_json(args.out, sup)
+    rig = None
+    if rig_report is not None:
+        deadline = time.monotonic() + args.rig_report_timeout
+        while not rig_report.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if rig_report.exists():
+            rig = json.loads(rig_report.read_text())
+        else:
+            print(f"hil supervisor: warning: no rig report at {rig_report} after {args.rig_report_timeout:g} s; "
+                  "evaluating without the plant truth", file=sys.stderr)
+    result = combine(sc, sup, rig)
+    if args.json:
+        print_json(result)
+    else:
+        print(summary_text(result, sc))
+    return 0 if result.passed else 1

@@ -1,0 +1,379 @@
+"""A scenario split over processes: the rig (`hil rig`) and the supervisor (`hil supervisor`)
+on any python-can bus -- the `hil bus` hub (socketcand), socketcan/vcan0, a real adapter.
+
+How the two sides keep time:
+
+- **lockstep**: the supervisor sends SYNC and waits until every drive it still considers
+  healthy has sent its TPDO of that SYNC, then steps and sends RPDOs. The rig integrates
+  one period per SYNC and sends that SYNC's frames together once integrated, TPDOs last
+  (``Rig.defer_sync_output``): when the TPDOs are in, so are the EMCYs and heartbeats of
+  the cycle, and once the first TPDO of a cycle is in, the others that exist follow in the
+  same burst. So the wait has two stages: up to ``LOCKSTEP_RIG_TIMEOUT_S`` for the first
+  TPDO (the rig's period on a loaded machine), then up to ``LOCKSTEP_TPDO_TIMEOUT_S`` for
+  the rest (what a silent drive costs). Frames of one sender keep their order on every tier, so the RPDOs of cycle
+  c reach the rig before SYNC c+1, as in process. Same scenario, same seed: the same
+  cycles as the in-process run.
+- **realtime**: the supervisor sends SYNC at the wall-clock period (absolute
+  ``perf_counter`` schedule, no drift), collects TPDOs until ``collect_fraction`` of the
+  period (the synchronous window: later TPDOs are not taken for the next cycle), steps,
+  sends RPDOs. A cycle whose work ends after the next SYNC time is an
+  overrun; when the loop falls a whole period behind, the schedule restarts from now
+  (the slots skipped are counted) instead of sending a burst of SYNCs. The rig sends its
+  TPDOs at once on SYNC, as a drive does.
+
+The rig has the plant truth, the supervisor the modes and detections; each writes its
+part (``serve_rig`` -> rig report, ``run_supervisor`` -> supervisor report, both JSON) and
+``combine`` replays them, cycle by cycle, through the one evaluation of tools/scenario.py.
+This module imports drive/ and plant/ only inside ``serve_rig`` (through ``build_rig``).
+"""
+from __future__ import annotations
+
+import array
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import can
+import numpy as np
+
+from protocol import cia301
+from protocol.socketcand_hub import quiet_python_can_socketcand_logging
+from supervisor.supervisor import CW_QUICK_STOP
+
+from .scenario import Evaluation, RunResult, Scenario, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
+
+# Lockstep waits (wall clock): for the first TPDO of a cycle -- longer than the rig's worst
+# period on a loaded machine, else a late TPDO counts as missing and the run departs from the
+# in-process one; every frame lost (a loss burst) costs it once -- then for the others of the
+# same burst (what a silent drive costs per cycle).
+LOCKSTEP_RIG_TIMEOUT_S = 0.25
+LOCKSTEP_TPDO_TIMEOUT_S = 0.02
+REALTIME_COLLECT_FRACTION = 0.6  # realtime: TPDOs are collected until 60 % of the period
+JOIN_SETTLE_S = 0.1  # the hub forwards to a new client 50 ms after its handshake
+TIMINGS = ("lockstep", "realtime")
+
+
+# ---------------------------------------------------------------------------- helpers
+def write_json(path: str | Path, data: dict) -> None:
+    """Write atomically (a reader never sees half a file)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, default=str))
+    os.replace(tmp, path)
+
+
+def _percentiles_us(values) -> dict:
+    if len(values) == 0:
+        return {"p50_us": None, "p99_us": None, "max_us": None}
+    a = np.asarray(values) * 1e6
+    return {"p50_us": round(float(np.percentile(a, 50)), 1), "p99_us": round(float(np.percentile(a, 99)), 1), "max_us": round(float(a.max()), 1)}
+
+
+def _is_nmt_stop_all(msg: can.Message) -> bool:
+    return msg.arbitration_id == cia301.COB_NMT and len(msg.data) == 2 and msg.data[0] == cia301.NmtCommand.STOP and msg.data[1] == 0
+
+
+# ---------------------------------------------------------------------------- rig side
+def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: threading.Event | None = None,
+              idle_timeout_s: float = 2.0, on_ready: Callable[[], None] | None = None) -> dict:
+    """Run the emulated hardware of ``sc`` on ``bus`` until NMT stop (all nodes), ``stop``,
+    or no SYNC for ``idle_timeout_s`` after the first one (the supervisor is gone).
+    Returns the rig report: the plant truth per cycle (true q, contact losses) and totals."""
+    if timing not in TIMINGS:
+        raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
+    rig = build_rig(sc, bus)
+    rig.defer_sync_output = timing == "lockstep"
+    q_true = array.array("d")
+    loss_changes: list[list] = []  # [cycle index, cumulative contact losses per line] when they change
+    last_losses = rig.state.contact_losses.copy()
+    initial_losses = last_losses.tolist()
+
+    def on_cycle() -> None:
+        nonlocal last_losses
+        st = rig.state
+        q_true.extend(st.q.tolist())
+        if not np.array_equal(st.contact_losses, last_losses):
+            last_losses = st.contact_losses.copy()
+            loss_changes.append([rig.cycle - 1, last_losses.tolist()])
+
+    rig.on_cycle = on_cycle
+    rig.warm_up()
+    period_work = array.array("d")  # wall time the rig spends on each SYNC
+    reason = None
+    last_sync = None
+    if on_ready is not None:
+        on_ready()
+    while reason is None:
+        if stop is not None and stop.is_set():
+            reason = "signal"
+            break
+        msg = bus.recv(0.05)
+        now = time.perf_counter()
+        if msg is None:
+            if last_sync is not None and now - last_sync > idle_timeout_s:
+                reason = f"supervisor gone (no SYNC for {idle_timeout_s:g} s)"
+            continue
+        if msg.arbitration_id == cia301.COB_SYNC:
+            rig.handle(msg)
+            last_sync = time.perf_counter()
+            period_work.append(last_sync - now)
+        else:
+            rig.handle(msg)
+            if _is_nmt_stop_all(msg):
+                reason = "NMT stop"
+    work = _percentiles_us(period_work)
+    return {
+        "scenario": sc.name,
+        "timing": timing,
+        "period_s": sc.period_s,
+        "n": sc.mechanism.n,
+        "cycles": rig.cycle,
+        "stop_reason": reason,
+        "q_true": list(q_true),
+        "initial_contact_losses": initial_losses,
+        "contact_loss_changes": loss_changes,
+        **plant_summary(rig),
+        "rig_work_per_sync": {**work, "late": int(sum(1 for w in period_work if w > sc.period_s))},
+    }
+
+
+# ---------------------------------------------------------------------------- supervisor side
+def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: threading.Event | None = None,
+                   tpdo_timeout_s: float = LOCKSTEP_TPDO_TIMEOUT_S, rig_timeout_s: float = LOCKSTEP_RIG_TIMEOUT_S,
+                   collect_fraction: float = REALTIME_COLLECT_FRACTION,
+                   progress: Callable[[float], None] | None = None, on_event: Callable | None = None,
+                   time_scale: float = 1.0) -> dict:
+    """The supervisor side of ``sc`` on ``bus`` (no rig in this process): boot the drives, run
+    ``sc.duration_s`` of cycles, quick-stop the drives and send NMT stop at the end. ``stop``
+    set (Ctrl-C): controlled safe stop first. ``time_scale`` < 1 runs the real-time loop on a
+    slowed wall clock (SYNC every period / time_scale), e.g. to try it on a loaded machine.
+    Returns the supervisor report."""
+    if timing not in TIMINGS:
+        raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
+    master, sv = build_supervisor(sc, bus)
+    if on_event is not None:
+        sv.on_event = on_event
+    realtime = timing == "realtime"
+    period = sc.period_s / time_scale  # wall-clock period of the real-time loop
+    q_ref, q_est = array.array("d"), array.array("d")
+    mode_changes: list[list] = []
+    cycle_time, late_tpdos = array.array("d"), 0
+    overruns = skipped = 0
+    time.sleep(JOIN_SETTLE_S)
+    sv.boot()
+    wall0 = time.perf_counter()
+    t_sync = wall0
+
+    def one_cycle(record: bool) -> None:
+        nonlocal t_sync, late_tpdos, overruns, skipped
+        if realtime:
+            now = time.perf_counter()
+            if now < t_sync:
+                time.sleep(t_sync - now)
+            elif now > t_sync + period:  # a whole period behind: restart the schedule from now
+                skipped += int((now - t_sync) / period)
+                t_sync = now
+        start = t_sync if realtime else time.perf_counter()
+        if realtime:
+            # Synchronous window (CiA 301 0x1007): a TPDO that came after its cycle's collect
+            # deadline is dispatched now, under its own (old) cycle, so that it is not taken
+            # for the coming cycle's.
+            master.drain()
+        master.send_sync()
+        healthy = [nid for nid, ok in zip(sv.nodes, sv.healthy) if ok]
+        if realtime:
+            all_in = master.wait_for_tpdos(healthy, t_sync + collect_fraction * period - time.perf_counter())
+        else:
+            master.wait_for_tpdos(sv.nodes, rig_timeout_s, at_least=1)
+            all_in = master.wait_for_tpdos(healthy, tpdo_timeout_s)
+        if not all_in:
+            late_tpdos += 1
+        sv.step()
+        end = time.perf_counter()
+        cycle_time.append(end - start)
+        if realtime:
+            t_sync += period
+            if end > t_sync:
+                overruns += 1
+        if record:
+            q_ref.extend(np.asarray(sv.q_ref, float).tolist())
+            q_est.extend(np.asarray(sv.q, float).tolist())
+            if not mode_changes or mode_changes[-1][1] != sv.mode:
+                mode_changes.append([master.cycle - 1, sv.mode])
+
+    cycles = int(round(sc.duration_s / sc.period_s))
+    interrupted = False
+    for c in range(cycles):
+        if stop is not None and stop.is_set():
+            interrupted = True
+            break
+        one_cycle(record=True)
+        if progress is not None and c % 100 == 0:
+            progress(c / cycles)
+    recorded = master.cycle
+    wall = time.perf_counter() - wall0
+    if interrupted:
+        sv.request_safe_stop("interrupted")
+        for _ in range(int(sv.config.brake_s / sc.period_s) + 2):
+            one_cycle(record=False)
+    # End of the run: every drive quick-stopped at the next SYNC, then NMT stop (the rig ends).
+    master.send_targets([(nid, CW_QUICK_STOP, 0.0) for nid in sv.nodes])
+    master.send_sync()
+    master.bus.send(cia301.nmt_frame(cia301.NmtCommand.STOP, 0))
+    stats = {
+        "mode": timing,
+        "period_s": sc.period_s,
+        "wall_period_s": period,
+        "cycles": recorded,
+        "wall_s": round(wall, 3),
+        "achieved_rate_hz": round(recorded / wall, 1) if wall > 0 else None,
+        "cycle_time": _percentiles_us(cycle_time[:recorded]),
+        "compute_time": _percentiles_us(sv.compute_time_s[:recorded]),
+        "late_tpdo_cycles": late_tpdos,
+        "overruns": overruns if realtime else 0,
+        "skipped_slots": skipped,
+        "deadline_misses": overruns + skipped if realtime else 0,
+    }
+    return {
+        "scenario": sc.name,
+        "n": sc.mechanism.n,
+        "cycles": recorded,
+        "interrupted": interrupted,
+        "timing": stats,
+        "q_ref": list(q_ref),
+        "q_est": list(q_est),
+        "mode_changes": mode_changes,
+        **supervisor_summary(sv),
+    }
+
+
+# ---------------------------------------------------------------------------- combined evaluation
+def combine(sc: Scenario, sup: dict, rig: dict | None) -> RunResult:
+    """The scenario's criteria from the supervisor report and the rig report (None: from the
+    supervisor alone, tracking error of its own estimate, no contact-loss criteria)."""
+    n = sc.mechanism.n
+    ev = Evaluation(sc, sup["startup_s"])
+    cycles = sup["cycles"]
+    if rig is not None:
+        cycles = min(cycles, rig["cycles"])
+        q_true = np.asarray(rig["q_true"], float).reshape(-1, n)
+        changes = rig["contact_loss_changes"]
+        losses = np.asarray(rig["initial_contact_losses"], int)
+    q_ref = np.asarray(sup["q_ref"], float).reshape(-1, n)
+    q_est = np.asarray(sup["q_est"], float).reshape(-1, n)
+    modes = sup["mode_changes"]
+    mode, mi, li = None, 0, 0
+    for c in range(cycles):
+        while mi < len(modes) and modes[mi][0] <= c:
+            mode = modes[mi][1]
+            mi += 1
+        if rig is None:
+            ev.cycle(c, (c + 1) * sc.period_s, mode, q_ref[c], q_est[c], None)
+            continue
+        while li < len(changes) and changes[li][0] <= c:
+            losses = np.asarray(changes[li][1], int)
+            li += 1
+        ev.cycle(c, (c + 1) * sc.period_s, mode, q_ref[c], q_true[c], losses)
+    plant = None if rig is None else {k: rig[k] for k in ("mesh_reversals", "time_out_of_contact_s", "dropped_frames")}
+    result = evaluate(sc, ev, sup, plant, sup["timing"]["wall_s"], sup["interrupted"], timing=sup["timing"])
+    if rig is not None:
+        result.metrics["rig"] = {"cycles": rig["cycles"], "stop_reason": rig["stop_reason"], "work_per_sync": rig["rig_work_per_sync"]}
+    return result
+
+
+# ---------------------------------------------------------------------------- processes (tests, bench)
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "tools.cli", *args]
+
+
+def start_hub_process(channel: str = "vcan0") -> tuple[subprocess.Popen, int]:
+    """`hil bus --port 0` as a subprocess; returns it and the port it listens on."""
+    proc = subprocess.Popen(_cli("bus", "--port", "0", "-c", channel), stdout=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    if "listening on" not in line:
+        proc.kill()
+        raise RuntimeError(f"hil bus did not start: {line!r}")
+    return proc, int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
+
+
+def start_rig_process(scenario: str | Path, bus_args: list[str], timing: str, report: str | Path,
+                      ready_timeout_s: float = 20.0) -> subprocess.Popen:
+    """`hil rig` as a subprocess, returned once it says it is ready."""
+    proc = subprocess.Popen(_cli("rig", str(scenario), *bus_args, "--timing", timing, "--report", str(report)),
+                            stdout=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + ready_timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if line.startswith("hil rig: ready"):
+            return proc
+    proc.kill()
+    raise RuntimeError(f"hil rig did not become ready (exit code {proc.poll()})")
+
+
+def socketcand_args(port: int, channel: str = "vcan0") -> list[str]:
+    return ["-i", "socketcand", "-c", channel, "--bus-kwargs", "host=127.0.0.1", f"port={port}", "tcp_tune=True"]
+
+
+def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = None, time_scale: float = 1.0) -> dict:
+    """The real-time closed loop across processes for ``seconds``: `hil bus` and `hil rig` as
+    subprocesses, the supervisor in this process at the scenario's period (1 kHz for the
+    shipped ones). Returns achieved rate, cycle-time p50/p99/max (SYNC time -> RPDOs sent,
+    i.e. compute + bus I/O including the drives' answer), compute time, overruns, deadline
+    misses, and whether the scenario's plant criteria held. For `hil bench`."""
+    from .scenario import SCENARIO_DIR
+
+    path = Path(scenario) if scenario else SCENARIO_DIR / "arm2_baseline.toml"
+    sc = dataclasses.replace(load_scenario(path), duration_s=seconds)
+    hub, port = start_hub_process()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            report = Path(tmp) / "rig.json"
+            rig = start_rig_process(path, socketcand_args(port), "realtime", report)
+            try:
+                quiet_python_can_socketcand_logging()
+                bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0", tcp_tune=True)
+                try:
+                    sup = run_supervisor(sc, bus, "realtime", time_scale=time_scale)
+                finally:
+                    bus.shutdown()
+                rig.wait(timeout=30)
+            finally:
+                if rig.poll() is None:
+                    rig.kill()
+            rig_report = json.loads(report.read_text())
+    finally:
+        hub.terminate()
+        hub.wait(timeout=10)
+    result = combine(sc, sup, rig_report)
+    t = sup["timing"]
+    return {
+        "scenario": sc.name,
+        "seconds": seconds,
+        "period_s": sc.period_s,
+        "cycles": t["cycles"],
+        "achieved_rate_hz": t["achieved_rate_hz"],
+        "cycle_time_us": t["cycle_time"],
+        "compute_time_us": t["compute_time"],
+        "overruns": t["overruns"],
+        "skipped_slots": t["skipped_slots"],
+        "deadline_misses": t["deadline_misses"],
+        "deadline_miss_fraction": round(t["deadline_misses"] / max(1, t["cycles"] + t["skipped_slots"]), 5),
+        "late_tpdo_cycles": t["late_tpdo_cycles"],
+        "rig_work_per_sync_us": rig_report["rig_work_per_sync"],
+        "modes": result.metrics["modes"],
+        "detections": result.metrics["detections"],
+        "tracking_error_rad": result.metrics["tracking_error_before_fault_rad"],
+        "contact_losses": result.metrics["contact_losses"],
+        "criteria": result.criteria,
+        "passed": result.passed,
+    }
