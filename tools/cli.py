@@ -16,6 +16,8 @@ COMMAND_MODULES = [
     "tools.cmd_allocate",
     "tools.cmd_campaign",
     "tools.cmd_bus",
+    "tools.cmd_rig",
+    "tools.cmd_supervisor",
     "tools.cmd_analyze",
     "tools.cmd_enumerate",
     "tools.cmd_export",
