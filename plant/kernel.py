@@ -46,8 +46,9 @@ def _sign(x):
 
 
 @njit(cache=True)
-def _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi, tau_ext, qdd, phidd, f):
-    """Plant.accelerations for one state, written into qdd, phidd, f (no allocation)."""
+def _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi_rows, row, tau_ext, qdd, phidd, f):
+    """Plant.accelerations for one state and the motor torques xi_rows[row], written into
+    qdd, phidd, f (no allocation)."""
     n, k = a.shape
     # Mesh torque per line: dead-zone spring-damper, teeth only push.
     for i in range(k):
@@ -68,7 +69,7 @@ def _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi, tau_ex
                 fi = min(fi, 0.0)
         f[i] = fi
         friction = line[ROW_VISCOUS, i] * phid[i] + line[ROW_COULOMB, i] * math.tanh(phid[i] / line[ROW_COULOMB_VEL, i])
-        phidd[i] = (xi[i] - fi - friction) * line[ROW_INV_ROTOR, i]
+        phidd[i] = (xi_rows[row, i] - fi - friction) * line[ROW_INV_ROTOR, i]
     # Joint side: M(q) q'' = A f - bias(q, q') + tau_ext.
     if body_kind == BODY_DIAGONAL:
         for j in range(n):  # no bias: constant, decoupled inertias
@@ -124,8 +125,8 @@ def integrate_period(a, line, body_kind, body_params, xi_rows_nm, tau_ext_nm, dt
             any_gap = True
     per_substep = xi_rows_nm.shape[0] > 1
     for s in range(n_substeps):
-        xi = xi_rows_nm[s] if per_substep else xi_rows_nm[0]
-        _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi, tau_ext_nm, qdd, phidd, f)
+        row = s if per_substep else 0  # an index, not a row view: nothing allocated per sub-step
+        _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
         for j in range(n):
             qd[j] = qd[j] + half * qdd[j]
         for i in range(k):
@@ -134,7 +135,7 @@ def integrate_period(a, line, body_kind, body_params, xi_rows_nm, tau_ext_nm, dt
             q[j] = q[j] + dt_s * qd[j]
         for i in range(k):
             phi[i] = phi[i] + dt_s * phid[i]
-        _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi, tau_ext_nm, qdd, phidd, f)
+        _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
         for j in range(n):
             qd[j] = qd[j] + half * qdd[j]
         for i in range(k):

@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "tools.cmd_analyze",
     "tools.cmd_enumerate",
     "tools.cmd_export",
+    "tools.cmd_bench",
 ]
 
 

@@ -1,0 +1,125 @@
+"""`hil bench --quick --json`: structure and exactness of the report (never timing), and
+the bit-accurate frame lengths of protocol.busload."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import pytest
+
+from protocol import busload
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def report():
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "--quick", "--json"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout)
+
+
+def test_report_names_date_machine_and_every_section(report):
+    m = report["machine"]
+    assert m["date_utc"] and m["nproc"] >= 1 and m["python"] and m["numpy"] and m["numba"]
+    assert report["quick"] is True
+    assert set(report["sections"]) == {"allocation", "plant", "lockstep", "bus_load", "memory",
+                                       "realtime_cross_process", "campaign_throughput"}
+    # items 3 and 5 are hooks, not numbers
+    for name in ("realtime_cross_process", "campaign_throughput"):
+        assert report["sections"][name]["not_measured"].startswith("not measured")
+    assert report["checks"] and all(report["checks"].values()), [k for k, ok in report["checks"].items() if not ok]
+
+
+def test_allocation_is_exact_and_agrees_with_cvxpy(report):
+    alloc = report["sections"]["allocation"]
+    assert set(alloc) == {"arm2", "wrist3", "rrr3"}
+    assert [alloc[m]["k"] for m in ("arm2", "wrist3", "rrr3")] == [3, 4, 6]
+    for r in alloc.values():
+        assert r["max_violation"] == 0.0 and r["wrong_sign_count"] == 0
+        assert r["max_rel_diff"] <= 1e-6
+        assert r["fast_median_us"] > 0 and r["cvxpy_median_us"] > 0 and r["speedup_median"] > 0
+    assert alloc["rrr3"]["pose_dependent_A"] is True
+
+
+def test_plant_kernel_agrees_with_reference(report):
+    for r in report["sections"]["plant"].values():
+        assert r["max_rel_diff_kernel_vs_reference"] <= 1e-9 and r["same_contact_counts"]
+        assert r["contact_losses"] > 0  # the comparison went through backlash events
+        assert r["reference_us_per_substep"] > 0 and r["kernel_us_per_substep"] > 0
+
+
+def test_lockstep_runs_are_sane(report):
+    lock = report["sections"]["lockstep"]
+    assert "demo" in lock and "arm2_baseline" in lock
+    for name, r in lock.items():
+        if "not_measured" in r:
+            continue
+        run = r["kernel"]
+        assert run["real_time_factor"] > 0 and run["wall_us_per_cycle"] > 0
+        assert run["wrong_sign_setpoints"] == 0
+        assert run["contact_losses_redundant"] == 0
+    assert lock["demo"]["target_real_time_factor"] == 20.0
+
+
+def test_bus_load_per_scenario(report):
+    loads = report["sections"]["bus_load"]
+    shipped = {p.stem for p in (ROOT / "scenarios").glob("*.toml")}
+    assert set(loads) == shipped
+    for name, r in loads.items():
+        assert "error" not in r, (name, r)
+        assert r["status"] == busload.classify(r["mean_load"])
+        assert r["frames"] > 0 and 0 < r["mean_load"] <= r["peak_load"] + 1e-9
+        assert abs(sum(r["load_by_kind"].values()) - r["mean_load"]) < 1e-3
+    # arm2 at 1 kHz: SYNC + 3 RPDO1 (4 bytes) + 3 TPDO1 (8 bytes) per cycle, plus heartbeats
+    demo = loads["demo"]
+    assert demo["load_by_kind"]["tpdo1"] == pytest.approx(3 * 135 / 1000, rel=1e-3)
+    assert demo["load_by_kind"]["sync"] == pytest.approx(55 / 1000, rel=1e-3)
+
+
+def test_memory_section(report):
+    mem = report["sections"]["memory"]
+    assert mem["long_run_s"] > mem["short_run_s"] > 0
+    assert mem["rss_at_long_bytes"] > 0 and mem["rss_at_short_bytes"] > 0
+    assert math.isfinite(mem["growth_bytes_per_simulated_s"])
+
+
+# ---------------------------------------------------------------------------- protocol.busload
+def test_frame_bits_worst_case_stuffing():
+    # Davis et al. 2007: 8-byte standard frame 135 bits, extended 160; empty standard 55
+    assert busload.frame_bits(8) == 135
+    assert busload.frame_bits(8, extended_id=True) == 160
+    assert busload.frame_bits(0) == 55
+    assert busload.frame_bits(4) == 34 + 32 + 13 + (34 + 32 - 1) // 4
+    assert busload.frame_bits(8, remote=True) == busload.frame_bits(0)
+    with pytest.raises(ValueError):
+        busload.frame_bits(9)
+
+
+def test_message_bits_and_kinds():
+    tpdo = can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False)
+    assert busload.message_bits(tpdo) == 135 and busload.canopen_kind(tpdo) == "tpdo1"
+    assert busload.canopen_kind(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)) == "sync"
+    assert busload.canopen_kind(can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False)) == "heartbeat"
+    with pytest.raises(ValueError, match="FD"):
+        busload.message_bits(can.Message(arbitration_id=0x181, data=bytes(12), is_fd=True, is_extended_id=False))
+
+
+def test_classify_thresholds_and_meter_windows():
+    assert busload.classify(0.70) == "ok" and busload.classify(0.71) == "warning"
+    assert busload.classify(1.0) == "warning" and busload.classify(1.01) == "error"
+    meter = busload.BusLoadMeter(bitrate_bps=125_000, window_s=0.01)
+    frame = can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False)
+    for i in range(10):
+        meter.add(frame, 0.001 * i)  # 10 frames in the first 10 ms window
+    meter.add(frame, 0.015)
+    assert meter.peak_load() == pytest.approx(10 * 135 / (125_000 * 0.01))
+    summary = meter.summary(0.02)
+    assert summary["mean_load"] == pytest.approx(11 * 135 / (125_000 * 0.02), rel=1e-5)
+    assert summary["status"] == "ok" and summary["peak_status"] == "error"  # 59 % on average, a 108 % burst
+    assert summary["load_by_kind"] == {"tpdo1": summary["mean_load"]}

@@ -1,0 +1,382 @@
+"""`hil bench` measurements (issue 8), each comparison side by side in one run.
+
+Sections (numbered as in the issue):
+  1 allocation   fast path vs plain cvxpy (supervisor.allocation.benchmark_allocation)
+  -  plant       us per sub-step, numba kernel vs numpy reference (+ their agreement)
+  2 lockstep     simulated seconds per wall second of whole scenarios (supervisor + rig)
+  3 realtime     not measured here yet (cross-process run, being built)
+  4 bus_load     frames of a lockstep run on a passive node, bit-accurate worst-case length
+  5 campaign     not measured here yet (campaign runner, being built)
+  6 memory       resident memory of a long run at the short run's length and at its end
+
+Numbers only, no pass/fail on timing (the machine and its load vary): the issue's
+targets are listed beside them as "met" flags. ``checks`` holds the exactness
+checks that must hold on any machine (no constraint violation, agreement, ...).
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import math
+import os
+import platform
+import resource
+import sys
+import time
+from contextlib import contextmanager
+
+import numpy as np
+
+import mechanism
+from protocol import busload
+
+from .scenario import SCENARIO_DIR, build, load_scenario, run_scenario, shipped_scenarios
+
+DEMO_SCENARIO = "demo"  # what `hil demo` runs (scenarios/demo.toml)
+LOCKSTEP_SCENARIOS = ("demo", "arm2_baseline", "rrr3_circle")
+ALLOCATION_CASES = ("arm2", "wrist3", "rrr3")
+ALLOCATION_PRELOAD_NM = 0.02  # the shipped scenarios' preload margin
+
+NOT_MEASURED = {
+    "realtime_cross_process": "not measured: item 3 (1 kHz across processes: hub, rig, supervisor) -- hook left for "
+                              "the cross-process runner being built (tools/crossprocess.py); add it to tools/bench.py",
+    "campaign_throughput": "not measured: item 5 (campaign throughput with 1 and 2 workers) -- hook left for the "
+                           "campaign runner being built (tools/campaign.py); add it to tools/bench.py",
+}
+
+
+# ---------------------------------------------------------------------------- helpers
+def machine_info() -> dict:
+    import numba
+
+    info = {
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "nproc": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+    }
+    try:
+        import cvxpy
+
+        info["cvxpy"] = cvxpy.__version__
+    except ImportError:  # pragma: no cover
+        info["cvxpy"] = None
+    if hasattr(os, "getloadavg"):
+        info["load_average_1min"] = round(os.getloadavg()[0], 2)  # a loaded machine explains slow numbers
+    return info
+
+
+@contextmanager
+def _plant_kernel(choice: str | None):
+    """Force the plant kernel for the runs inside (plant.dynamics reads the variable per Plant)."""
+    from plant.dynamics import KERNEL_ENV
+
+    old = os.environ.get(KERNEL_ENV)
+    if choice is None:
+        os.environ.pop(KERNEL_ENV, None)
+    else:
+        os.environ[KERNEL_ENV] = choice
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(KERNEL_ENV, None)
+        else:
+            os.environ[KERNEL_ENV] = old
+
+
+def _scenario(name: str, duration_s: float | None = None):
+    sc = load_scenario(SCENARIO_DIR / f"{name}.toml")
+    return sc if duration_s is None else dataclasses.replace(sc, duration_s=min(duration_s, sc.duration_s))
+
+
+def _r(x, digits=3):
+    return None if x is None else round(float(x), digits)
+
+
+# ---------------------------------------------------------------------------- 1 allocation
+def bench_allocation(quick: bool) -> dict:
+    from mechanism import parallel_paths
+    from supervisor.allocation import benchmark_allocation
+
+    n_samples = 100 if quick else 1000
+    out = {}
+    for name in ALLOCATION_CASES:
+        mech = mechanism.load(name)
+        if isinstance(mech.transmission, mechanism.LinearTransmission):
+            a = mech.structure_matrix()
+        else:  # pose-dependent A(q): a new A every solve, along the circle (Mao 3.2.2)
+            poses = [parallel_paths.at_time("circle", t, 1.0)[0] for t in np.linspace(0.0, 1.0, n_samples)]
+            a = np.array([mech.structure_matrix(p) for p in poses])
+        res = benchmark_allocation(a, mech.array("preload_sense"), preload_nm=ALLOCATION_PRELOAD_NM,
+                                   max_torque_nm=mech.array("max_torque_nm"), n_samples=n_samples, seed=0)
+        res["mechanism"] = name
+        res["pose_dependent_A"] = a.ndim == 3
+        res["targets"] = {
+            "fast_median_le_20us": res["fast_median_us"] <= 20.0,
+            "fast_p99_le_100us": res["fast_p99_us"] <= 100.0,
+            "speedup_ge_50x": res["speedup_median"] >= 50.0,
+        }
+        out[name] = res
+    return out
+
+
+# ---------------------------------------------------------------------------- plant
+def _plant_run(mech, kernel: str, periods: int, substeps: int = 10):
+    """Open-loop plant run with per-sub-step torques that make meshes lose contact."""
+    from plant import Plant
+
+    plant = Plant(mech, kernel=kernel)
+    rated = mech.array("rated_torque_nm")
+    freq_hz = 1.0 + 0.7 * np.arange(mech.k)
+    q0 = np.full(mech.n, 0.3) + (1.0 if isinstance(mech.body, mechanism.Planar2R) else 0.0)
+    state = plant.initial_state(q0)
+    rows = [rated * (0.2 + 0.5 * np.sin(2 * math.pi * np.outer((c * substeps + np.arange(substeps)) * 1e-4, freq_hz)))
+            for c in range(periods)]
+    t0 = time.perf_counter()
+    for r in rows:
+        plant.step_period(state, r)
+    wall_s = time.perf_counter() - t0
+    return state, wall_s / (periods * substeps)
+
+
+def bench_plant(quick: bool) -> dict:
+    out = {}
+    for name in ("arm2", "wrist3"):
+        mech = mechanism.load(name)
+        _plant_run(mech, "numba", 2)  # compile or load the cached kernel outside the timing
+        ref_periods = 20 if quick else 200
+        ref, ref_us = _plant_run(mech, "reference", ref_periods)
+        fast, fast_us = _plant_run(mech, "numba", ref_periods)
+        # agreement on the same inputs, relative to each field's scale
+        diff = 0.0
+        for field in ("q", "qd", "phi", "phid"):
+            r, f = getattr(ref, field), getattr(fast, field)
+            diff = max(diff, float(np.max(np.abs(f - r)) / max(float(np.max(np.abs(r))), 1e-300)))
+        _, fast_us_long = _plant_run(mech, "numba", 200 if quick else 2000)
+        out[name] = {
+            "substeps_per_period": 10,
+            "reference_us_per_substep": _r(ref_us * 1e6),
+            "kernel_us_per_substep": _r(fast_us_long * 1e6),
+            "speedup": _r(ref_us / fast_us_long, 1),
+            "max_rel_diff_kernel_vs_reference": diff,
+            "same_contact_counts": bool(np.array_equal(ref.contact_losses, fast.contact_losses)
+                                        and np.array_equal(ref.mesh_reversals, fast.mesh_reversals)),
+            "contact_losses": int(ref.contact_losses.sum()),
+        }
+    return out
+
+
+# ---------------------------------------------------------------------------- 2 lockstep
+def _lockstep(sc) -> dict:
+    res = run_scenario(sc)
+    m, c = res.metrics, res.criteria
+    cycles = int(round(sc.duration_s / sc.period_s))
+    return {
+        "duration_s": sc.duration_s,
+        "wall_s": m["wall_s"],
+        "real_time_factor": _r(sc.duration_s / m["wall_s"], 3) if m["wall_s"] else None,
+        "wall_us_per_cycle": _r(m["wall_s"] / cycles * 1e6, 1),
+        "supervisor_compute_p50_us": m.get("compute_p50_us"),
+        "passed": res.passed,
+        "wrong_sign_setpoints": c["wrong_sign_setpoints"]["value"],
+        "contact_losses_redundant": c["contact_losses_redundant"]["value"],
+    }
+
+
+def bench_lockstep(quick: bool) -> dict:
+    shipped = {p.stem for p in shipped_scenarios()}
+    out = {}
+    for name in LOCKSTEP_SCENARIOS:
+        if name not in shipped:
+            out[name] = {"not_measured": f"scenario {name!r} is not shipped yet"}
+            continue
+        sc = _scenario(name, 0.5 if quick else None)
+        out[name] = {"kernel": _lockstep(sc)}
+        if not quick and name == DEMO_SCENARIO:
+            with _plant_kernel("reference"):  # the same run on the numpy plant: before / after
+                out[name]["reference"] = _lockstep(sc)
+        rtf = out[name]["kernel"]["real_time_factor"]
+        target = 20.0 if name == DEMO_SCENARIO else 5.0 if name.startswith("rrr3") else None
+        if target is not None:
+            out[name]["target_real_time_factor"] = target
+            out[name]["target_met"] = rtf is not None and rtf >= target
+    return out
+
+
+# ---------------------------------------------------------------------------- 4 bus load
+def measure_bus_load(sc, window_s: float = 0.01) -> dict:
+    """Run ``sc`` in lockstep with a passive node on its virtual bus and measure the load.
+
+    Frames of the boot (NMT, SDO configuration) happen before simulated time starts
+    and are counted apart; every other frame is stamped with the rig's time."""
+    import can
+
+    rig, master, sv, buses = build(sc)
+    sniffer = can.Bus(interface="virtual", channel=buses[0].channel_id)
+    meter = busload.BusLoadMeter(bitrate_bps=int(sc.bus["bitrate"]), window_s=window_s)
+
+    def drain(t_s: float) -> None:
+        msg = sniffer.recv(0.0)
+        while msg is not None:
+            meter.add(msg, t_s)
+            msg = sniffer.recv(0.0)
+
+    try:
+        sv.boot()
+        boot_frames = 0
+        while sniffer.recv(0.0) is not None:
+            boot_frames += 1
+        rig.on_cycle = lambda: drain(rig.t_s)
+        cycles = int(round(sc.duration_s / sc.period_s))
+        for _ in range(cycles):
+            master.send_sync()
+            master.collect()
+            sv.step()
+        drain(rig.t_s)
+    finally:
+        for b in (*buses, sniffer):
+            b.shutdown()
+    out = meter.summary(sc.duration_s)
+    out["boot_frames"] = boot_frames
+    out["frames_per_cycle"] = _r(meter.frames / cycles, 2)
+    return out
+
+
+def bench_bus_load(quick: bool) -> dict:
+    out = {}
+    for path in shipped_scenarios():
+        try:
+            sc = _scenario(path.stem, 0.1 if quick else None)
+            out[path.stem] = measure_bus_load(sc)
+        except Exception as exc:  # one broken scenario must not hide the others' numbers
+            out[path.stem] = {"error": f"{type(exc).__name__}: {exc}"}
+    return out
+
+
+# ---------------------------------------------------------------------------- 6 memory
+def _rss_bytes() -> int:
+    """Current resident set size (Linux /proc; elsewhere the peak, which only grows)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:  # pragma: no cover
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def bench_memory(quick: bool, long_s: float | None = None) -> dict:
+    """Resident memory during one long run, read at the short run's length and at the end.
+
+    Why RSS and not tracemalloc: tracemalloc reports ~200 B per plant-kernel call as
+    growth that RSS does not show (flat over 3e5 calls; numba's runtime allocations
+    are not traced consistently), and RSS also counts C allocations. No tracing
+    also means no slowdown, so the long run can be long."""
+    short_s = 1.0 if quick else 10.0
+    long_s = long_s or (3.0 if quick else 60.0)
+    sc = dataclasses.replace(_scenario("arm2_baseline"), duration_s=long_s)  # periodic sine: runs as long as asked
+    samples: list[tuple[float, int]] = []
+    run_scenario(sc, progress=lambda fraction: samples.append((fraction * long_s, _rss_bytes())))
+    samples.append((long_s, _rss_bytes()))
+    at_short = next(rss for t, rss in samples if t >= short_s)
+    at_end = samples[-1][1]
+    per_s = (at_end - at_short) / (long_s - short_s)
+    return {
+        "scenario": sc.name,
+        "short_run_s": short_s,
+        "long_run_s": long_s,
+        "rss_at_short_bytes": at_short,
+        "rss_at_long_bytes": at_end,
+        "rss_max_during_run_bytes": max(rss for _, rss in samples),
+        "growth_bytes_per_simulated_s": round(per_s, 1),
+        "extrapolated_10_min_growth_bytes": round(per_s * 600.0),
+        "max_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+    }
+
+
+# ---------------------------------------------------------------------------- all
+def run_bench(quick: bool = False, memory_long_s: float | None = None, log=None) -> dict:
+    """Every section; ``log(text)`` gets progress lines (stderr for the CLI)."""
+    log = log or (lambda text: None)
+    report = {"bench": "hil bench", "quick": quick, "machine": machine_info(), "sections": {}}
+    sections = report["sections"]
+    steps = [
+        ("allocation", lambda: bench_allocation(quick)),
+        ("plant", lambda: bench_plant(quick)),
+        ("lockstep", lambda: bench_lockstep(quick)),
+        ("bus_load", lambda: bench_bus_load(quick)),
+        ("memory", lambda: bench_memory(quick, memory_long_s)),
+    ]
+    for name, fn in steps:
+        t0 = time.perf_counter()
+        log(f"hil bench: {name} ...")
+        sections[name] = fn()
+        log(f"hil bench: {name} done in {time.perf_counter() - t0:.1f} s")
+    sections["realtime_cross_process"] = {"not_measured": NOT_MEASURED["realtime_cross_process"]}
+    sections["campaign_throughput"] = {"not_measured": NOT_MEASURED["campaign_throughput"]}
+    report["checks"] = checks(report)
+    return report
+
+
+def checks(report: dict) -> dict:
+    """Exactness checks that hold on any machine (never timing)."""
+    s = report["sections"]
+    out = {}
+    for name, r in s["allocation"].items():
+        out[f"allocation_{name}_no_violation"] = r["max_violation"] == 0.0 and r["wrong_sign_count"] == 0
+        out[f"allocation_{name}_agrees_1e-6"] = r["max_rel_diff"] <= 1e-6
+    for name, r in s["plant"].items():
+        out[f"plant_{name}_kernel_agrees_1e-9"] = r["max_rel_diff_kernel_vs_reference"] <= 1e-9 and r["same_contact_counts"]
+    for name, r in s["lockstep"].items():
+        for kernel, run in r.items():
+            if isinstance(run, dict) and "wrong_sign_setpoints" in run:
+                out[f"lockstep_{name}_{kernel}_no_wrong_sign"] = run["wrong_sign_setpoints"] == 0
+    for name, r in s["bus_load"].items():
+        out[f"bus_load_{name}_measured"] = "error" not in r  # the load itself is a finding (status), not a check
+    return out
+
+
+def summary_text(report: dict) -> str:
+    m, s = report["machine"], report["sections"]
+    lines = [f"hil bench {'--quick ' if report['quick'] else ''}{m['date_utc']}  nproc {m['nproc']}  python {m['python']}  "
+             f"numpy {m['numpy']}  numba {m['numba']}  load avg {m.get('load_average_1min')}"]
+    lines.append("1 allocation (median / p99 us)         fast            active set      cvxpy          speedup  viol  max rel diff")
+    for name, r in s["allocation"].items():
+        lines.append(f"  {name:<8} k={r['k']}  {r['fast_median_us']:8.1f} / {r['fast_p99_us']:7.1f}  "
+                     f"{r['active_set_median_us']:7.1f} / {r['active_set_p99_us']:7.1f}  {r['cvxpy_median_us']:7.0f} / {r['cvxpy_p99_us']:6.0f}  "
+                     f"{r['speedup_median']:7.0f}x  {r['max_violation']:.0e}  {r['max_rel_diff']:.1e}")
+    lines.append("  plant (us per sub-step)   reference   kernel   speedup   agreement")
+    for name, r in s["plant"].items():
+        lines.append(f"  {name:<8}                  {r['reference_us_per_substep']:8.2f}  {r['kernel_us_per_substep']:7.3f}  "
+                     f"{r['speedup']:7.0f}x   {r['max_rel_diff_kernel_vs_reference']:.1e}")
+    lines.append("2 lockstep (simulated s per wall s)")
+    for name, r in s["lockstep"].items():
+        if "not_measured" in r:
+            lines.append(f"  {name:<14} {r['not_measured']}")
+            continue
+        for kernel in ("kernel", "reference"):
+            if kernel in r:
+                run = r[kernel]
+                lines.append(f"  {name:<14} plant={kernel:<9} {run['real_time_factor']:6.2f}x  ({run['wall_us_per_cycle']:.0f} us per cycle, "
+                             f"supervisor compute p50 {run['supervisor_compute_p50_us']} us)")
+        if "target_real_time_factor" in r:
+            lines.append(f"  {'':<14} target {r['target_real_time_factor']:g}x: {'met' if r['target_met'] else 'NOT met'}")
+    lines.append(f"3 {NOT_MEASURED['realtime_cross_process']}")
+    lines.append("4 bus load (worst-case stuffing)   mean     peak/10ms  frames/cycle  status")
+    for name, r in s["bus_load"].items():
+        if "error" in r:
+            lines.append(f"  {name:<30} error: {r['error']}")
+        else:
+            lines.append(f"  {name:<30} {100 * r['mean_load']:5.1f} %  {100 * r['peak_load']:6.1f} %  {r['frames_per_cycle']:8.2f}     "
+                         f"{r['status']}{'' if r['peak_status'] == 'ok' else ' (peak: ' + r['peak_status'] + ')'}")
+    lines.append(f"5 {NOT_MEASURED['campaign_throughput']}")
+    mem = s["memory"]
+    lines.append(f"6 memory ({mem['scenario']}): RSS {mem['rss_at_short_bytes'] / 1e6:.1f} MB at {mem['short_run_s']:g} s, "
+                 f"{mem['rss_at_long_bytes'] / 1e6:.1f} MB at {mem['long_run_s']:g} s: "
+                 f"{mem['growth_bytes_per_simulated_s'] / 1e3:.1f} kB per simulated s "
+                 f"(10 min: {mem['extrapolated_10_min_growth_bytes'] / 1e6:.1f} MB)")
+    failed = [k for k, ok in report["checks"].items() if not ok]
+    lines.append("checks: " + ("all passed" if not failed else "FAILED " + ", ".join(failed)))
+    return "\n".join(lines)

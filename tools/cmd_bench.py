@@ -1,0 +1,25 @@
+"""`hil bench [--json] [--quick]`: the issue-8 measurements side by side in one run (tools/bench.py)."""
+from __future__ import annotations
+
+import json
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks: allocation, plant, lockstep speed, bus load, memory")
+    p.add_argument("--json", action="store_true", help="print every number as JSON (with date and machine)")
+    p.add_argument("--quick", action="store_true", help="short runs (about a minute): for CI, not for the README table")
+    p.add_argument("--memory-long-s", type=float, metavar="S", default=None,
+                   help="simulated length of the long memory run (default 30 s, --quick 1.5 s; the issue asks 600)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .bench import run_bench, summary_text
+
+    report = run_bench(quick=args.quick, memory_long_s=args.memory_long_s, log=lambda text: print(text, file=sys.stderr))
+    if args.json:
+        print(json.dumps(report, indent=2, default=str))
+    else:
+        print(summary_text(report))
+    return 0 if all(report["checks"].values()) else 1
