@@ -129,10 +129,11 @@ sense=None, method="auto") -> AllocationResult``
     ``'not_allocatable'`` (fewer than n healthy drives or
     ``sigma_min_ratio < rank_tol``; ``xi`` is then the reference clipped into
     the box -- a safe, sign-correct hold point, the caller goes to safe stop),
-    ``sigma_min_ratio`` = sigma_min / sigma_max of ``A_H`` (accurate to ~1e-8
-    absolute), ``iterations`` (equality sub-problems solved; 1 for the closed
-    form), ``rate_relaxed`` (indices), ``method`` ('closed_form',
-    'active_set', 'cvxpy', 'none').
+    ``sigma_min_ratio`` = sigma_min / sigma_max of ``A_H`` (closed-form
+    eigenvalues of ``A_H A_H^T``: accurate to ~1e-7 absolute),
+    ``iterations`` (equality sub-problems solved; 1 for the closed form),
+    ``rate_relaxed`` (indices), ``method`` ('closed_form', 'active_set',
+    'cvxpy', 'none').
 
 ``null_space_vector(A, sense=None) -> ndarray`` -- for ``k = n + 1``: the
     unit-2-norm null vector (generalised cross product of the rows); sign chosen
@@ -319,6 +320,34 @@ def _sym_eigvals(g):
     e1 = q + 2.0 * p * math.cos(phi)
     e3 = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
     return [e3, 3.0 * q - e1 - e3, e1]
+
+
+def _sigma_ratio_from_upper(u, n):
+    """sigma_min / sigma_max of A from the upper triangle of its Gram A A^T.
+
+    Closed-form eigenvalues for n = 3 (trigonometric method, no temporaries),
+    :func:`_sigma_ratio_from_gram` otherwise.
+    """
+    if n != 3:
+        return _sigma_ratio_from_gram(_sym_from_upper(u, n))
+    a11, a12, a13, a22, a23, a33 = u
+    q = (a11 + a22 + a33) / 3.0
+    p1 = a12 * a12 + a13 * a13 + a23 * a23
+    b11, b22, b33 = a11 - q, a22 - q, a33 - q
+    p2 = b11 * b11 + b22 * b22 + b33 * b33 + 2.0 * p1
+    if not q > 0.0:
+        return 0.0
+    if p2 <= 0.0:
+        return 1.0                        # multiple of the identity
+    p = math.sqrt(p2 / 6.0)
+    # det(B) / 2 with B = (G - q I) / p
+    det = (b11 * (b22 * b33 - a23 * a23) - a12 * (a12 * b33 - a23 * a13)
+           + a13 * (a12 * a23 - b22 * a13))
+    r = max(-1.0, min(1.0, 0.5 * det / (p * p * p)))
+    phi = math.acos(r) / 3.0
+    e_max = q + 2.0 * p * math.cos(phi)
+    e_min = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    return math.sqrt(max(e_min, 0.0) / e_max) if e_max > 0.0 else 0.0
 
 
 def _sigma_ratio_from_gram(g):
@@ -882,7 +911,7 @@ class TorqueAllocator:
             ratio_all = None
             if self._uniform and len(movable) == len(cyc.cols):
                 # uniform weights, no healthy drive fixed: cond(A_H) = cond(Ah)
-                ratio_all = _sigma_ratio_from_gram(_sym_from_upper(g_all, n))
+                ratio_all = _sigma_ratio_from_upper(g_all, n)
             scale = max(map(abs, itertools.chain.from_iterable(cols)), default=0.0) or 1.0
             self._as_cache = (key, (cols, outer, g_all, ratio_all, scale))
         if ratio is None:
