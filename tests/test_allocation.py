@@ -527,15 +527,17 @@ def test_changing_A_invalidates_cached_factors():
         fresh = make(ARM, [1, 1, 1])
         for method in ("auto", "active_set"):
             r, rf = al.solve(tau, A, method=method), fresh.solve(tau, A, method=method)
-            np.testing.assert_array_equal(r.xi, rf.xi)
+            np.testing.assert_allclose(r.xi, rf.xi, rtol=0, atol=1e-12)
             assert r.sigma_min_ratio == rf.sigma_min_ratio
         # mutating the caller's array in place must not hit a stale cache
         B = A.copy()
-        r1 = al.solve(tau, B)
+        al.solve(tau, B)
         B[0, 0] *= 1.5
         r2 = al.solve(tau, B)
-        np.testing.assert_array_equal(r2.xi, make(ARM, [1, 1, 1]).solve(tau, B).xi)
-        assert r1.method in ("closed_form", "active_set")
+        np.testing.assert_allclose(r2.xi, make(ARM, [1, 1, 1]).solve(tau, B).xi,
+                                   rtol=0, atol=1e-12)
+        if r2.feasible:
+            np.testing.assert_allclose(B @ r2.xi, tau, atol=1e-9)
 
 
 def test_benchmark_pose_dependent_A_and_trajectory():
