@@ -29,8 +29,9 @@ import numpy as np
 @dataclass(frozen=True)
 class FdirConfig:
     silent_cycles: int = 3
-    torque_stuck_quanta: float = 5.0  # threshold in units of 0x6077's resolution (1 per mille of rated torque)
-    torque_stuck_cycles: int = 3
+    torque_stuck_quanta: float = 3.0  # threshold in units of 0x6077's resolution (1 per mille of rated torque) ...
+    torque_stuck_step_fraction: float = 0.05  # ... plus this share of the last command step (slew-limited loops)
+    torque_stuck_cycles: int = 2
     frozen_cycles: int = 6
     frozen_counts: float = 30.0
     observer_gain_per_s: float = 100.0

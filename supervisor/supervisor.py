@@ -229,7 +229,8 @@ class Supervisor:
         # Torque stuck: the drive's own torque actual departs from the lagged command.
         err = np.minimum(np.abs(self.torque_actual - expected), np.abs(self.torque_actual - expected_before))
         quantum = np.array([self.master.links[nid].rated_torque_nm for nid in self.nodes]) / 1000.0
-        self.stuck_count = np.where(live & (err > fd.torque_stuck_quanta * quantum), self.stuck_count + 1, np.where(live, 0, self.stuck_count))
+        limit = fd.torque_stuck_quanta * quantum + fd.torque_stuck_step_fraction * np.abs(self.lag.applied - expected_before)
+        self.stuck_count = np.where(live & (err > limit), self.stuck_count + 1, np.where(live, 0, self.stuck_count))
         for i in np.flatnonzero(self.stuck_count >= fd.torque_stuck_cycles):
             found.append(Detection(int(i), "torque_stuck", cycle, f"torque actual off the command by {err[i]:.4f} N m"))
         # Encoder frozen: counts still while the other lines say it moved.
