@@ -651,7 +651,7 @@ class TorqueAllocator:
         self._cf_cache = (None, None)     # closed-form factors of the last A
         self._as_cache = (None, None)     # scaled columns of the last A
         self.warm_start = bool(warm_start)
-        self._warm = None                 # (movable drives, working set) of the last solve
+        self._warm = None     # (movable drives, final working set, same as the one before)
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):
