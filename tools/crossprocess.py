@@ -29,6 +29,7 @@ This module imports drive/ and plant/ only inside ``serve_rig`` (through ``build
 from __future__ import annotations
 
 import array
+import collections
 import dataclasses
 import json
 import math
@@ -52,10 +53,11 @@ from .scenario import Evaluation, RunResult, Scenario, build_rig, build_supervis
 
 # Lockstep waits (wall clock): for the first TPDO of a cycle -- longer than the rig's worst
 # period on a loaded machine, else a late TPDO counts as missing and the run departs from the
-# in-process one; every frame lost (a loss burst) costs it once -- then for the others of the
-# same burst (what a silent drive costs per cycle).
+# in-process one; a cycle with every frame lost (a loss burst) costs it once -- then for the
+# others of the same burst, which the rig sends one by one and may be preempted in between
+# on a loaded machine (what a silent drive costs per cycle).
 LOCKSTEP_RIG_TIMEOUT_S = 0.25
-LOCKSTEP_TPDO_TIMEOUT_S = 0.02
+LOCKSTEP_TPDO_TIMEOUT_S = 0.1
 REALTIME_COLLECT_FRACTION = 0.6  # realtime: TPDOs are collected until 60 % of the period
 JOIN_SETTLE_S = 0.1  # the hub forwards to a new client 50 ms after its handshake
 TIMINGS = ("lockstep", "realtime")
@@ -96,10 +98,15 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
     last_losses = rig.state.contact_losses.copy()
     initial_losses = last_losses.tolist()
 
+    # The totals of the last few cycles: the supervisor's last cycle is not the rig's (the
+    # end-of-run quick-stop SYNC comes after it), and the evaluation takes the totals there.
+    recent_totals: collections.deque = collections.deque(maxlen=8)
+
     def on_cycle() -> None:
         nonlocal last_losses
         st = rig.state
         q_true.extend(st.q.tolist())
+        recent_totals.append([rig.cycle, plant_summary(rig)])
         if not np.array_equal(st.contact_losses, last_losses):
             last_losses = st.contact_losses.copy()
             loss_changes.append([rig.cycle - 1, last_losses.tolist()])
@@ -141,6 +148,7 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
         "initial_contact_losses": initial_losses,
         "contact_loss_changes": loss_changes,
         **plant_summary(rig),
+        "totals_after_cycle": dict(recent_totals),
         "rig_work_per_sync": {**work, "late": int(sum(1 for w in period_work if w > sc.period_s))},
     }
 
@@ -282,7 +290,10 @@ def combine(sc: Scenario, sup: dict, rig: dict | None) -> RunResult:
             losses = np.asarray(changes[li][1], int)
             li += 1
         ev.cycle(c, (c + 1) * sc.period_s, mode, q_ref[c], q_true[c], losses)
-    plant = None if rig is None else {k: rig[k] for k in ("mesh_reversals", "time_out_of_contact_s", "dropped_frames")}
+    plant = None
+    if rig is not None:
+        # Totals after the supervisor's last cycle (JSON object keys are strings).
+        plant = rig["totals_after_cycle"].get(str(cycles)) or {k: rig[k] for k in ("mesh_reversals", "time_out_of_contact_s", "dropped_frames")}
     result = evaluate(sc, ev, sup, plant, sup["timing"]["wall_s"], sup["interrupted"], timing=sup["timing"])
     if rig is not None:
         result.metrics["rig"] = {"cycles": rig["cycles"], "stop_reason": rig["stop_reason"], "work_per_sync": rig["rig_work_per_sync"]}

@@ -212,7 +212,7 @@ class Rig:
         fills caches), so that the first SYNC is answered as promptly as the others; the
         rig's own state is untouched. For a rig serving another process."""
         scratch = copy.deepcopy(self.state)
-        self.plant.step(scratch, np.zeros(len(self.drives)))
+        self.plant.step_period(scratch, np.zeros((self.substeps, len(self.drives))))
 
     # -- faults ----------------------------------------------------------------
     def inject(self, line: int, kind: str, at_s: float, **params) -> None:
