@@ -21,8 +21,8 @@ random numbers (sensor noise lives in plant.sensors with its own seed).
 
 Two implementations of :meth:`Plant.step`: this numpy code is the reference and
 covers every mechanism; ``plant.kernel`` is a numba-compiled copy of the same
-scheme for constant-A transmissions with a diagonal or planar-2R body, picked
-automatically (``Plant(..., kernel="reference")`` or the environment variable
+scheme for constant-A transmissions with a diagonal or planar-2R body and for the
+3-RRR / 3-RPR parallel machines (``kernel_covers``), picked automatically (``Plant(..., kernel="reference")`` or the environment variable
 ``HIL_PLANT_KERNEL=reference`` forces the reference).
 """
 from __future__ import annotations
@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mechanism import DiagonalInertia, LinearTransmission, Mechanism, Planar2R
+from mechanism import DiagonalInertia, LinearTransmission, Mechanism, MechanismError, Planar2R
 
 # "reference" forces the numpy path everywhere; anything else (or unset) = automatic.
 KERNEL_ENV = "HIL_PLANT_KERNEL"
@@ -209,8 +209,14 @@ class Plant:
 
 # -- compiled fast path ----------------------------------------------------------
 def kernel_covers(mechanism: Mechanism) -> bool:
-    """True when plant.kernel implements this mechanism (constant A, diagonal or 2R body)."""
-    return isinstance(mechanism.transmission, LinearTransmission) and isinstance(mechanism.body, (DiagonalInertia, Planar2R))
+    """True when plant.kernel implements this mechanism: a constant-A transmission with a
+    diagonal or 2R body, or a 3-RRR / 3-RPR with its platform (or a diagonal) body."""
+    from mechanism.parallel import ParallelTransmission, PlatformBody
+
+    tr, body = mechanism.transmission, mechanism.body
+    if isinstance(tr, LinearTransmission):
+        return isinstance(body, (DiagonalInertia, Planar2R))
+    return isinstance(tr, ParallelTransmission) and isinstance(body, (DiagonalInertia, PlatformBody))
 
 
 def _fast_path(plant: Plant, kernel: str | None) -> "_FastStep | None":
@@ -220,8 +226,8 @@ def _fast_path(plant: Plant, kernel: str | None) -> "_FastStep | None":
         return None
     if not kernel_covers(plant.mechanism):
         if kernel == "numba":
-            raise ValueError(f"kernel='numba': mechanism {plant.mechanism.name!r} is not covered (needs a LinearTransmission "
-                             "and a DiagonalInertia or Planar2R body)")
+            raise ValueError(f"kernel='numba': mechanism {plant.mechanism.name!r} is not covered (see plant.kernel: "
+                             "linear or 3-RRR/3-RPR transmission, diagonal, platform or 2R body)")
         return None
     return _FastStep(plant)
 
@@ -236,7 +242,7 @@ class _FastStep:
         self._integrate = kernel.integrate_period
         self.plant = plant
         mech = plant.mechanism
-        self.a = np.ascontiguousarray(mech.transmission.structure_matrix(np.zeros(plant.n)), dtype=np.float64)
+        self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated = _pack_transmission(kernel, mech.transmission, plant.n)
         line = np.empty((kernel.LINE_ROWS, plant.k))
         line[kernel.ROW_HALF_GAP] = plant._half_gap
         line[kernel.ROW_STIFFNESS] = plant._stiffness
@@ -250,9 +256,11 @@ class _FastStep:
         if isinstance(body, Planar2R):
             self.body_kind = kernel.BODY_PLANAR_2R
             self.body_params = np.array([float(getattr(body, name)) for name in kernel.PLANAR_2R_PARAMS])
-        else:
+        else:  # DiagonalInertia or the parallel PlatformBody: M is a constant diagonal
             self.body_kind = kernel.BODY_DIAGONAL
-            self.body_params = np.array(body.inertia_kgm2, dtype=np.float64)
+            # a fresh array: np.diag's read-only view would be a second numba specialization
+            self.body_params = np.array(np.diag(body.mass_matrix(np.zeros(plant.n))), dtype=np.float64)
+        self._out_of_reach = kernel.OUT_OF_REACH
         self._zero_n = np.zeros(plant.n)
 
     def step(self, state: PlantState, xi_rows: np.ndarray, tau_ext_nm, n_substeps: int) -> PlantState:
@@ -272,16 +280,45 @@ class _FastStep:
         out_s = _inplace(state.time_out_of_contact_s, f64)
         tau_ext = self._zero_n if tau_ext_nm is None else np.ascontiguousarray(tau_ext_nm, dtype=f64)
         if n_substeps > 0:
-            state.t_s = self._integrate(
-                self.a, self.line, self.body_kind, self.body_params, np.ascontiguousarray(xi_rows), tau_ext,
-                float(self.plant.substep_s), int(n_substeps), float(state.t_s),
-                q, qd, phi, phid, mesh, side, flank, losses, regains, reversals, out_s,
+            t_s, status = self._integrate(
+                self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated, self.line, self.body_kind,
+                self.body_params, np.ascontiguousarray(xi_rows), tau_ext, float(self.plant.substep_s), int(n_substeps),
+                float(state.t_s), q, qd, phi, phid, mesh, side, flank, losses, regains, reversals, out_s,
             )  # fmt: skip
+            if status == self._out_of_reach:
+                # the reference's own error for this pose (it names the pose and the limit)
+                self.plant.mechanism.transmission.phi(q)
+                raise MechanismError(f"pose {q.tolist()} out of reach of {self.plant.mechanism.name!r}")
+            state.t_s = t_s
         state.q, state.qd, state.phi, state.phid = q, qd, phi, phid
         state.mesh_torque_nm, state.contact_side, state.last_flank = mesh, side, flank
         state.contact_losses, state.contact_regains, state.mesh_reversals = losses, regains, reversals
         state.time_out_of_contact_s = out_s
         return state
+
+
+def _pack_transmission(kernel, tr, n: int):
+    """(trans_kind, A or a placeholder of A's shape, trans_params, ratio6, actuated) for the kernel."""
+    from mechanism.parallel import ParallelTransmission
+
+    if isinstance(tr, LinearTransmission):
+        a = np.array(tr.structure_matrix(np.zeros(n)), dtype=np.float64)  # own, writable copy (one specialization)
+        return kernel.TRANS_LINEAR, a, np.zeros(kernel.N_TRANS_PARAMS), np.zeros(6), np.zeros(a.shape[1], np.int64)
+    assert isinstance(tr, ParallelTransmission)
+    p = np.zeros(kernel.N_TRANS_PARAMS)
+    # The transmission's own derived constants (base points, branch angles, angle
+    # references, gear ratios), so the kernel cannot drift from them.
+    p[kernel.P_BASE_X:kernel.P_BASE_X + 3] = tr._base[:, 0]
+    p[kernel.P_BASE_Y:kernel.P_BASE_Y + 3] = tr._base[:, 1]
+    p[kernel.P_GAMMA:kernel.P_GAMMA + 3] = tr._gamma
+    p[kernel.P_REF:kernel.P_REF + 3] = tr._ref
+    p[kernel.P_ELBOW:kernel.P_ELBOW + 3] = tr._elbow
+    p[kernel.P_LINK1], p[kernel.P_LINK2] = tr.link1_m, tr.link2_m
+    p[kernel.P_PLATFORM_R] = tr.platform_radius_m
+    p[kernel.P_STROKE_LO], p[kernel.P_STROKE_HI] = tr.stroke_m
+    kind = kernel.TRANS_RRR if tr.kind == "RRR" else kernel.TRANS_RPR
+    a_shape = np.zeros((n, tr.k))  # only its shape is used: A(q) is computed in the kernel
+    return kind, a_shape, p, np.ascontiguousarray(tr._ratio6, dtype=np.float64), np.array(tr.actuated, dtype=np.int64)
 
 
 def _inplace(array, dtype) -> np.ndarray:

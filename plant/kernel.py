@@ -1,20 +1,24 @@
 """Compiled fast path of :meth:`plant.Plant.step`: one numba kernel per control period.
 
-Why: the numpy reference (plant.dynamics) spends ~60 us per velocity-Verlet
-sub-step on array overhead for arrays of 2..4 elements. This kernel runs the
+Why: the numpy reference (plant.dynamics) spends 60+ us per velocity-Verlet
+sub-step on array overhead for arrays of 2..6 elements (1 ms for the parallel
+machines, whose A(q) comes from the inverse kinematics). This kernel runs the
 *same* equations in the *same* order with scalar loops, a whole control period
 (n sub-steps) per call, including the contact bookkeeping of
 ``Plant._track_contact``. The numpy code stays the reference: the tests check
 agreement (1e-9 relative) and the kernel's own run-to-run bit determinism.
 
-Covered: ``LinearTransmission`` (phi = A^T q, constant A) with a
-``DiagonalInertia`` or ``Planar2R`` body. Everything else (the parallel 3-RRR /
-3-RPR, with a pose-dependent A(q)) uses the reference.
+Covered transmissions (``trans_kind``):
+  TRANS_LINEAR    ``LinearTransmission``: phi = A^T q, constant A
+  TRANS_RRR/RPR   ``mechanism.parallel.ParallelTransmission``: phi = h(q) by the
+                  inverse kinematics, A(q) = (dh/dq)^T re-evaluated at every force evaluation
+Covered bodies (``body_kind``): diagonal constant inertia (``DiagonalInertia``,
+the parallel ``PlatformBody``) and ``Planar2R``.
 
-Compile cost: one specialization only. Every argument is passed with a fixed
-dtype and layout (float64 / int64, C-contiguous) and the body kind is an int
-flag rather than a separate function, so numba compiles once per process (or
-loads from the ``cache=True`` file in __pycache__).
+Compile cost: one specialization only. Every argument has a fixed dtype and
+layout (float64 / int64, C-contiguous) and the kinds are int flags rather than
+separate functions, so numba compiles once per process (or loads the
+``cache=True`` file from __pycache__).
 """
 from __future__ import annotations
 
@@ -23,16 +27,27 @@ import math
 import numpy as np
 from numba import njit
 
-# Body kinds (the ``body_kind`` argument).
-BODY_DIAGONAL = 0  # body_params = the n joint inertias, kg m^2
-BODY_PLANAR_2R = 1  # body_params = PLANAR_2R_PARAMS below
+# Transmission kinds (``trans_kind``) and the layout of ``trans_params`` for the parallel ones.
+TRANS_LINEAR = 0  # trans_params unused; ``a`` is the constant structure matrix
+TRANS_RRR = 1
+TRANS_RPR = 2
+# trans_params of a ParallelTransmission (branch i = 0, 1, 2):
+P_BASE_X, P_BASE_Y, P_GAMMA, P_REF, P_ELBOW = 0, 3, 6, 9, 12  # + i
+P_LINK1, P_LINK2, P_PLATFORM_R, P_STROKE_LO, P_STROKE_HI = 15, 16, 17, 18, 19
+N_TRANS_PARAMS = 20
 
-# Order of Planar2R's parameters in ``body_params``.
+# Body kinds (``body_kind``).
+BODY_DIAGONAL = 0  # body_params = the n joint inertias (kg m^2, or kg for platform translations)
+BODY_PLANAR_2R = 1  # body_params = PLANAR_2R_PARAMS below
 PLANAR_2R_PARAMS = ("alpha_kgm2", "beta_kgm2", "delta_kgm2", "gravity_mps2", "m1_lc1_kgm", "m2_lc2_kgm", "m2_kg", "a1_m")
 
 # Rows of the (LINE_ROWS, k) line-parameter matrix.
 (ROW_HALF_GAP, ROW_STIFFNESS, ROW_DAMPING, ROW_INV_ROTOR, ROW_VISCOUS, ROW_COULOMB, ROW_COULOMB_VEL) = range(7)
 LINE_ROWS = 7
+
+# Return status of integrate_period (the wrapper raises the reference's MechanismError).
+OK = 0
+OUT_OF_REACH = 1  # a 3-RRR pose with |cos q2| > 1, or a 3-RPR leg outside its stroke
 
 
 @njit(cache=True)
@@ -46,18 +61,81 @@ def _sign(x):
 
 
 @njit(cache=True)
-def _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi_rows, row, tau_ext, qdd, phidd, f):
-    """Plant.accelerations for one state and the motor torques xi_rows[row], written into
-    qdd, phidd, f (no allocation)."""
+def _wrap(angle):
+    # as mechanism.parallel._wrap: float % is floored in Python, numpy and numba alike
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def _transmission(trans_kind, a_const, tp, ratio6, actuated, q, a_out, h_out, theta, jac):
+    """A(q) into a_out (n x k) and h(q) into h_out (k); returns OK or OUT_OF_REACH.
+    theta (6) and jac (6 x 3) are scratch for the parallel joint coordinates and d theta / d q.
+
+    Parallel: mechanism.parallel.ParallelTransmission.joint_coordinates and
+    joint_jacobian, one branch at a time, in the reference's operation order."""
+    n, k = a_out.shape
+    if trans_kind == TRANS_LINEAR:
+        for i in range(k):
+            h = 0.0
+            for j in range(n):
+                a_out[j, i] = a_const[j, i]
+                h += a_const[j, i] * q[j]
+            h_out[i] = h
+        return OK
+    r = tp[P_PLATFORM_R]
+    l1, l2 = tp[P_LINK1], tp[P_LINK2]
+    for b in range(3):
+        ang = tp[P_GAMMA + b] + q[2]
+        off_x, off_y = r * math.cos(ang), r * math.sin(ang)
+        dx = q[0] + off_x - tp[P_BASE_X + b]
+        dy = q[1] + off_y - tp[P_BASE_Y + b]
+        r2 = dx * dx + dy * dy
+        lead = math.atan2(dy, dx)
+        ref = tp[P_REF + b]
+        if trans_kind == TRANS_RRR:
+            c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+            if abs(c2) > 1.0:
+                return OUT_OF_REACH
+            q2 = tp[P_ELBOW + b] * math.acos(c2)
+            q1 = lead - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
+            q1 = ref + _wrap(q1 - ref)
+            theta[b], theta[3 + b] = q1, q2
+            c1, s1, c12, s12 = math.cos(q1), math.sin(q1), math.cos(q1 + q2), math.sin(q1 + q2)
+            det = l1 * l2 * math.sin(q2)
+            i00 = l2 * c12 / det
+            i01 = l2 * s12 / det
+            i10 = -(l1 * c1 + l2 * c12) / det
+            i11 = -(l1 * s1 + l2 * s12) / det
+        else:  # TRANS_RPR
+            rho = math.sqrt(r2)
+            if rho < tp[P_STROKE_LO] or rho > tp[P_STROKE_HI]:
+                return OUT_OF_REACH
+            theta[b], theta[3 + b] = ref + _wrap(lead - ref), rho
+            ux, uy = dx / rho, dy / rho
+            i00, i01, i10, i11 = -uy / rho, ux / rho, ux, uy
+        jac[b, 0], jac[b, 1] = i00, i01
+        jac[3 + b, 0], jac[3 + b, 1] = i10, i11
+        jac[b, 2] = -i00 * off_y + i01 * off_x
+        jac[3 + b, 2] = -i10 * off_y + i11 * off_x
+    for i in range(k):
+        joint = actuated[i]
+        h_out[i] = ratio6[joint] * theta[joint]
+        for j in range(n):
+            a_out[j, i] = ratio6[joint] * jac[joint, j]
+    return OK
+
+
+@njit(cache=True)
+def _accelerations(a, h, line, body_kind, body_params, q, qd, phi, phid, xi_rows, row, tau_ext, qdd, phidd, f):
+    """Plant.accelerations at one state, given A(q) = a and h(q) = h, with the motor
+    torques xi_rows[row]; written into qdd, phidd, f."""
     n, k = a.shape
     # Mesh torque per line: dead-zone spring-damper, teeth only push.
     for i in range(k):
-        h = 0.0
         hd = 0.0
         for j in range(n):
-            h += a[j, i] * q[j]
             hd += a[j, i] * qd[j]
-        delta = phi[i] - h
+        delta = phi[i] - h[i]
         delta_rate = phid[i] - hd
         over = abs(delta) - line[ROW_HALF_GAP, i]
         fi = 0.0
@@ -105,20 +183,26 @@ def _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi_rows, r
 
 
 @njit(cache=True)
-def integrate_period(a, line, body_kind, body_params, xi_rows_nm, tau_ext_nm, dt_s, n_substeps, t_s,
+def integrate_period(trans_kind, a_const, trans_params, ratio6, actuated, line, body_kind, body_params,
+                     xi_rows_nm, tau_ext_nm, dt_s, n_substeps, t_s,
                      q, qd, phi, phid, mesh_torque_nm, contact_side, last_flank,
                      contact_losses, contact_regains, mesh_reversals, time_out_of_contact_s):
     """Velocity Verlet (kick-drift-kick) over ``n_substeps`` steps of ``dt_s``, in place.
 
     ``xi_rows_nm`` is (rows, k): row s holds the motor torques of sub-step s, or a
-    single row held for every sub-step. Returns the advanced time t_s (accumulated
-    by repeated addition of dt_s, exactly as the reference does).
+    single row held for every sub-step. Returns (t_s, status): the advanced time
+    (accumulated by repeated addition of dt_s, exactly as the reference does) and
+    OK, or OUT_OF_REACH with the state left at the failing sub-step.
     """
-    n, k = a.shape
+    n, k = a_const.shape
     half = 0.5 * dt_s
+    a = np.empty((n, k))
+    h = np.empty(k)
     qdd = np.empty(n)
     phidd = np.empty(k)
     f = np.empty(k)
+    theta = np.empty(6)
+    jac = np.empty((6, 3))
     any_gap = False
     for i in range(k):
         if line[ROW_HALF_GAP, i] != 0.0:
@@ -126,7 +210,9 @@ def integrate_period(a, line, body_kind, body_params, xi_rows_nm, tau_ext_nm, dt
     per_substep = xi_rows_nm.shape[0] > 1
     for s in range(n_substeps):
         row = s if per_substep else 0  # an index, not a row view: nothing allocated per sub-step
-        _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
+        if _transmission(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
+            return t_s, OUT_OF_REACH
+        _accelerations(a, h, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
         for j in range(n):
             qd[j] = qd[j] + half * qdd[j]
         for i in range(k):
@@ -135,18 +221,18 @@ def integrate_period(a, line, body_kind, body_params, xi_rows_nm, tau_ext_nm, dt
             q[j] = q[j] + dt_s * qd[j]
         for i in range(k):
             phi[i] = phi[i] + dt_s * phid[i]
-        _accelerations(a, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
+        if _transmission(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
+            return t_s, OUT_OF_REACH
+        _accelerations(a, h, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
         for j in range(n):
             qd[j] = qd[j] + half * qdd[j]
         for i in range(k):
             phid[i] = phid[i] + half * phidd[i]
         t_s += dt_s
-        # Contact bookkeeping (Plant._track_contact), on the end-of-step deflection.
+        # Contact bookkeeping (Plant._track_contact) on the end-of-step deflection; h is
+        # still h(q) of the end-of-step q (the last kick changes velocities only).
         for i in range(k):
-            h = 0.0
-            for j in range(n):
-                h += a[j, i] * q[j]
-            delta = phi[i] - h
+            delta = phi[i] - h[i]
             side = int(_sign(delta)) if abs(delta) >= line[ROW_HALF_GAP, i] else 0
             if any_gap:
                 was = contact_side[i] != 0
@@ -163,4 +249,4 @@ def integrate_period(a, line, body_kind, body_params, xi_rows_nm, tau_ext_nm, dt
                 last_flank[i] = side
             contact_side[i] = side
             mesh_torque_nm[i] = f[i]
-    return t_s
+    return t_s, OK

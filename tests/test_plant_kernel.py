@@ -1,12 +1,14 @@
 """The compiled plant kernel (plant.kernel) against the numpy reference (plant.dynamics).
 
 Same equations, same velocity-Verlet scheme, same contact bookkeeping: over 1 s of
-runs that lose and regain contact, states agree to 1e-9 relative and the contact
-counters agree exactly; the kernel is bit-identical run to run.
+runs that lose and regain contact (and one circle of the parallel machines), states
+agree to 1e-9 relative and the contact counters agree exactly; the kernel is
+bit-identical run to run.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -99,6 +101,59 @@ def test_kernel_matches_reference_over_one_second(name, per_substep):
         assert ref.mesh_reversals.sum() > 0 and ref.time_out_of_contact_s.sum() > 0
 
 
+# ---------------------------------------------------------------------------- parallel machines
+PARALLEL_PERIOD_S = 0.4  # one circle (Mao 3.2.2), open loop as in tests/test_parallel_plant.py
+
+
+@functools.lru_cache(maxsize=None)
+def _circle_inputs(name: str):
+    """Start state and per-period (load, motor torques) of the circle: computed once,
+    fed to both implementations (the allocation is the slow part)."""
+    from mechanism import parallel_paths as pp
+    from mechanism.parallel import SignConstrainedQP
+
+    mech = mechanism.load(name)
+    if mech.k == 3:
+        allocate = np.linalg.solve
+    else:
+        allocate = SignConstrainedQP(mech.k, mech.array("preload_sense"), margin_nm=0.05, xi_max_nm=3.0)
+    pose, vel, _, _, f = pp.feedforward(mech, "circle", 0.0, PARALLEL_PERIOD_S, allocate)
+    inputs = []
+    for c in range(int(round(PARALLEL_PERIOD_S / 1e-3))):
+        _, _, tau, xi, _ = pp.feedforward(mech, "circle", (c + 0.5) * 1e-3, PARALLEL_PERIOD_S, allocate)
+        inputs.append((-tau, xi))
+    return mech, pose, vel, f, inputs
+
+
+def _run_circle(name: str, kernel: str):
+    mech, pose, vel, f, inputs = _circle_inputs(name)
+    plant = Plant(mech, kernel=kernel)
+    state = plant.initial_state(pose, xi_preload_nm=f)
+    state.qd = vel.copy()
+    state.phid = mech.structure_matrix(pose).T @ vel
+    for tau_ext, xi in inputs:
+        plant.step(state, xi, tau_ext, n_substeps=SUBSTEPS)
+    return state
+
+
+@pytest.mark.parametrize("name", ["rrr3", "rrr3-base", "rpr3-base"])
+def test_parallel_kernel_matches_reference_on_the_circle(name):
+    ref, fast = _run_circle(name, "reference"), _run_circle(name, "numba")
+    _assert_agree(ref, fast)
+    if ref.contact_losses.size == 3:  # the non-redundant baselines reverse every drive on the circle
+        assert (ref.contact_losses >= 2).all() and (ref.mesh_reversals >= 2).all()
+
+
+def test_parallel_out_of_reach_raises_the_reference_error():
+    mech = mechanism.load("rrr3")
+    for kernel in ("reference", "numba"):
+        plant = Plant(mech, kernel=kernel)
+        state = plant.initial_state([0.1, 0.1, 0.5235987755982988])
+        state.q = np.array([2.0, 2.0, 0.0])  # far outside the 0.3 m links' reach
+        with pytest.raises(mechanism.MechanismError, match="out of reach"):
+            plant.step(state, np.zeros(mech.k))
+
+
 def test_kernel_is_bit_deterministic():
     mech = mechanism.load("arm2")
     runs = []
@@ -121,13 +176,30 @@ def test_step_period_reference_equals_one_step_per_row():
         a.step_period(sa, rows[:, :2])
 
 
+@dataclasses.dataclass(frozen=True)
+class _UserBody:
+    """A rigid body the kernel does not know (any RigidBody protocol implementation)."""
+
+    n: int = 2
+
+    def mass_matrix(self, q):
+        return np.eye(2)
+
+    def bias_nm(self, q, qd):
+        return np.zeros(2)
+
+    def potential_energy_j(self, q):
+        return 0.0
+
+
 def test_kernel_selection(monkeypatch):
     monkeypatch.delenv(KERNEL_ENV, raising=False)
-    assert Plant(mechanism.load("arm2")).kernel == "numba"
-    assert Plant(mechanism.load("wrist3")).kernel == "numba"
-    assert Plant(mechanism.load("rrr3")).kernel == "reference"  # pose-dependent A(q): not covered
+    for name in ("arm2", "wrist3", "twin1", "rrr3", "rpr3-base"):
+        assert Plant(mechanism.load(name)).kernel == "numba", name
+    user = dataclasses.replace(mechanism.load("arm2"), body=_UserBody())
+    assert Plant(user).kernel == "reference"  # not covered: the reference runs it
     with pytest.raises(ValueError, match="not covered"):
-        Plant(mechanism.load("rrr3"), kernel="numba")
+        Plant(user, kernel="numba")
     with pytest.raises(ValueError, match="kernel"):
         Plant(mechanism.load("arm2"), kernel="fortran")
     monkeypatch.setenv(KERNEL_ENV, "reference")
@@ -154,4 +226,6 @@ def test_one_compiled_specialization():
     plant.step(state, [0.01, -0.01])
     plant.step_period(state, np.zeros((3, 2)), [0.0])
     plant.step(state, np.array([1, -1]), n_substeps=2)  # int input is converted, not re-specialized
+    rrr3 = Plant(mechanism.load("rrr3"), kernel="numba")  # the parallel machines share it too
+    rrr3.step(rrr3.initial_state([0.1, 0.1, 0.5]), np.zeros(6))
     assert len(kernel.integrate_period.signatures) == 1
