@@ -103,6 +103,7 @@ class Supervisor:
         self.frozen_from = np.zeros(self.k)
         self.residual_count = 0
         self.residual_line = -1
+        self.unexplained_residual_cycles = 0  # residuals that no lost line explains (unmodelled loads)
         self.device_faults: dict[int, str] = {}
         master.on_emcy = self._on_emcy
         # Cyclic state.
@@ -285,8 +286,28 @@ class Supervisor:
         self.residual_count = self.residual_count + 1 if j == self.residual_line else 1
         self.residual_line = j
         if self.residual_count >= fd.torque_cycles:
-            return [Detection(j, "torque_loss", self.master.cycle, f"joint residual {np.round(r, 3).tolist()} N m fits line {j + 1} (torque error {alpha:.4f} N m, misfit {misfit:.2f})")]
+            unloaded = self._mesh_unloaded(j)
+            if unloaded is False:
+                # The residual looks like line j's torque, but its mesh is still loaded as
+                # commanded: an unmodelled load on the machine, not a lost drive. Wait.
+                self.unexplained_residual_cycles += 1
+                return []
+            how = "" if unloaded is None else "; its mesh has unloaded"
+            return [Detection(j, "torque_loss", self.master.cycle, f"joint residual {np.round(r, 3).tolist()} N m fits line {j + 1} (torque error {alpha:.4f} N m, misfit {misfit:.2f}){how}")]
         return []
+
+    def _mesh_unloaded(self, j: int) -> bool | None:
+        """Parity check of a torque-loss candidate: from the *other* lines (redundancy),
+        is line j's mesh deflection still what its commanded torque would give?
+        True = unloaded (a loss), False = loaded as commanded, None = cannot tell."""
+        others = self.healthy.copy()
+        others[j] = False
+        q_others = self._estimate_q(others, self.q)
+        if q_others is None or self.bidirectional[j]:
+            return None
+        deflection = self.sense[j] * (self.phi[j] - self.model.phi(q_others)[j])
+        loaded = self.half_gap[j] + abs(self.xi_cmd[j]) / self.stiffness[j]
+        return bool(deflection < self.half_gap[j] + 0.5 * (loaded - self.half_gap[j]))
 
     # -- reaction --------------------------------------------------------------
     def _set_mode(self, mode: str, cause: str, line: int | None, detail: str = "") -> None:

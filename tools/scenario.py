@@ -90,6 +90,9 @@ class Scenario:
     load_constant_nm: tuple[float, ...] | None = None
     load_sine_nm: tuple[float, ...] | None = None
     load_sine_hz: float = 1.0
+    load_sine_phase_rad: tuple[float, ...] | None = None
+    load_start_s: float = 0.0  # the load fades in over load_ramp_s from here (rig time)
+    load_ramp_s: float = 0.0
     sensors: SensorConfig = SensorConfig()
     tpdo_loss: float = 0.0
     faults: tuple[Fault, ...] = ()
@@ -221,6 +224,9 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     load_constant = load.get("constant_nm", None, _vector(n), f"{n} joint torques (N m)")
     load_sine = load.get("sine_amplitude_nm", None, _vector(n), f"{n} joint torque amplitudes (N m)")
     load_hz = load.get("sine_frequency_hz", 1.0, _positive, "a frequency in Hz > 0")
+    load_phase = load.get("sine_phase_rad", None, _vector(n), f"{n} phases (rad)")
+    load_start = load.get("start_s", 0.0, _nonneg, "a time in s >= 0")
+    load_ramp = load.get("ramp_s", 0.0, _nonneg, "a fade-in time in s >= 0")
     load.finish()
 
     noise = top.table("noise")
@@ -286,7 +292,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         name=name, path=path, mechanism=mech, model=model, description=description, bus=bus, period_s=period_s,
         timing_mode=timing_mode, duration_s=duration_s, trajectory=traj, kp_per_s2=kp, kd_per_s=kd,
         preload_margin_nm=preload, q0_rad=q0, load_constant_nm=load_constant, load_sine_nm=load_sine,
-        load_sine_hz=load_hz, sensors=sensors, tpdo_loss=tpdo_loss, faults=tuple(faults), criteria=criteria,
+        load_sine_hz=load_hz, load_sine_phase_rad=load_phase, load_start_s=load_start, load_ramp_s=load_ramp, sensors=sensors, tpdo_loss=tpdo_loss, faults=tuple(faults), criteria=criteria,
         node_ids=tuple(range(1, k + 1)),
     )  # fmt: skip
 
@@ -367,10 +373,26 @@ _channel_counter = itertools.count()
 def _load_fn(sc: Scenario):
     if sc.load_constant_nm is None and sc.load_sine_nm is None:
         return None
-    const = np.array(sc.load_constant_nm or (0.0,) * sc.mechanism.n)
-    amp = np.array(sc.load_sine_nm or (0.0,) * sc.mechanism.n)
+    n = sc.mechanism.n
+    const = np.array(sc.load_constant_nm or (0.0,) * n)
+    amp = np.array(sc.load_sine_nm or (0.0,) * n)
+    phase = np.array(sc.load_sine_phase_rad or (0.0,) * n)
     w = 2 * math.pi * sc.load_sine_hz
-    return lambda t: const + amp * math.sin(w * t)
+
+    def load(t: float) -> np.ndarray:
+        fade = _smooth_step(t, sc.load_start_s, sc.load_ramp_s)
+        return fade * (const + amp * np.sin(w * t + phase))
+
+    return load
+
+
+def _smooth_step(t: float, start_s: float, ramp_s: float) -> float:
+    if t < start_s:
+        return 0.0
+    if ramp_s <= 0.0 or t >= start_s + ramp_s:
+        return 1.0
+    u = (t - start_s) / ramp_s
+    return u * u * (3.0 - 2.0 * u)
 
 
 def build_rig(sc: Scenario, bus: can.BusABC):
