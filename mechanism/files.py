@@ -60,15 +60,22 @@ def _check_keys(path: Path, where: str, table: dict, allowed: set[str]) -> None:
         raise _fail(path, where, f"unknown key(s) {unknown}; expected some of {sorted(allowed)}")
 
 
+def read_toml(path: Path, what: str, error: type[Exception] = MechanismError) -> dict[str, Any]:
+    """The table of a TOML file; a missing, folder or malformed file raises ``error``
+    naming it (``what`` says which file it is, e.g. "mechanism file")."""
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: {what} not found") from None
+    except IsADirectoryError:
+        raise error(f"{path}: {what} is a folder, expected a file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
+
+
 def load_file(path: str | Path) -> Mechanism:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise MechanismError(f"{path}: mechanism file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise MechanismError(f"{path}: not valid TOML: {exc}") from None
-    return from_dict(data, path)
+    return from_dict(read_toml(path, "mechanism file"), path)
 
 
 def from_dict(data: dict[str, Any], path: Path | str = "<mechanism>") -> Mechanism:

@@ -45,10 +45,7 @@ from typing import Iterable
 
 from .scenario import ScenarioError, parse_scenario, run_scenario
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from mechanism.files import read_toml
 
 SWEEP_KEYS = ("base", "name", "description", "sweep")
 SWEEP_AXES = ("fault_time_s", "drive", "fault_kind", "seed")
@@ -115,14 +112,7 @@ def run_id_of(name: str, data: dict) -> str:
 
 
 def _read_toml(path: Path, what: str) -> dict:
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise CampaignError(f"{path}: {what} not found") from None
-    except IsADirectoryError:
-        raise CampaignError(f"{path}: {what} is a folder, expected a file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"{path}: not valid TOML: {exc}") from None
+    return read_toml(path, what, CampaignError)
 
 
 def _describe(sc) -> dict:

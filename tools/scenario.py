@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,16 +26,12 @@ import numpy as np
 
 import mechanism
 from mechanism import DiagonalInertia, Mechanism, Planar2R
+from mechanism.files import read_toml
 from plant import SensorConfig
 from supervisor.control import Hold, Piecewise, Quintic, Sine
 from supervisor.fdir import FdirConfig
 from supervisor.master import CanopenMaster, MasterConfig
 from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, Supervisor, SupervisorConfig
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 ACTUATOR_FAULTS = {"power_loss", "internal", "torque_loss", "torque_stuck", "encoder_frozen"}
@@ -173,13 +168,7 @@ def _vector(n: int):
 
 def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: scenario file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    return parse_scenario(data, path)
+    return parse_scenario(read_toml(path, "scenario file", ScenarioError), path)
 
 
 def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
