@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from protocol.socketcand_hub import SocketcandHub
-from tools.crossprocess import realtime_crossprocess, socketcand_args, start_rig_process
+from tools.crossprocess import combine, realtime_crossprocess, socketcand_args, start_rig_process
 from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
 PLANT_CRITERIA = ("contact_losses_redundant", "wrong_sign_setpoints", "tracking_error_before_fault_rad")
@@ -75,6 +75,10 @@ def test_lockstep_over_the_hub_gives_the_in_process_verdict(tmp_path):
     sup = json.loads((tmp_path / "supervisor.json").read_text())
     assert sup["timing"]["mode"] == "lockstep" and sup["cycles"] == 1200
     assert sup["timing"]["late_tpdo_cycles"] == 3  # only the silent m1, until it is isolated
+    # Without the rig's report: the supervisor's own view (its estimate, no contact losses).
+    alone = combine(load_scenario(path), sup, None)
+    assert "contact_losses_redundant" not in alone.criteria and alone.metrics["contact_losses"] is None
+    assert alone.metrics["modes"] == local.metrics["modes"] and alone.criteria["isolated_actuators"]["passed"]
 
 
 def _vcan0_or_reason() -> str | None:

@@ -26,9 +26,10 @@ def register(sub) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
     busargs.add_bus_arguments(p)
-    p.add_argument("--timing", choices=TIMINGS, default="lockstep",
+    p.add_argument("--timing", choices=TIMINGS, default=None,
                    help="lockstep: the SYNC's frames leave together once the period is integrated (TPDOs last); "
-                        "realtime: TPDOs leave at once on SYNC, as a drive sends them (default lockstep)")
+                        "realtime: TPDOs leave at once on SYNC, as a drive sends them. Use the supervisor's "
+                        "(default: the scenario's timing.mode)")
     p.add_argument("--report", metavar="FILE", help="write the plant-truth report (JSON) here at exit")
     p.add_argument("--idle-timeout", type=float, default=3.0, metavar="S",
                    help="end when no SYNC came for S seconds after the first (default 3)")
@@ -48,15 +49,16 @@ def run(args) -> int:
     except Exception as exc:  # python-can raises many kinds; name the bus and the cause
         print(f"hil rig: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
         return 2
+    timing = args.timing or sc.timing_mode
     stop = threading.Event()
     old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def ready() -> None:
         time.sleep(JOIN_SETTLE_S)
-        print(f"hil rig: ready, {sc.name} ({sc.mechanism.name}, nodes {list(sc.node_ids)}) on {busargs.describe(args)}, {args.timing}", flush=True)
+        print(f"hil rig: ready, {sc.name} ({sc.mechanism.name}, nodes {list(sc.node_ids)}) on {busargs.describe(args)}, {timing}", flush=True)
 
     try:
-        report = serve_rig(sc, bus, args.timing, stop=stop, idle_timeout_s=args.idle_timeout, on_ready=ready)
+        report = serve_rig(sc, bus, timing, stop=stop, idle_timeout_s=args.idle_timeout, on_ready=ready)
     finally:
         bus.shutdown()
         for s, h in old.items():

@@ -173,7 +173,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
     period = sc.period_s / time_scale  # wall-clock period of the real-time loop
     q_ref, q_est = array.array("d"), array.array("d")
     mode_changes: list[list] = []
-    cycle_time, late_tpdos = array.array("d"), 0
+    cycle_time, tpdo_wait, late_tpdos = array.array("d"), array.array("d"), 0
     overruns = skipped = 0
     time.sleep(JOIN_SETTLE_S)
     sv.boot()
@@ -195,6 +195,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
             # deadline is dispatched now, under its own (old) cycle, so that it is not taken
             # for the coming cycle's.
             master.drain()
+        sent = time.perf_counter()
         master.send_sync()
         healthy = [nid for nid, ok in zip(sv.nodes, sv.healthy) if ok]
         if realtime:
@@ -204,6 +205,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
             all_in = master.wait_for_tpdos(healthy, tpdo_timeout_s)
         if not all_in:
             late_tpdos += 1
+        tpdo_wait.append(time.perf_counter() - sent)
         sv.step()
         end = time.perf_counter()
         cycle_time.append(end - start)
@@ -245,6 +247,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         "achieved_rate_hz": round(recorded / wall, 1) if wall > 0 else None,
         "cycle_time": _percentiles_us(cycle_time[:recorded]),
         "compute_time": _percentiles_us(sv.compute_time_s[:recorded]),
+        "tpdo_wait": _percentiles_us(tpdo_wait[:recorded]),  # SYNC sent -> the cycle's TPDOs in (or the deadline)
         "late_tpdo_cycles": late_tpdos,
         "overruns": overruns if realtime else 0,
         "skipped_slots": skipped,
@@ -375,6 +378,7 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
         "achieved_rate_hz": t["achieved_rate_hz"],
         "cycle_time_us": t["cycle_time"],
         "compute_time_us": t["compute_time"],
+        "tpdo_wait_us": t["tpdo_wait"],
         "overruns": t["overruns"],
         "skipped_slots": t["skipped_slots"],
         "deadline_misses": t["deadline_misses"],
