@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import time
 
 import can
 from can.cli import create_bus_from_namespace
@@ -58,3 +59,44 @@ def describe(args: argparse.Namespace) -> str:
     parts = [f"{k}={getattr(args, k)}" for k in ("interface", "channel", "bitrate") if k in args]
     parts += [f"{k}={v}" for k, v in getattr(args, "bus_kwargs", {}).items()]
     return " ".join(parts) or "python-can configuration"
+
+
+class LoggedBus:
+    """A bus whose traffic -- frames received and frames sent -- also goes to a python-can
+    log file (``.log``, ``.asc``, ``.blf``, ``.csv`` by extension, ``can.Logger``). Only
+    ``send``/``recv``/``shutdown`` are used by the rig and the master."""
+
+    def __init__(self, bus: can.BusABC, path: str):
+        self.bus = bus
+        self.channel_info = getattr(bus, "channel_info", "")
+        try:
+            self.logger = can.Logger(path)
+        except Exception:
+            bus.shutdown()
+            raise
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.bus.send(msg, timeout)
+        self.logger(can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                                is_remote_frame=msg.is_remote_frame, dlc=msg.dlc, data=msg.data, is_rx=False, channel=msg.channel))
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            self.logger(msg)
+        return msg
+
+    def shutdown(self) -> None:
+        try:
+            self.logger.stop()
+        finally:
+            self.bus.shutdown()
+
+
+def add_log_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--log", metavar="FILE", help="log the CAN traffic this process receives and sends (.log, .asc, .blf by extension)")
+
+
+def open_logged_bus(args: argparse.Namespace):
+    bus = open_bus(args)
+    return LoggedBus(bus, args.log) if getattr(args, "log", None) else bus

@@ -26,6 +26,7 @@ def register(sub) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
     busargs.add_bus_arguments(p)
+    busargs.add_log_argument(p)
     p.add_argument("--timing", choices=TIMINGS, default=None,
                    help="lockstep: the SYNC's frames leave together once the period is integrated (TPDOs last); "
                         "realtime: TPDOs leave at once on SYNC, as a drive sends them. Use the supervisor's "
@@ -45,7 +46,7 @@ def run(args) -> int:
         print(f"hil rig: error: {exc}", file=sys.stderr)
         return 2
     try:
-        bus = busargs.open_bus(args)
+        bus = busargs.open_logged_bus(args)
     except Exception as exc:  # python-can raises many kinds; name the bus and the cause
         print(f"hil rig: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
         return 2

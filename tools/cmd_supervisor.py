@@ -33,6 +33,7 @@ def register(sub) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
     busargs.add_bus_arguments(p)
+    busargs.add_log_argument(p)
     p.add_argument("--timing", choices=TIMINGS, default=None,
                    help="lockstep: step when every healthy drive's TPDO is in (or after --tpdo-timeout); "
                         "realtime: SYNC at the wall-clock period (default: the scenario's timing.mode)")
@@ -61,7 +62,7 @@ def run(args) -> int:
     if rig_report is not None and rig_report.exists():
         rig_report.unlink()  # a report from an earlier run must not be taken for this one's
     try:
-        bus = busargs.open_bus(args)
+        bus = busargs.open_logged_bus(args)
     except Exception as exc:
         print(f"hil supervisor: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
         return 2
