@@ -262,6 +262,18 @@ class _FastStep:
             self.body_params = np.array(np.diag(body.mass_matrix(np.zeros(plant.n))), dtype=np.float64)
         self._out_of_reach = kernel.OUT_OF_REACH
         self._zero_n = np.zeros(plant.n)
+        self._warm_up(plant.n, plant.k)
+
+    def _warm_up(self, n: int, k: int) -> None:
+        """Load (or compile) the kernel now with a zero-step call: the first call costs
+        ~0.3 s even from the on-disk cache and must not land in the first control period.
+        (Plain zero arrays, no PlantState: a parallel machine's zero pose may be out of reach.)"""
+        f, i = np.zeros(k), np.zeros(k, np.int64)
+        self._integrate(
+            self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated, self.line, self.body_kind,
+            self.body_params, np.zeros((1, k)), self._zero_n, float(self.plant.substep_s), 0, 0.0,
+            np.zeros(n), np.zeros(n), f.copy(), f.copy(), f.copy(), i.copy(), i.copy(), i.copy(), i.copy(), i.copy(), f.copy(),
+        )  # fmt: skip
 
     def step(self, state: PlantState, xi_rows: np.ndarray, tau_ext_nm, n_substeps: int) -> PlantState:
         # Position/velocity/flank/torque arrays are replaced by new ones (as the reference
@@ -279,17 +291,16 @@ class _FastStep:
         reversals = _inplace(state.mesh_reversals, i64)
         out_s = _inplace(state.time_out_of_contact_s, f64)
         tau_ext = self._zero_n if tau_ext_nm is None else np.ascontiguousarray(tau_ext_nm, dtype=f64)
-        if n_substeps > 0:
-            t_s, status = self._integrate(
-                self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated, self.line, self.body_kind,
-                self.body_params, np.ascontiguousarray(xi_rows), tau_ext, float(self.plant.substep_s), int(n_substeps),
-                float(state.t_s), q, qd, phi, phid, mesh, side, flank, losses, regains, reversals, out_s,
-            )  # fmt: skip
-            if status == self._out_of_reach:
-                # the reference's own error for this pose (it names the pose and the limit)
-                self.plant.mechanism.transmission.phi(q)
-                raise MechanismError(f"pose {q.tolist()} out of reach of {self.plant.mechanism.name!r}")
-            state.t_s = t_s
+        t_s, status = self._integrate(
+            self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated, self.line, self.body_kind,
+            self.body_params, np.ascontiguousarray(xi_rows), tau_ext, float(self.plant.substep_s), int(n_substeps),
+            float(state.t_s), q, qd, phi, phid, mesh, side, flank, losses, regains, reversals, out_s,
+        )  # fmt: skip
+        if status == self._out_of_reach:
+            # the reference's own error for this pose (it names the pose and the limit)
+            self.plant.mechanism.transmission.phi(q)
+            raise MechanismError(f"pose {q.tolist()} out of reach of {self.plant.mechanism.name!r}")
+        state.t_s = t_s
         state.q, state.qd, state.phi, state.phid = q, qd, phi, phid
         state.mesh_torque_nm, state.contact_side, state.last_flank = mesh, side, flank
         state.contact_losses, state.contact_regains, state.mesh_reversals = losses, regains, reversals
@@ -318,7 +329,7 @@ def _pack_transmission(kernel, tr, n: int):
     p[kernel.P_STROKE_LO], p[kernel.P_STROKE_HI] = tr.stroke_m
     kind = kernel.TRANS_RRR if tr.kind == "RRR" else kernel.TRANS_RPR
     a_shape = np.zeros((n, tr.k))  # only its shape is used: A(q) is computed in the kernel
-    return kind, a_shape, p, np.ascontiguousarray(tr._ratio6, dtype=np.float64), np.array(tr.actuated, dtype=np.int64)
+    return kind, a_shape, p, np.array(tr._ratio6, dtype=np.float64), np.array(tr.actuated, dtype=np.int64)
 
 
 def _inplace(array, dtype) -> np.ndarray:

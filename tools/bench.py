@@ -125,17 +125,24 @@ def bench_allocation(quick: bool) -> dict:
 
 
 # ---------------------------------------------------------------------------- plant
-def _plant_run(mech, kernel: str, periods: int, substeps: int = 10):
-    """Open-loop plant run with per-sub-step torques that make meshes lose contact."""
+# name: (start pose, torque amplitude as a fraction of rated). The parallel machine
+# gets small torques: open loop it must stay inside its workspace for the run.
+PLANT_CASES = {"arm2": ((0.3, 1.3), 0.5), "wrist3": ((0.3, 0.3, 0.3), 0.5), "rrr3": ((0.1, 0.1, 0.5235987755982988), 0.005)}
+
+
+def _plant_run(name: str, kernel: str, periods: int, substeps: int = 10):
+    """Open-loop plant run with per-sub-step torques (for arm2 and wrist3 they reverse
+    the meshes, so contact is lost and regained)."""
     from plant import Plant
 
+    mech = mechanism.load(name)
+    q0, amplitude = PLANT_CASES[name]
     plant = Plant(mech, kernel=kernel)
     rated = mech.array("rated_torque_nm")
-    freq_hz = 1.0 + 0.7 * np.arange(mech.k)
-    q0 = np.full(mech.n, 0.3) + (1.0 if isinstance(mech.body, mechanism.Planar2R) else 0.0)
-    state = plant.initial_state(q0)
-    rows = [rated * (0.2 + 0.5 * np.sin(2 * math.pi * np.outer((c * substeps + np.arange(substeps)) * 1e-4, freq_hz)))
+    freq_hz = 150.0 + 60.0 * np.arange(mech.k)  # fast enough to reverse within a few ms
+    rows = [rated * amplitude * (0.4 + np.sin(2 * math.pi * np.outer((c * substeps + np.arange(substeps)) * 1e-4, freq_hz)))
             for c in range(periods)]
+    state = plant.initial_state(q0, xi_preload_nm=rows[0][0])  # meshes loaded: the reversals lose contact
     t0 = time.perf_counter()
     for r in rows:
         plant.step_period(state, r)
@@ -145,18 +152,17 @@ def _plant_run(mech, kernel: str, periods: int, substeps: int = 10):
 
 def bench_plant(quick: bool) -> dict:
     out = {}
-    for name in ("arm2", "wrist3"):
-        mech = mechanism.load(name)
-        _plant_run(mech, "numba", 2)  # compile or load the cached kernel outside the timing
-        ref_periods = 20 if quick else 200
-        ref, ref_us = _plant_run(mech, "reference", ref_periods)
-        fast, fast_us = _plant_run(mech, "numba", ref_periods)
+    for name in PLANT_CASES:
+        _plant_run(name, "numba", 2)  # compile or load the cached kernel outside the timing
+        ref_periods = 40 if quick else 200
+        ref, ref_us = _plant_run(name, "reference", ref_periods)
+        fast, fast_us = _plant_run(name, "numba", ref_periods)
         # agreement on the same inputs, relative to each field's scale
         diff = 0.0
         for field in ("q", "qd", "phi", "phid"):
             r, f = getattr(ref, field), getattr(fast, field)
             diff = max(diff, float(np.max(np.abs(f - r)) / max(float(np.max(np.abs(r))), 1e-300)))
-        _, fast_us_long = _plant_run(mech, "numba", 200 if quick else 2000)
+        _, fast_us_long = _plant_run(name, "numba", 200 if quick else 1000)
         out[name] = {
             "substeps_per_period": 10,
             "reference_us_per_substep": _r(ref_us * 1e6),
