@@ -82,19 +82,19 @@ def test_lockstep_over_the_hub_gives_the_in_process_verdict(tmp_path):
 
 
 def _vcan0_or_reason() -> str | None:
-    """None when socketcan vcan0 is usable (created if needed), else why not."""
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except (AttributeError, OSError) as exc:
-        return f"vcan tier: the kernel has no SocketCAN (socket(AF_CAN) failed: {exc})"
+    """None when socketcan vcan0 is usable (created with ip link if needed), else why not."""
     if not Path("/sys/class/net/vcan0").exists():
         for cmd in (["ip", "link", "add", "vcan0", "type", "vcan"], ["ip", "link", "set", "vcan0", "up"]):
             try:
                 r = subprocess.run(cmd, capture_output=True, text=True, timeout=10)
             except (OSError, subprocess.TimeoutExpired) as exc:
-                return f"vcan tier: {' '.join(cmd)} failed: {exc}"
+                return f"vcan tier: `{' '.join(cmd)}` failed: {exc}"
             if r.returncode != 0:
-                return f"vcan tier: {' '.join(cmd)} failed: {r.stderr.strip()}"
+                return f"vcan tier: `{' '.join(cmd)}` failed: {r.stderr.strip() or r.returncode}"
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (AttributeError, OSError) as exc:
+        return f"vcan tier: the kernel has no SocketCAN (socket(AF_CAN) failed: {exc})"
     return None
 
 
