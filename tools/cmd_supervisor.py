@@ -50,7 +50,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from .cmd_run import resolve
-    from .runner import print_json, summary_text
+    from .runner import _progress_bar, print_json, summary_text
 
     try:
         sc = load_scenario(resolve(args.scenario))
@@ -69,7 +69,10 @@ def run(args) -> int:
     stop = threading.Event()
     old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        sup = run_supervisor(sc, bus, timing, stop=stop, tpdo_timeout_s=args.tpdo_timeout, rig_timeout_s=args.rig_timeout)
+        progress = None if args.json else _progress_bar(sc)  # a bar on a terminal only
+        sup = run_supervisor(sc, bus, timing, stop=stop, tpdo_timeout_s=args.tpdo_timeout, rig_timeout_s=args.rig_timeout, progress=progress)
+        if progress is not None:
+            progress(1.0)
     except BootError as exc:
         print(f"hil supervisor: error: {exc}", file=sys.stderr)
         return 2

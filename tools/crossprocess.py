@@ -300,6 +300,9 @@ def combine(sc: Scenario, sup: dict, rig: dict | None) -> RunResult:
     result = evaluate(sc, ev, sup, plant, sup["timing"]["wall_s"], sup["interrupted"], timing=sup["timing"])
     if rig is not None:
         result.metrics["rig"] = {"cycles": rig["cycles"], "stop_reason": rig["stop_reason"], "work_per_sync": rig["rig_work_per_sync"]}
+        if rig["cycles"] < sup["cycles"]:  # the rig stopped early: part of the run has no truth
+            result.criteria["rig_cycles"] = {"value": rig["cycles"], "limit": sup["cycles"], "passed": False}
+            result.passed = False
     return result
 
 
