@@ -92,17 +92,27 @@ class Piecewise:
 
 
 class JointTracker:
-    """tau = M(q) (qdd_ref + Kp e + Kd e') + bias(q, qd): computed torque with the
-    supervisor's own model (which may differ from the plant's)."""
+    """tau = M(q) (qdd_ref + Kp e + Kd e' + Ki int e) + bias(q, qd): computed torque with
+    the supervisor's own model (which may differ from the plant's). The integral term
+    (off by default) takes out steady loads the model does not know, e.g. a cutting
+    force; it is clamped to ``integral_limit_rad_s`` x Ki (anti-windup)."""
 
-    def __init__(self, model, kp_per_s2: Sequence[float], kd_per_s: Sequence[float]):
+    def __init__(self, model, kp_per_s2: Sequence[float], kd_per_s: Sequence[float], ki_per_s3: Sequence[float] | None = None,
+                 period_s: float = 1e-3, integral_limit_rad_s: float = 0.05):
         self.model = model
         self.kp = np.asarray(kp_per_s2, float)
         self.kd = np.asarray(kd_per_s, float)
+        self.ki = np.zeros_like(self.kp) if ki_per_s3 is None else np.asarray(ki_per_s3, float)
+        self.period_s = period_s
+        self.integral_limit = integral_limit_rad_s
+        self.integral = np.zeros_like(self.kp)  # int (q_ref - q) dt, rad s
 
     def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0) -> np.ndarray:
-        """``gain_scale`` s scales the loop to kp s^2, kd s (same damping ratio, s x bandwidth)."""
-        accel = qdd_ref + (gain_scale**2 * self.kp) * (q_ref - q) + (gain_scale * self.kd) * (qd_ref - qd)
+        """``gain_scale`` s scales the loop to kp s^2, kd s, ki s^3 (same shape, s x bandwidth)."""
+        e = q_ref - q
+        if self.ki.any():
+            self.integral = np.clip(self.integral + e * self.period_s, -self.integral_limit, self.integral_limit)
+        accel = qdd_ref + (gain_scale**2 * self.kp) * e + (gain_scale * self.kd) * (qd_ref - qd) + (gain_scale**3 * self.ki) * self.integral
         return self.model.reflected_mass_matrix(q) @ accel + self.model.reflected_bias_nm(q, qd)
 
     def damping_torque(self, q, qd) -> np.ndarray:

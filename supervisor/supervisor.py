@@ -42,6 +42,7 @@ class SupervisorConfig:
     trajectory: Trajectory
     kp_per_s2: tuple[float, ...]
     kd_per_s: tuple[float, ...]
+    ki_per_s3: tuple[float, ...] | None = None  # integral action, off by default
     period_s: float = 1e-3
     preload_margin_nm: float = 0.01
     drive_torque_bandwidth_hz: float = 500.0
@@ -85,7 +86,7 @@ class Supervisor:
             n=self.n, k=self.k, sense=self.sense, preload_nm=config.preload_margin_nm, max_torque_nm=self.max_torque,
             period_s=config.period_s,
         )  # fmt: skip
-        self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s)
+        self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s, config.ki_per_s3, config.period_s)
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._relaxed = np.zeros(self.k, bool)  # opened for a spare set that lost its sign-feasible domain

@@ -80,6 +80,7 @@ class Scenario:
     trajectory: Any = None
     kp_per_s2: tuple[float, ...] = ()
     kd_per_s: tuple[float, ...] = ()
+    ki_per_s3: tuple[float, ...] | None = None
     preload_margin_nm: float = 0.02
     q0_rad: tuple[float, ...] | None = None
     load_constant_nm: tuple[float, ...] | None = None
@@ -205,6 +206,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     control = top.table("control")
     kp = control.get("kp_per_s2", (400.0,) * n, _vector(n), f"{n} numbers (1/s^2)")
     kd = control.get("kd_per_s", (40.0,) * n, _vector(n), f"{n} numbers (1/s)")
+    ki = control.get("ki_per_s3", None, _vector(n), f"{n} numbers (1/s^3)")
     preload = control.get("preload_margin_nm", 0.02, _nonneg, "a torque margin in N m >= 0")
     q0 = control.get("q0_rad", None, _vector(n), f"{n} joint angles (rad)")
     control.finish()
@@ -279,7 +281,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     top.finish()
     return Scenario(
         name=name, path=path, mechanism=mech, model=model, description=description, bus=bus, period_s=period_s,
-        timing_mode=timing_mode, duration_s=duration_s, trajectory=traj, kp_per_s2=kp, kd_per_s=kd,
+        timing_mode=timing_mode, duration_s=duration_s, trajectory=traj, kp_per_s2=kp, kd_per_s=kd, ki_per_s3=ki,
         preload_margin_nm=preload, q0_rad=q0, load_constant_nm=load_constant, load_sine_nm=load_sine,
         load_sine_hz=load_hz, load_sine_phase_rad=load_phase, load_start_s=load_start, load_ramp_s=load_ramp, sensors=sensors, tpdo_loss=tpdo_loss, faults=tuple(faults), criteria=criteria,
         node_ids=tuple(range(1, k + 1)),
@@ -409,7 +411,7 @@ def build_supervisor(sc: Scenario, bus: can.BusABC, pump=None) -> tuple[CanopenM
     master = CanopenMaster(bus, master_config) if pump is None else CanopenMaster(bus, master_config, pump=pump)
     sv = Supervisor(
         master,
-        SupervisorConfig(model=sc.model, node_ids=sc.node_ids, trajectory=sc.trajectory, kp_per_s2=sc.kp_per_s2, kd_per_s=sc.kd_per_s,
+        SupervisorConfig(model=sc.model, node_ids=sc.node_ids, trajectory=sc.trajectory, kp_per_s2=sc.kp_per_s2, kd_per_s=sc.kd_per_s, ki_per_s3=sc.ki_per_s3,
                          period_s=sc.period_s, preload_margin_nm=sc.preload_margin_nm, fdir=sc.fdir),
     )  # fmt: skip
     return master, sv
