@@ -65,6 +65,9 @@ def test_lockstep_runs_are_sane(report):
         assert run["wrong_sign_setpoints"] == 0
         assert run["contact_losses_redundant"] == 0
     assert lock["demo"]["target_real_time_factor"] == 20.0
+    breakdown = lock["demo"]["breakdown_per_cycle"]
+    assert {"supervisor_step_us", "rig_integrate_period_us", "virtual_bus_send_us"} <= set(breakdown)
+    assert 0 < breakdown["rig_integrate_period_us"] <= breakdown["rig_handle_all_frames_us"]  # nested in handle
 
 
 def test_bus_load_per_scenario(report):

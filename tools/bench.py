@@ -156,13 +156,13 @@ def bench_plant(quick: bool) -> dict:
         _plant_run(name, "numba", 2)  # compile or load the cached kernel outside the timing
         ref_periods = 40 if quick else 200
         ref, ref_us = _plant_run(name, "reference", ref_periods)
-        fast, fast_us = _plant_run(name, "numba", ref_periods)
+        fast, _ = _plant_run(name, "numba", ref_periods)  # same inputs as the reference: agreement
         # agreement on the same inputs, relative to each field's scale
         diff = 0.0
         for field in ("q", "qd", "phi", "phid"):
             r, f = getattr(ref, field), getattr(fast, field)
             diff = max(diff, float(np.max(np.abs(f - r)) / max(float(np.max(np.abs(r))), 1e-300)))
-        _, fast_us_long = _plant_run(name, "numba", 200 if quick else 1000)
+        _, fast_us_long = _plant_run(name, "numba", 200 if quick else 1000)  # timing: more periods (it is fast)
         out[name] = {
             "substeps_per_period": 10,
             "reference_us_per_substep": _r(ref_us * 1e6),
@@ -193,6 +193,58 @@ def _lockstep(sc) -> dict:
     }
 
 
+@contextmanager
+def _timed_methods(targets: dict[str, tuple[type, str]], totals_s: dict[str, float]):
+    """Accumulate the wall time of class methods (name -> (class, method)) into totals_s
+    while inside; the originals are restored on exit. Nested calls count in both."""
+    saved = []
+    for label, (cls, name) in targets.items():
+        own = cls.__dict__.get(name)  # None when inherited (e.g. VirtualBus.recv from BusABC)
+        original = getattr(cls, name)
+        totals_s[label] = 0.0
+
+        def timed(*args, _f=original, _label=label, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return _f(*args, **kwargs)
+            finally:
+                totals_s[_label] += time.perf_counter() - t0
+
+        saved.append((cls, name, own))
+        setattr(cls, name, timed)
+    try:
+        yield totals_s
+    finally:
+        for cls, name, own in saved:
+            if own is None:
+                delattr(cls, name)
+            else:
+                setattr(cls, name, own)
+
+
+def lockstep_breakdown(sc) -> dict:
+    """Where a lockstep cycle goes (us per cycle), from a separate, instrumented run."""
+    from can.interfaces.virtual import VirtualBus
+
+    from supervisor.supervisor import Supervisor
+
+    from .rig import Rig
+
+    targets = {
+        "supervisor_step": (Supervisor, "step"),
+        "rig_handle_all_frames": (Rig, "handle"),  # drives' on_message, the SYNC period, TPDO sends
+        "rig_integrate_period": (Rig, "_integrate_period"),  # drives' torque loops + plant
+        "virtual_bus_send": (VirtualBus, "send"),  # python-can deep-copies each frame per receiver
+        "virtual_bus_recv": (VirtualBus, "recv"),
+    }
+    with _timed_methods(targets, {}) as totals_s:
+        res = run_scenario(sc)
+    cycles = int(round(sc.duration_s / sc.period_s))
+    out = {f"{label}_us": _r(t / cycles * 1e6, 1) for label, t in totals_s.items()}
+    out["wall_us_per_cycle_instrumented"] = _r(res.metrics["wall_s"] / cycles * 1e6, 1)
+    return out
+
+
 def bench_lockstep(quick: bool) -> dict:
     shipped = {p.stem for p in shipped_scenarios()}
     out = {}
@@ -202,9 +254,11 @@ def bench_lockstep(quick: bool) -> dict:
             continue
         sc = _scenario(name, 0.5 if quick else None)
         out[name] = {"kernel": _lockstep(sc)}
-        if not quick and name == DEMO_SCENARIO:
-            with _plant_kernel("reference"):  # the same run on the numpy plant: before / after
-                out[name]["reference"] = _lockstep(sc)
+        if name == DEMO_SCENARIO:
+            out[name]["breakdown_per_cycle"] = lockstep_breakdown(sc)
+            if not quick:
+                with _plant_kernel("reference"):  # the same run on the numpy plant: before / after
+                    out[name]["reference"] = _lockstep(sc)
         rtf = out[name]["kernel"]["real_time_factor"]
         target = 20.0 if name == DEMO_SCENARIO else 5.0 if name.startswith("rrr3") else None
         if target is not None:
@@ -367,6 +421,9 @@ def summary_text(report: dict) -> str:
                 run = r[kernel]
                 lines.append(f"  {name:<14} plant={kernel:<9} {run['real_time_factor']:6.2f}x  ({run['wall_us_per_cycle']:.0f} us per cycle, "
                              f"supervisor compute p50 {run['supervisor_compute_p50_us']} us)")
+        if "breakdown_per_cycle" in r:
+            lines.append(f"  {'':<14} per cycle (instrumented run): " + ", ".join(
+                f"{k.removesuffix('_us')} {v:.0f}" for k, v in r["breakdown_per_cycle"].items()) + " us")
         if "target_real_time_factor" in r:
             lines.append(f"  {'':<14} target {r['target_real_time_factor']:g}x: {'met' if r['target_met'] else 'NOT met'}")
     lines.append(f"3 {NOT_MEASURED['realtime_cross_process']}")
