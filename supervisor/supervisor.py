@@ -306,9 +306,11 @@ class Supervisor:
         q_others = self._estimate_q(others, self.q)
         if q_others is None or self.bidirectional[j]:
             return None
+        load_deflection = abs(self.xi_cmd[j]) / self.stiffness[j]
+        if load_deflection * self.counts_per_rad[j] < 8.0:
+            return None  # a stiff mesh at a small torque: below what the encoders resolve
         deflection = self.sense[j] * (self.phi[j] - self.model.phi(q_others)[j])
-        loaded = self.half_gap[j] + abs(self.xi_cmd[j]) / self.stiffness[j]
-        return bool(deflection < self.half_gap[j] + 0.5 * (loaded - self.half_gap[j]))
+        return bool(deflection < self.half_gap[j] + 0.5 * load_deflection)
 
     # -- reaction --------------------------------------------------------------
     def _set_mode(self, mode: str, cause: str, line: int | None, detail: str = "") -> None:

@@ -107,3 +107,28 @@ def test_hil_allocate_reports_setpoints_saturation_and_failures():
     assert out.returncode == 2 and "tau" in out.stderr and "Traceback" not in out.stderr
     out = subprocess.run([sys.executable, "-m", "tools.cli", "allocate", "arm2", "--tau", "1,2,3"], capture_output=True, text=True)
     assert out.returncode == 2 and "expected 2" in out.stderr
+
+
+def test_integral_action_removes_the_droop_of_an_unmodelled_load():
+    """A constant load the model does not know: PD droops by load / (M kp); the
+    integral term of the scenario's [control] takes it out (and FDIR stays quiet)."""
+    import dataclasses
+
+    from mechanism.files import read_toml
+    from tools.scenario import SCENARIO_DIR, parse_scenario, run_scenario
+
+    data = read_toml(SCENARIO_DIR / "arm2_baseline.toml", "scenario file")
+    data["trajectory"] = {"kind": "hold", "q_rad": [0.0, 1.0]}
+    data["timing"]["duration_s"] = 2.0
+    data["load"] = {"constant_nm": [0.6, 0.2], "start_s": 0.3, "ramp_s": 1.2}  # slow: the droop, not the onset
+    errors = {}
+    for ki in (None, [3000.0, 3000.0]):
+        d = dict(data, control=dict(data["control"]))
+        if ki:
+            d["control"]["ki_per_s3"] = ki
+        sc = parse_scenario(d)
+        sc = dataclasses.replace(sc, criteria=dataclasses.replace(sc.criteria, max_tracking_error_rad=1.0))
+        result = run_scenario(sc)
+        assert result.metrics["modes"] == ["REDUNDANT"] and not result.metrics["detections"]
+        errors[bool(ki)] = result.metrics["tracking_error_before_fault_rad"]
+    assert errors[False] > 3 * errors[True]
