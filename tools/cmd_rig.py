@@ -17,7 +17,7 @@ import threading
 import time
 
 from . import busargs
-from .crossprocess import JOIN_SETTLE_S, TIMINGS, serve_rig, write_json
+from .crossprocess import set_rt_priority, JOIN_SETTLE_S, TIMINGS, serve_rig, write_json
 from .scenario import ScenarioError, load_scenario
 
 
@@ -27,6 +27,7 @@ def register(sub) -> None:
     p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
     busargs.add_bus_arguments(p)
     busargs.add_log_argument(p)
+    p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
     p.add_argument("--timing", choices=TIMINGS, default=None,
                    help="lockstep: the SYNC's frames leave together once the period is integrated (TPDOs last); "
                         "realtime: TPDOs leave at once on SYNC, as a drive sends them. Use the supervisor's "
@@ -51,6 +52,10 @@ def run(args) -> int:
         print(f"hil rig: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
         return 2
     timing = args.timing or sc.timing_mode
+    if args.rt_priority is not None:
+        note = set_rt_priority(args.rt_priority)
+        if note:
+            print(f"hil rig: warning: {note}", file=sys.stderr)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
 

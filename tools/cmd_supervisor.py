@@ -24,7 +24,7 @@ from pathlib import Path
 from supervisor.master import BootError
 
 from . import busargs
-from .crossprocess import LOCKSTEP_RIG_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, TIMINGS, combine, run_supervisor, write_json
+from .crossprocess import set_rt_priority, LOCKSTEP_RIG_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, TIMINGS, combine, run_supervisor, write_json
 from .scenario import ScenarioError, load_scenario
 
 
@@ -34,6 +34,7 @@ def register(sub) -> None:
     p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
     busargs.add_bus_arguments(p)
     busargs.add_log_argument(p)
+    p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
     p.add_argument("--timing", choices=TIMINGS, default=None,
                    help="lockstep: step when every healthy drive's TPDO is in (or after --tpdo-timeout); "
                         "realtime: SYNC at the wall-clock period (default: the scenario's timing.mode)")
@@ -66,6 +67,10 @@ def run(args) -> int:
     except Exception as exc:
         print(f"hil supervisor: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
         return 2
+    if args.rt_priority is not None:
+        note = set_rt_priority(args.rt_priority)
+        if note:
+            print(f"hil supervisor: warning: {note}", file=sys.stderr)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -79,6 +79,17 @@ def _percentiles_us(values) -> dict:
     return {"p50_us": round(float(np.percentile(a, 50)), 1), "p99_us": round(float(np.percentile(a, 99)), 1), "max_us": round(float(a.max()), 1)}
 
 
+def set_rt_priority(priority: int, pid: int = 0) -> str | None:
+    """SCHED_FIFO at ``priority`` (1..99) for ``pid`` (0: this process): the real-time loop then
+    waits for the CPU far less on a busy machine. Linux, needs CAP_SYS_NICE; returns None or
+    why it could not be set (the run goes on at normal priority)."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        return f"SCHED_FIFO {priority} not set: {exc}"
+    return None
+
+
 def _is_nmt_stop_all(msg: can.Message) -> bool:
     return msg.arbitration_id == cia301.COB_NMT and len(msg.data) == 2 and msg.data[0] == cia301.NmtCommand.STOP and msg.data[1] == 0
 
@@ -322,9 +333,9 @@ def start_hub_process(channel: str = "vcan0") -> tuple[subprocess.Popen, int]:
 
 
 def start_rig_process(scenario: str | Path, bus_args: list[str], timing: str, report: str | Path,
-                      ready_timeout_s: float = 20.0) -> subprocess.Popen:
+                      ready_timeout_s: float = 20.0, extra_args: tuple[str, ...] = ()) -> subprocess.Popen:
     """`hil rig` as a subprocess, returned once it says it is ready."""
-    proc = subprocess.Popen(_cli("rig", str(scenario), *bus_args, "--timing", timing, "--report", str(report)),
+    proc = subprocess.Popen(_cli("rig", str(scenario), *bus_args, "--timing", timing, "--report", str(report), *extra_args),
                             stdout=subprocess.PIPE, text=True)
     deadline = time.monotonic() + ready_timeout_s
     while time.monotonic() < deadline:
@@ -341,21 +352,28 @@ def socketcand_args(port: int, channel: str = "vcan0") -> list[str]:
     return ["-i", "socketcand", "-c", channel, "--bus-kwargs", "host=127.0.0.1", f"port={port}", "tcp_tune=True"]
 
 
-def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = None, time_scale: float = 1.0) -> dict:
+def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = None, time_scale: float = 1.0,
+                          rt_priority: int | None = None) -> dict:
     """The real-time closed loop across processes for ``seconds``: `hil bus` and `hil rig` as
     subprocesses, the supervisor in this process at the scenario's period (1 kHz for the
     shipped ones). Returns achieved rate, cycle-time p50/p99/max (SYNC time -> RPDOs sent,
     i.e. compute + bus I/O including the drives' answer), compute time, overruns, deadline
-    misses, and whether the scenario's plant criteria held. For `hil bench`."""
+    misses, and whether the scenario's plant criteria held. ``rt_priority``: SCHED_FIFO for
+    the three processes (see ``set_rt_priority``). For `hil bench`."""
     from .scenario import SCENARIO_DIR
 
     path = Path(scenario) if scenario else SCENARIO_DIR / "arm2_baseline.toml"
     sc = dataclasses.replace(load_scenario(path), duration_s=seconds)
     hub, port = start_hub_process()
+    priority_notes = []
+    own_policy = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "sched_getscheduler") else None
     try:
         with tempfile.TemporaryDirectory() as tmp:
             report = Path(tmp) / "rig.json"
-            rig = start_rig_process(path, socketcand_args(port), "realtime", report)
+            extra = () if rt_priority is None else ("--rt-priority", str(rt_priority))
+            rig = start_rig_process(path, socketcand_args(port), "realtime", report, extra_args=extra)
+            if rt_priority is not None:
+                priority_notes = [n for n in (set_rt_priority(rt_priority, hub.pid), set_rt_priority(rt_priority)) if n]
             try:
                 quiet_python_can_socketcand_logging()
                 bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0", tcp_tune=True)
@@ -369,6 +387,11 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
                     rig.kill()
             rig_report = json.loads(report.read_text())
     finally:
+        if rt_priority is not None and own_policy is not None:
+            try:
+                os.sched_setscheduler(0, *own_policy)
+            except OSError:
+                pass
         hub.terminate()
         hub.wait(timeout=10)
     result = combine(sc, sup, rig_report)
@@ -376,6 +399,8 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
     return {
         "scenario": sc.name,
         "seconds": seconds,
+        "rt_priority": rt_priority,
+        "rt_priority_notes": priority_notes,
         "period_s": sc.period_s,
         "cycles": t["cycles"],
         "achieved_rate_hz": t["achieved_rate_hz"],
