@@ -217,7 +217,7 @@ class Supervisor:
         return float(s[-1] / s[0]) if s[0] > 0 else 0.0
 
     # -- FDIR ------------------------------------------------------------------
-    def _detect(self, fresh: np.ndarray) -> list[Detection]:
+    def _detect(self, fresh: np.ndarray, gap: bool = False) -> list[Detection]:
         cycle = self.master.cycle
         found: list[Detection] = []
         for i in self.silence.update(fresh, self.healthy):
@@ -227,7 +227,9 @@ class Supervisor:
                 found.append(Detection(i, "drive_fault", cycle, why))
         fd = self.config.fdir
         expected, expected_before = self.lag.sync()
-        live = self.healthy & fresh
+        # In a measurement gap (several drives silent, or late frames caught up) the
+        # samples' timing is unknown: the comparison detectors hold their counts.
+        live = self.healthy & fresh & (not gap)
         # Torque stuck: the drive's own torque actual departs from the lagged command.
         err = np.minimum(np.abs(self.torque_actual - expected), np.abs(self.torque_actual - expected_before))
         quantum = np.array([self.master.links[nid].rated_torque_nm for nid in self.nodes]) / 1000.0
@@ -372,7 +374,7 @@ class Supervisor:
         gap = (self.healthy & ~fresh).sum() >= 2 or any(self.master.late_frames(nid) for nid in self.nodes)
         if gap or self._gap_before:
             self.observer.reset()  # a measurement gap (bus fault): restart the momentum balance
-        for det in self._detect(fresh):
+        for det in self._detect(fresh, gap):
             if self.mode != SAFE_STOP:
                 self._fail(det)
         q_new = self._estimate_q(self.healthy & fresh)
