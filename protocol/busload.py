@@ -75,6 +75,38 @@ def classify(load_fraction: float) -> str:
     return "ok"
 
 
+# Default PDO mapping of the emulated drive (protocol.pdo / the EDS): RPDO1 = controlword
+# (u16) + target torque (i16); TPDO1 = statusword (u16) + torque actual (i16) + position
+# actual (i32). SYNC carries no counter; a heartbeat is one byte (the NMT state).
+RPDO1_BYTES = 4
+TPDO1_BYTES = 8
+SYNC_BYTES = 0
+HEARTBEAT_BYTES = 1
+
+
+def cyclic_load_fraction(bitrate_bps: int, period_s: float, n_drives: int, heartbeat_period_s: float = 0.01,
+                         rpdo_bytes: int = RPDO1_BYTES, tpdo_bytes: int = TPDO1_BYTES) -> float:
+    """Static worst-case load of the lockstep cycle: per period one SYNC, one RPDO and one
+    TPDO per drive; heartbeats from every drive and the master each ``heartbeat_period_s``.
+    (What a scenario loader can check before running; ``BusLoadMeter`` measures a run.)"""
+    per_period = frame_bits(SYNC_BYTES) + n_drives * (frame_bits(rpdo_bytes) + frame_bits(tpdo_bytes))
+    heartbeats_per_s = (n_drives + 1) / heartbeat_period_s if heartbeat_period_s > 0 else 0.0
+    bits_per_s = per_period / period_s + heartbeats_per_s * frame_bits(HEARTBEAT_BYTES)
+    return bits_per_s / bitrate_bps
+
+
+def check_load(load_fraction: float, what: str = "bus") -> tuple[str, str]:
+    """(status, message) for a load: the message says what to do about a warning or an error."""
+    status = classify(load_fraction)
+    pct = f"{100 * load_fraction:.1f} %"
+    if status == "error":
+        return status, (f"{what}: worst-case bus load {pct} exceeds the bitrate: frames will be late every cycle "
+                        "(lower the control rate, raise the bitrate, or split the drives over two buses)")
+    if status == "warning":
+        return status, f"{what}: worst-case bus load {pct} is above {100 * WARN_LOAD_FRACTION:.0f} %: little room for SDO, EMCY or retries"
+    return status, f"{what}: worst-case bus load {pct}"
+
+
 @dataclass
 class BusLoadMeter:
     """Accumulates frames into fixed windows of simulated time and reports the load.

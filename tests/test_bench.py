@@ -113,6 +113,17 @@ def test_message_bits_and_kinds():
         busload.message_bits(can.Message(arbitration_id=0x181, data=bytes(12), is_fd=True, is_extended_id=False))
 
 
+def test_static_cyclic_load_matches_the_measured_run(report):
+    """arm2 at 1 kHz on 1 Mbit/s: 55 + 3 (95 + 135) bits per ms + 4 heartbeats of 65 bits per 10 ms."""
+    expected = (55 + 3 * (95 + 135)) / 1e-3 / 1e6 + 4 * 65 / 0.01 / 1e6
+    assert busload.cyclic_load_fraction(1_000_000, 1e-3, 3) == pytest.approx(expected)
+    measured = report["sections"]["bus_load"]["arm2_baseline"]["mean_load"]
+    assert busload.cyclic_load_fraction(1_000_000, 1e-3, 3) == pytest.approx(measured, abs=0.005)
+    status, message = busload.check_load(busload.cyclic_load_fraction(1_000_000, 1e-3, 6), "rrr3")
+    assert status == "error" and "rrr3" in message and "exceeds" in message
+    assert busload.check_load(0.5)[0] == "ok" and busload.check_load(0.8)[0] == "warning"
+
+
 def test_classify_thresholds_and_meter_windows():
     assert busload.classify(0.70) == "ok" and busload.classify(0.71) == "warning"
     assert busload.classify(1.0) == "warning" and busload.classify(1.01) == "error"
