@@ -229,7 +229,12 @@ def _fast_path(plant: Plant, kernel: str | None) -> "_FastStep | None":
             raise ValueError(f"kernel='numba': mechanism {plant.mechanism.name!r} is not covered (see plant.kernel: "
                              "linear or 3-RRR/3-RPR transmission, diagonal, platform or 2R body)")
         return None
-    return _FastStep(plant)
+    try:
+        return _FastStep(plant)
+    except ImportError:  # numba missing or broken: automatic mode degrades to the reference
+        if kernel == "numba":
+            raise
+        return None
 
 
 class _FastStep:
