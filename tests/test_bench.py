@@ -61,7 +61,7 @@ def test_lockstep_runs_are_sane(report):
         if "not_measured" in r:
             continue
         run = r["kernel"]
-        assert run["real_time_factor"] > 0 and run["wall_us_per_cycle"] > 0
+        assert run["real_time_factor"] > 0 and run["simulated_s_per_cpu_s"] > 0 and run["wall_us_per_cycle"] > 0
         assert run["wrong_sign_setpoints"] == 0
         assert run["contact_losses_redundant"] == 0
     assert lock["demo"]["target_real_time_factor"] == 20.0

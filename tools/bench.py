@@ -178,13 +178,19 @@ def bench_plant(quick: bool) -> dict:
 
 # ---------------------------------------------------------------------------- 2 lockstep
 def _lockstep(sc) -> dict:
-    res = run_scenario(sc)
+    # CPU time of the cycle loop (from the first progress call, at cycle 0, after the
+    # build and boot): less noisy than wall time on a shared machine.
+    cpu0_s: list[float] = []
+    res = run_scenario(sc, progress=lambda fraction: cpu0_s.append(time.process_time()) if not cpu0_s else None)
+    cpu_s = time.process_time() - cpu0_s[0]
     m, c = res.metrics, res.criteria
     cycles = int(round(sc.duration_s / sc.period_s))
     return {
         "duration_s": sc.duration_s,
         "wall_s": m["wall_s"],
         "real_time_factor": _r(sc.duration_s / m["wall_s"], 3) if m["wall_s"] else None,
+        "cpu_s": _r(cpu_s),
+        "simulated_s_per_cpu_s": _r(sc.duration_s / cpu_s, 3) if cpu_s > 0 else None,
         "wall_us_per_cycle": _r(m["wall_s"] / cycles * 1e6, 1),
         "supervisor_compute_p50_us": m.get("compute_p50_us"),
         "passed": res.passed,
@@ -419,7 +425,8 @@ def summary_text(report: dict) -> str:
         for kernel in ("kernel", "reference"):
             if kernel in r:
                 run = r[kernel]
-                lines.append(f"  {name:<14} plant={kernel:<9} {run['real_time_factor']:6.2f}x  ({run['wall_us_per_cycle']:.0f} us per cycle, "
+                lines.append(f"  {name:<14} plant={kernel:<9} {run['real_time_factor']:6.2f}x  ({run['simulated_s_per_cpu_s']:.2f}x per CPU s; "
+                             f"{run['wall_us_per_cycle']:.0f} us per cycle, "
                              f"supervisor compute p50 {run['supervisor_compute_p50_us']} us)")
         if "breakdown_per_cycle" in r:
             lines.append(f"  {'':<14} per cycle (instrumented run): " + ", ".join(
