@@ -52,6 +52,29 @@ class SupervisorConfig:
     fdir: FdirConfig = field(default_factory=FdirConfig)
 
 
+class CycleTimes:
+    """Compute time per cycle in a fixed ring of the most recent samples (memory does
+    not grow with run length), plus count and maximum over the whole run."""
+
+    def __init__(self, capacity: int = 1 << 16):
+        self._ring = np.zeros(capacity)
+        self.count = 0
+        self.max_s = 0.0
+
+    def add(self, seconds: float) -> None:
+        self._ring[self.count % self._ring.size] = seconds
+        self.count += 1
+        self.max_s = max(self.max_s, seconds)
+
+    def samples(self) -> np.ndarray:
+        """The stored samples, oldest first."""
+        n, cap = self.count, self._ring.size
+        if n <= cap:
+            return self._ring[:n].copy()
+        i = n % cap
+        return np.concatenate([self._ring[i:], self._ring[:i]])
+
+
 @dataclass
 class ModeEvent:
     t_s: float
@@ -123,7 +146,7 @@ class Supervisor:
         self.bounds = (np.zeros(self.k), np.zeros(self.k))
         self.last_allocation = None
         self.overruns = 0
-        self.compute_time_s: list[float] = []
+        self.compute_times = CycleTimes()
         self.wrong_sign_setpoints = 0
         self.safe_stop_since: float | None = None
         self._started = False
@@ -421,7 +444,7 @@ class Supervisor:
         self.xi_cmd = xi
         self.lag.command(np.where(self.healthy, xi, 0.0))
         self.master.send_targets([(nid, int(controlwords[i]), float(xi[i])) for i, nid in enumerate(self.nodes)])
-        self.compute_time_s.append(time.perf_counter() - t0)
+        self.compute_times.add(time.perf_counter() - t0)
 
     def _allocate(self, tau: np.ndarray, a: np.ndarray) -> np.ndarray:
         if self._pose_dependent and self._started:

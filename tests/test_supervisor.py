@@ -132,3 +132,25 @@ def test_integral_action_removes_the_droop_of_an_unmodelled_load():
         assert result.metrics["modes"] == ["REDUNDANT"] and not result.metrics["detections"]
         errors[bool(ki)] = result.metrics["tracking_error_before_fault_rad"]
     assert errors[False] > 3 * errors[True]
+
+
+def test_scenario_the_bus_cannot_carry_is_rejected_and_a_busy_one_warned(tmp_path):
+    from tools.scenario import SCENARIO_DIR
+
+    text = (SCENARIO_DIR / "wrist3_baseline.toml").read_text().replace("period_s = 0.00125", "period_s = 0.001")
+    f = tmp_path / "wrist3_1khz.toml"
+    f.write_text(text)
+    with pytest.raises(ScenarioError, match=r"timing.period_s = 0.001: .*100.8 %"):
+        load_scenario(f)
+    arm2 = load_scenario(SCENARIO_DIR / "arm2_baseline.toml")
+    assert 0.7 < arm2.bus_load < 1.0 and "77.1 %" in arm2.warnings[0]
+
+
+def test_cycle_time_ring_keeps_memory_bounded():
+    from supervisor.supervisor import CycleTimes
+
+    times = CycleTimes(capacity=4)
+    for v in range(10):
+        times.add(float(v))
+    assert times.count == 10 and times.max_s == 9.0
+    assert times.samples().tolist() == [6.0, 7.0, 8.0, 9.0]

@@ -257,7 +257,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         "wall_s": round(wall, 3),
         "achieved_rate_hz": round(recorded / wall, 1) if wall > 0 else None,
         "cycle_time": _percentiles_us(cycle_time[:recorded]),
-        "compute_time": _percentiles_us(sv.compute_time_s[:recorded]),
+        "compute_time": _percentiles_us(sv.compute_times.samples()[:recorded]),
         "tpdo_wait": _percentiles_us(tpdo_wait[:recorded]),  # SYNC sent -> the cycle's TPDOs in (or the deadline)
         "late_tpdo_cycles": late_tpdos,
         "overruns": overruns if realtime else 0,

@@ -68,6 +68,7 @@ def _progress_bar(sc: Scenario):
 def summary_text(result: RunResult, sc: Scenario) -> str:
     m = result.metrics
     lines = [f"scenario {sc.name} ({sc.mechanism.name}, {sc.duration_s:g} s simulated in {m['wall_s']:.2f} s wall, {m['real_time_factor']}x real time)"]
+    lines += [f"warning: {w}" for w in sc.warnings]
     lines.append("modes: " + " -> ".join(m["modes"]))
     for ev in result.events[1:]:
         who = "" if ev["actuator"] is None else f" drive {sc.mechanism.lines[ev['actuator']].name} (node {ev['node_id']})"

@@ -27,6 +27,7 @@ import numpy as np
 import mechanism
 from mechanism import DiagonalInertia, Mechanism, Planar2R
 from mechanism.files import read_toml
+from protocol.busload import check_load, cyclic_load_fraction
 from plant import SensorConfig
 from supervisor.control import Hold, Piecewise, Quintic, Sine
 from supervisor.fdir import FdirConfig
@@ -95,6 +96,8 @@ class Scenario:
     criteria: Criteria = Criteria()
     node_ids: tuple[int, ...] = ()
     fdir: FdirConfig = FdirConfig()
+    bus_load: float = 0.0  # static worst-case load of the cyclic traffic (protocol.busload)
+    warnings: tuple[str, ...] = ()
 
 
 # ---------------------------------------------------------------------------- loading
@@ -200,6 +203,13 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     timing_mode = timing.get("mode", "lockstep", lambda v: v if v in ("lockstep", "realtime") else None, '"lockstep" or "realtime"')
     duration_s = timing.get("duration_s", 3.0, _positive, "a duration in seconds > 0")
     timing.finish()
+    # Bit-accurate worst-case load of SYNC + k RPDO + k TPDO + heartbeats: a scenario the
+    # bus cannot carry is an error, one near the limit a warning (issue 8's thresholds).
+    bus_load = cyclic_load_fraction(bus["bitrate"], period_s, k)
+    load_status, load_message = check_load(bus_load, f"{k} drives at {1 / period_s:g} Hz on {bus['bitrate']} bit/s")
+    if load_status == "error":
+        raise timing.fail("period_s", period_s, f"a period the bus can carry: {load_message}")
+    scenario_warnings = (load_message,) if load_status == "warning" else ()
 
     traj = _trajectory(top.table("trajectory"), n)
 
@@ -284,7 +294,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         timing_mode=timing_mode, duration_s=duration_s, trajectory=traj, kp_per_s2=kp, kd_per_s=kd, ki_per_s3=ki,
         preload_margin_nm=preload, q0_rad=q0, load_constant_nm=load_constant, load_sine_nm=load_sine,
         load_sine_hz=load_hz, load_sine_phase_rad=load_phase, load_start_s=load_start, load_ramp_s=load_ramp, sensors=sensors, tpdo_loss=tpdo_loss, faults=tuple(faults), criteria=criteria,
-        node_ids=tuple(range(1, k + 1)),
+        node_ids=tuple(range(1, k + 1)), bus_load=bus_load, warnings=scenario_warnings,
     )  # fmt: skip
 
 
@@ -526,7 +536,7 @@ def supervisor_summary(sv: Supervisor) -> dict:
         "detections": [{"line": int(d.line), "kind": d.kind, "cycle": int(d.cycle), "detail": d.detail} for d in sv.detections],
         "wrong_sign_setpoints": int(sv.wrong_sign_setpoints),
         "bus_suspect_cycles": int(sv.silence.bus_suspect_cycles),
-        "compute_p50_us": round(float(np.median(sv.compute_time_s)) * 1e6, 1) if sv.compute_time_s else None,
+        "compute_p50_us": round(float(np.median(sv.compute_times.samples())) * 1e6, 1) if sv.compute_times.count else None,
         "overruns": int(sv.overruns),
     }
 
@@ -597,6 +607,8 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
     per_line = lambda values: None if values is None else dict(zip(line_names, values))  # noqa: E731
     metrics = {
         "mechanism": sc.mechanism.name,
+        "bus_load_worst_case": round(sc.bus_load, 4),
+        "warnings": list(sc.warnings),
         "duration_s": sc.duration_s,
         "wall_s": round(wall_s, 3),
         "real_time_factor": round(sc.duration_s / wall_s, 2) if wall_s > 0 else None,
