@@ -107,13 +107,16 @@ class JointTracker:
         self.integral_limit = integral_limit_rad_s
         self.integral = np.zeros_like(self.kp)  # int (q_ref - q) dt, rad s
 
-    def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0) -> np.ndarray:
-        """``gain_scale`` s scales the loop to kp s^2, kd s, ki s^3 (same shape, s x bandwidth)."""
+    def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0, m=None, bias=None) -> np.ndarray:
+        """``gain_scale`` s scales the loop to kp s^2, kd s, ki s^3 (same shape, s x bandwidth).
+        ``m`` / ``bias``: the model's inertia and bias at (q, qd), when the caller has them."""
         e = q_ref - q
         if self.ki.any():
             self.integral = np.clip(self.integral + e * self.period_s, -self.integral_limit, self.integral_limit)
         accel = qdd_ref + (gain_scale**2 * self.kp) * e + (gain_scale * self.kd) * (qd_ref - qd) + (gain_scale**3 * self.ki) * self.integral
-        return self.model.reflected_mass_matrix(q) @ accel + self.model.reflected_bias_nm(q, qd)
+        m = self.model.reflected_mass_matrix(q) if m is None else m
+        bias = self.model.reflected_bias_nm(q, qd) if bias is None else bias
+        return m @ accel + bias
 
     def damping_torque(self, q, qd) -> np.ndarray:
         """Braking torque used during a safe stop: drive the joint velocities to zero."""

@@ -99,7 +99,7 @@ class Supervisor:
         self.half_gap = model.array("clearance_rad") / 2
         self.stiffness = model.array("stiffness_nm_per_rad")
         self._row_scale = np.asarray(getattr(model.transmission, "conditioning_row_scale", np.ones(self.n)), float)
-        self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 3
+        self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 2
         self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
         self._pinv: dict[bytes, np.ndarray] = {}  # constant A: pseudo-inverse per line set
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
@@ -207,7 +207,7 @@ class Supervisor:
         push = np.where(self.bidirectional, np.tanh(xi / 0.01), self.sense)
         return push * self.half_gap + np.where(self.bidirectional, xi, np.abs(xi) * self.sense) / self.stiffness
 
-    def _estimate_q(self, use: np.ndarray, q_guess: np.ndarray | None = None) -> np.ndarray | None:
+    def _estimate_q(self, use: np.ndarray, q_guess: np.ndarray | None = None, steps: int | None = None) -> np.ndarray | None:
         """Joint estimate from the motor encoders of the lines in ``use``: least squares
         of h_use(q) = phi - delta (Gauss-Newton; one step is exact for a linear h)."""
         if use.sum() < self.n:
@@ -222,7 +222,7 @@ class Supervisor:
             return pinv @ target
         q = (self.q if q_guess is None else q_guess).copy()
         try:
-            for _ in range(self._gauss_newton_steps):
+            for _ in range(steps or self._gauss_newton_steps):
                 a = self.model.structure_matrix(q)[:, use]
                 q += np.linalg.lstsq(a.T, target - self.model.phi(q)[use], rcond=None)[0]
         except MechanismError:
@@ -265,7 +265,7 @@ class Supervisor:
             for i in np.flatnonzero(live):
                 others = live.copy()
                 others[i] = False
-                q_others = self._estimate_q(others, self.q)
+                q_others = self._estimate_q(others, self.q, steps=1)  # warm start: one step is enough
                 if q_others is None:
                     continue
                 predicted = (self.model.phi(q_others)[i] + self._delta[i]) * self.counts_per_rad[i]
@@ -290,7 +290,7 @@ class Supervisor:
         # gap, during which the mesh carries nothing -- indistinguishable from a loss.
         if not self._started or self.mode != REDUNDANT:
             return []
-        a = self.model.structure_matrix(self.q)
+        a = self._a
         live = [int(i) for i in np.flatnonzero(self.healthy)]
         # The floor scales with the machine: joint torque per unit drive torque times drive size.
         a_norm = self._a_norm if not self._pose_dependent else float(np.linalg.norm(a, 2))
@@ -328,7 +328,7 @@ class Supervisor:
         True = unloaded (a loss), False = loaded as commanded, None = cannot tell."""
         others = self.healthy.copy()
         others[j] = False
-        q_others = self._estimate_q(others, self.q)
+        q_others = self._estimate_q(others, self.q, steps=1)
         if q_others is None or self.bidirectional[j]:
             return None
         load_deflection = abs(self.xi_cmd[j]) / self.stiffness[j]
@@ -412,9 +412,11 @@ class Supervisor:
         else:
             self.q = self.q + self.qd * cfg.period_s
         self._gap_before = gap
-        m = self.model.reflected_mass_matrix(self.q)
-        a = self.model.structure_matrix(self.q)
-        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a), self.model.reflected_bias_nm(self.q, self.qd))
+        # The model at this cycle's estimate, once: structure matrix, inertia, bias.
+        a = self._a = self.model.structure_matrix(self.q)
+        m = self._m = self.model.reflected_mass_matrix(self.q)
+        self._bias = self.model.reflected_bias_nm(self.q, self.qd)
+        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a), self._bias)
         for det in self._detect_torque_loss(r):
             if self.mode != SAFE_STOP:
                 self._fail(det)
@@ -438,7 +440,7 @@ class Supervisor:
                 q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
                 self.q_ref = q_ref
                 scale = 1.0 if self.mode == REDUNDANT else cfg.degraded_gain_scale
-                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale)
+                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=self._bias)
                 xi = self._allocate(self.tau, a)
         self._verify(xi)
         self.xi_cmd = xi

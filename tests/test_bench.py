@@ -30,9 +30,11 @@ def test_report_names_date_machine_and_every_section(report):
     assert report["quick"] is True
     assert set(report["sections"]) == {"allocation", "plant", "lockstep", "bus_load", "memory",
                                        "realtime_cross_process", "campaign_throughput"}
-    # items 3 and 5 are hooks, not numbers
-    for name in ("realtime_cross_process", "campaign_throughput"):
-        assert report["sections"][name]["not_measured"].startswith("not measured")
+    rt = report["sections"]["realtime_cross_process"]
+    assert rt["cycles"] > 0 and rt["achieved_rate_hz"] > 0 and rt["cycle_time_us"]["p50_us"] > 0
+    assert 0.0 <= rt["miss_fraction"] <= 1.0 and isinstance(rt["target_p99_met"], bool)
+    camp = report["sections"]["campaign_throughput"]
+    assert camp["runs"] == 4 and camp["runs_per_s_1_worker"] > 0 and camp["runs_per_s_2_workers"] > 0
     assert report["checks"] and all(report["checks"].values()), [k for k, ok in report["checks"].items() if not ok]
 
 

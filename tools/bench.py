@@ -4,9 +4,9 @@ Sections (numbered as in the issue):
   1 allocation   fast path vs plain cvxpy (supervisor.allocation.benchmark_allocation)
   -  plant       us per sub-step, numba kernel vs numpy reference (+ their agreement)
   2 lockstep     simulated seconds per wall second of whole scenarios (supervisor + rig)
-  3 realtime     not measured here yet (cross-process run, being built)
+  3 realtime     1 kHz across processes: `hil bus` + `hil rig` subprocesses, supervisor here
   4 bus_load     frames of a lockstep run on a passive node, bit-accurate worst-case length
-  5 campaign     not measured here yet (campaign runner, being built)
+  5 campaign     runs per wall second with 1 and 2 local workers, same runs
   6 memory       resident memory of a long run at the short run's length and at its end
 
 Numbers only, no pass/fail on timing (the machine and its load vary): the issue's
@@ -37,12 +37,8 @@ LOCKSTEP_SCENARIOS = ("demo", "arm2_baseline", "rrr3_circle")
 ALLOCATION_CASES = ("arm2", "wrist3", "rrr3")
 ALLOCATION_PRELOAD_NM = 0.02  # the shipped scenarios' preload margin
 
-NOT_MEASURED = {
-    "realtime_cross_process": "not measured: item 3 (1 kHz across processes: hub, rig, supervisor) -- hook left for "
-                              "the cross-process runner being built (tools/crossprocess.py); add it to tools/bench.py",
-    "campaign_throughput": "not measured: item 5 (campaign throughput with 1 and 2 workers) -- hook left for the "
-                           "campaign runner being built (tools/campaign.py); add it to tools/bench.py",
-}
+REALTIME_SECONDS = {True: 3.0, False: 30.0}  # quick / full
+CAMPAIGN_SCENARIOS = ("arm2_baseline", "arm2_power_loss_m1", "arm2_torque_loss_m2", "arm2_internal_m3")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -362,6 +358,51 @@ def bench_memory(quick: bool, long_s: float | None = None) -> dict:
     }
 
 
+def bench_realtime(quick: bool) -> dict:
+    """Item 3: the real-time closed loop across processes (tools.crossprocess)."""
+    from .crossprocess import realtime_crossprocess
+
+    r = realtime_crossprocess(REALTIME_SECONDS[quick])
+    cycle = r["cycle_time_us"]
+    miss_fraction = r["deadline_miss_fraction"]
+    return {
+        **r,
+        "target_p99_cycle_us": 300.0,
+        "target_p99_met": cycle["p99_us"] is not None and cycle["p99_us"] <= 300.0,
+        "target_miss_fraction": 0.005,
+        "miss_fraction": round(miss_fraction, 5),
+        "target_misses_met": miss_fraction < 0.005,
+    }
+
+
+def bench_campaign(quick: bool) -> dict:
+    """Item 5: campaign throughput, 1 vs 2 workers on the same runs (tools.campaign)."""
+    from .campaign import campaign_throughput
+
+    duration = 0.8 if quick else None
+    variants = []
+    for name in CAMPAIGN_SCENARIOS:
+        path = SCENARIO_DIR / f"{name}.toml"
+        variants.append(path if duration is None else _short_variant(path, duration))
+    one = campaign_throughput(variants, 1)
+    two = campaign_throughput(variants, 2)
+    return {"runs": len(variants), "runs_per_s_1_worker": round(one, 3), "runs_per_s_2_workers": round(two, 3),
+            "ratio": round(two / one, 2) if one else None, "target_ratio": 1.7, "target_met": bool(one and two / one >= 1.7)}
+
+
+def _short_variant(path, duration_s: float):
+    """A shipped scenario cut to ``duration_s`` (faults moved inside it), as a campaign Variant."""
+    from mechanism.files import read_toml
+
+    from .campaign import Variant, run_id_of
+
+    data = read_toml(path, "scenario file")
+    data["timing"]["duration_s"] = duration_s
+    for fault in data.get("faults", []):
+        fault["at_s"] = min(fault["at_s"], 0.5 * duration_s)
+    return Variant(run_id=run_id_of(path.stem, data), name=path.stem, data=data, path=str(path), source=str(path))
+
+
 # ---------------------------------------------------------------------------- all
 def run_bench(quick: bool = False, memory_long_s: float | None = None, log=None) -> dict:
     """Every section; ``log(text)`` gets progress lines (stderr for the CLI)."""
@@ -374,14 +415,14 @@ def run_bench(quick: bool = False, memory_long_s: float | None = None, log=None)
         ("lockstep", lambda: bench_lockstep(quick)),
         ("bus_load", lambda: bench_bus_load(quick)),
         ("memory", lambda: bench_memory(quick, memory_long_s)),
+        ("campaign_throughput", lambda: bench_campaign(quick)),
+        ("realtime_cross_process", lambda: bench_realtime(quick)),
     ]
     for name, fn in steps:
         t0 = time.perf_counter()
         log(f"hil bench: {name} ...")
         sections[name] = fn()
         log(f"hil bench: {name} done in {time.perf_counter() - t0:.1f} s")
-    sections["realtime_cross_process"] = {"not_measured": NOT_MEASURED["realtime_cross_process"]}
-    sections["campaign_throughput"] = {"not_measured": NOT_MEASURED["campaign_throughput"]}
     report["checks"] = checks(report)
     return report
 
@@ -433,7 +474,11 @@ def summary_text(report: dict) -> str:
                 f"{k.removesuffix('_us')} {v:.0f}" for k, v in r["breakdown_per_cycle"].items()) + " us")
         if "target_real_time_factor" in r:
             lines.append(f"  {'':<14} target {r['target_real_time_factor']:g}x: {'met' if r['target_met'] else 'NOT met'}")
-    lines.append(f"3 {NOT_MEASURED['realtime_cross_process']}")
+    rt = s["realtime_cross_process"]
+    lines.append(f"3 real time across processes ({rt['scenario']}, {rt['seconds']:g} s at {1 / rt['period_s']:g} Hz): "
+                 f"{rt['achieved_rate_hz']} Hz achieved, cycle p50 / p99 / max {rt['cycle_time_us']['p50_us']} / "
+                 f"{rt['cycle_time_us']['p99_us']} / {rt['cycle_time_us']['max_us']} us, misses {100 * rt['miss_fraction']:.2f} % "
+                 f"(targets p99 <= 300 us: {'met' if rt['target_p99_met'] else 'NOT met'}, < 0.5 %: {'met' if rt['target_misses_met'] else 'NOT met'})")
     lines.append("4 bus load (worst-case stuffing)   mean     peak/10ms  frames/cycle  status")
     for name, r in s["bus_load"].items():
         if "error" in r:
@@ -441,7 +486,9 @@ def summary_text(report: dict) -> str:
         else:
             lines.append(f"  {name:<30} {100 * r['mean_load']:5.1f} %  {100 * r['peak_load']:6.1f} %  {r['frames_per_cycle']:8.2f}     "
                          f"{r['status']}{'' if r['peak_status'] == 'ok' else ' (peak: ' + r['peak_status'] + ')'}")
-    lines.append(f"5 {NOT_MEASURED['campaign_throughput']}")
+    c = s["campaign_throughput"]
+    lines.append(f"5 campaign ({c['runs']} runs): {c['runs_per_s_1_worker']} runs/s with 1 worker, {c['runs_per_s_2_workers']} with 2: "
+                 f"{c['ratio']}x (target 1.7x: {'met' if c['target_met'] else 'NOT met'})")
     mem = s["memory"]
     lines.append(f"6 memory ({mem['scenario']}): RSS {mem['rss_at_short_bytes'] / 1e6:.1f} MB at {mem['short_run_s']:g} s, "
                  f"{mem['rss_at_long_bytes'] / 1e6:.1f} MB at {mem['long_run_s']:g} s: "
