@@ -12,13 +12,10 @@ from __future__ import annotations
 
 import argparse
 import signal
-import sys
-import threading
 import time
 
 from . import busargs
-from .crossprocess import set_rt_priority, JOIN_SETTLE_S, TIMINGS, serve_rig, write_json
-from .scenario import ScenarioError, load_scenario
+from .crossprocess import JOIN_SETTLE_S, TIMINGS, serve_rig, start_command, write_json
 
 
 def register(sub) -> None:
@@ -39,25 +36,11 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from .cmd_run import resolve
-
-    try:
-        sc = load_scenario(resolve(args.scenario))
-    except ScenarioError as exc:
-        print(f"hil rig: error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        bus = busargs.open_logged_bus(args)
-    except Exception as exc:  # python-can raises many kinds; name the bus and the cause
-        print(f"hil rig: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
-        return 2
+    started = start_command(args, "hil rig")
+    if isinstance(started, int):
+        return started
+    sc, bus, stop, old = started
     timing = args.timing or sc.timing_mode
-    if args.rt_priority is not None:
-        note = set_rt_priority(args.rt_priority)
-        if note:
-            print(f"hil rig: warning: {note}", file=sys.stderr)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def ready() -> None:
         time.sleep(JOIN_SETTLE_S)

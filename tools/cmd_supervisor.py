@@ -17,15 +17,13 @@ import argparse
 import json
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
 from supervisor.master import BootError
 
 from . import busargs
-from .crossprocess import set_rt_priority, LOCKSTEP_RIG_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, TIMINGS, combine, run_supervisor, write_json
-from .scenario import ScenarioError, load_scenario
+from .crossprocess import start_command, LOCKSTEP_RIG_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, TIMINGS, combine, run_supervisor, write_json
 
 
 def register(sub) -> None:
@@ -50,29 +48,16 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from .cmd_run import resolve
     from .runner import _progress_bar, print_json, summary_text
 
-    try:
-        sc = load_scenario(resolve(args.scenario))
-    except ScenarioError as exc:
-        print(f"hil supervisor: error: {exc}", file=sys.stderr)
-        return 2
-    timing = args.timing or sc.timing_mode
     rig_report = Path(args.rig_report) if args.rig_report else None
     if rig_report is not None and rig_report.exists():
         rig_report.unlink()  # a report from an earlier run must not be taken for this one's
-    try:
-        bus = busargs.open_logged_bus(args)
-    except Exception as exc:
-        print(f"hil supervisor: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
-        return 2
-    if args.rt_priority is not None:
-        note = set_rt_priority(args.rt_priority)
-        if note:
-            print(f"hil supervisor: warning: {note}", file=sys.stderr)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    started = start_command(args, "hil supervisor")
+    if isinstance(started, int):
+        return started
+    sc, bus, stop, old = started
+    timing = args.timing or sc.timing_mode
     try:
         progress = None if args.json else _progress_bar(sc)  # a bar on a terminal only
         sup = run_supervisor(sc, bus, timing, stop=stop, tpdo_timeout_s=args.tpdo_timeout, rig_timeout_s=args.rig_timeout, progress=progress)

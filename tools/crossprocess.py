@@ -32,7 +32,6 @@ import array
 import collections
 import dataclasses
 import json
-import math
 import os
 import subprocess
 import sys
@@ -49,7 +48,7 @@ from protocol import cia301
 from protocol.socketcand_hub import quiet_python_can_socketcand_logging
 from supervisor.supervisor import CW_QUICK_STOP
 
-from .scenario import Evaluation, RunResult, Scenario, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
+from .scenario import Evaluation, RunResult, Scenario, ScenarioError, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
 
 # Lockstep waits (wall clock): for the first TPDO of a cycle -- longer than the rig's worst
 # period on a loaded machine, else a late TPDO counts as missing and the run departs from the
@@ -420,3 +419,34 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
         "criteria": result.criteria,
         "passed": result.passed,
     }
+
+
+def start_command(args, prog: str):
+    """The shared start of `hil rig` and `hil supervisor`: the scenario, the bus (python-can
+    options), SCHED_FIFO when asked, and SIGINT/SIGTERM setting a stop event.
+    Returns (scenario, bus, stop event, previous signal handlers), or the exit code 2
+    after printing what is wrong."""
+    import signal
+    import sys
+    import threading
+
+    from . import busargs
+    from .cmd_run import resolve
+
+    try:
+        sc = load_scenario(resolve(args.scenario))
+    except ScenarioError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        bus = busargs.open_logged_bus(args)
+    except Exception as exc:  # python-can raises many kinds; name the bus and the cause
+        print(f"{prog}: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
+        return 2
+    if args.rt_priority is not None:
+        note = set_rt_priority(args.rt_priority)
+        if note:
+            print(f"{prog}: warning: {note}", file=sys.stderr)
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    return sc, bus, stop, old
