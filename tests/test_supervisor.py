@@ -154,3 +154,30 @@ def test_cycle_time_ring_keeps_memory_bounded():
         times.add(float(v))
     assert times.count == 10 and times.max_s == 9.0
     assert times.samples().tolist() == [6.0, 7.0, 8.0, 9.0]
+
+
+def test_a_machine_leaving_its_model_ends_the_run_as_failed_not_as_a_crash():
+    import dataclasses
+
+    from mechanism import MechanismError
+    from tools.scenario import SCENARIO_DIR, _run, build
+
+    sc = load_scenario(SCENARIO_DIR / "arm2_baseline.toml")
+    sc = dataclasses.replace(sc, duration_s=0.5)
+    rig, master, sv, buses = build(sc)
+    try:
+        real_step, calls = rig.plant.step_period, []
+
+        def step_then_leave(*args, **kwargs):
+            calls.append(1)
+            if len(calls) > 300:
+                raise MechanismError("pose out of reach (injected)")
+            return real_step(*args, **kwargs)
+
+        rig.plant.step_period = step_then_leave
+        result = _run(sc, rig, master, sv, None, None)
+    finally:
+        for b in buses:
+            b.shutdown()
+    assert not result.passed
+    assert "out of reach (injected)" in result.criteria["completed"]["value"]

@@ -25,7 +25,7 @@ import can
 import numpy as np
 
 import mechanism
-from mechanism import DiagonalInertia, Mechanism, Planar2R
+from mechanism import DiagonalInertia, Mechanism, MechanismError, Planar2R
 from mechanism.files import read_toml
 from protocol.busload import check_load, cyclic_load_fraction
 from plant import SensorConfig
@@ -456,6 +456,7 @@ def _run(sc: Scenario, rig, master: CanopenMaster, sv: Supervisor, recorder, pro
     cycles = int(round(sc.duration_s / sc.period_s))
     ev = Evaluation(sc, sv.config.startup_s)
     interrupted = False
+    aborted = None
     try:
         for c in range(cycles):
             master.send_sync()
@@ -475,8 +476,14 @@ def _run(sc: Scenario, rig, master: CanopenMaster, sv: Supervisor, recorder, pro
             master.send_sync()
             master.collect()
             sv.step()
+    except MechanismError as exc:
+        # The machine left the kinematic model's reach (a parallel machine driven out of
+        # its workspace): the run ends here as failed, with what was recorded so far.
+        aborted = f"t = {sv.t_s:.3f} s: {exc}"
+        if recorder is not None:
+            recorder.event("aborted", sv.t_s, reason=aborted)
     wall = time.perf_counter() - wall0
-    return evaluate(sc, ev, supervisor_summary(sv), plant_summary(rig), wall, interrupted)
+    return evaluate(sc, ev, supervisor_summary(sv), plant_summary(rig), wall, interrupted, aborted=aborted)
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -552,7 +559,7 @@ def plant_summary(rig) -> dict:
 
 
 def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s: float, interrupted: bool,
-             timing: dict | None = None) -> RunResult:
+             timing: dict | None = None, aborted: str | None = None) -> RunResult:
     """The pass criteria of ``sc`` from the per-cycle ``ev``, the ``supervisor_summary`` and the
     ``plant_summary`` (None: no plant truth, contact-loss criteria are not evaluated). ``timing``
     (cross-process runs): in real time, its ``overruns`` are checked against ``max_overruns``."""
@@ -602,8 +609,8 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
     check("isolated_actuators", isolated, wanted, isolated == wanted)
     if timing is not None and timing.get("mode") == "realtime":
         check("overruns", timing["overruns"], cr.max_overruns, timing["overruns"] <= cr.max_overruns)
-    if interrupted:
-        check("completed", False, True, False)
+    if interrupted or aborted:
+        check("completed", aborted or "interrupted", True, False)
     per_line = lambda values: None if values is None else dict(zip(line_names, values))  # noqa: E731
     metrics = {
         "mechanism": sc.mechanism.name,
