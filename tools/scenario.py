@@ -65,6 +65,7 @@ class Criteria:
     max_detection_latency_s: float | None = None
     max_overruns: int = 0
     min_contact_losses: int = 0  # for baselines that must show backlash
+    max_contact_losses_degraded_healthy: int | None = None  # still-redundant degraded modes: losses on the healthy lines
 
 
 @dataclass(frozen=True)
@@ -286,6 +287,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         max_detection_latency_s=crit.get("max_detection_latency_s", None, _positive, "a time in seconds > 0"),
         max_overruns=crit.get("max_overruns", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
         min_contact_losses=crit.get("min_contact_losses", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
+        max_contact_losses_degraded_healthy=crit.get("max_contact_losses_degraded_healthy", None, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
     )
     crit.finish()
     top.finish()
@@ -607,6 +609,12 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
     isolated = sorted(line_names[d["line"]] for d in detections)
     wanted = sorted({f.target for f in actuator_faults})
     check("isolated_actuators", isolated, wanted, isolated == wanted)
+    if truth and cr.max_contact_losses_degraded_healthy is not None:
+        # Backlash-free with a spare line left: no healthy line's mesh may open in DEGRADED
+        # (the failed line's own mesh rattles; that is not the claim).
+        failed = {d["line"] for d in detections}
+        losses = int(sum(v for i, v in enumerate(ev.losses_by_mode[DEGRADED]) if i not in failed))
+        check("contact_losses_degraded_healthy_lines", losses, cr.max_contact_losses_degraded_healthy, losses <= cr.max_contact_losses_degraded_healthy)
     if timing is not None and timing.get("mode") == "realtime":
         check("overruns", timing["overruns"], cr.max_overruns, timing["overruns"] <= cr.max_overruns)
     if interrupted or aborted:
