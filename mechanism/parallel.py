@@ -34,7 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .model import MechanismError, TransmissionLine
+from .model import DiagonalInertia, MechanismError, TransmissionLine
 
 # Reducers (documented constants): 50:1 harmonic/planetary stage on every revolute
 # joint; ball screw with 10 mm lead on every prismatic joint (2 pi rad per 0.01 m).
@@ -302,33 +302,13 @@ class ParallelTransmission:
         return replace(self, actuated=tuple(actuated))
 
 
-@dataclass(frozen=True)
-class PlatformBody:
-    """Rigid platform in the horizontal plane: M = diag(m, m, I_zz), no gravity.
-
-    With q = (x, y, psi) of the centre of mass the equations are M q'' = tau:
-    no Coriolis terms (planar rigid body about its own centroid), no potential.
-    """
-
-    mass_kg: float = PLATFORM_MASS_KG
-    inertia_kgm2: float = PLATFORM_INERTIA_KGM2
-
-    def __post_init__(self) -> None:
-        if not (self.mass_kg > 0 and self.inertia_kgm2 > 0):
-            raise MechanismError(f"platform: mass_kg and inertia_kgm2 must be > 0, got {self.mass_kg}, {self.inertia_kgm2}")
-        object.__setattr__(self, "_m", np.diag([self.mass_kg, self.mass_kg, self.inertia_kgm2]))
-        object.__setattr__(self, "_zero", np.zeros(3))
-
-    n = 3
-
-    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        return self._m
-
-    def bias_nm(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        return self._zero
-
-    def potential_energy_j(self, q: np.ndarray) -> float:
-        return 0.0
+def platform_body(mass_kg: float = PLATFORM_MASS_KG, inertia_kgm2: float = PLATFORM_INERTIA_KGM2) -> DiagonalInertia:
+    """Rigid platform in the horizontal plane, q = (x, y, psi) of its centre of mass:
+    M = diag(m, m, I_zz), no Coriolis terms (a planar body about its own centroid), no
+    gravity -- a constant diagonal inertia."""
+    if not (mass_kg > 0 and inertia_kgm2 > 0):
+        raise MechanismError(f"platform: mass_kg and inertia_kgm2 must be > 0, got {mass_kg}, {inertia_kgm2}")
+    return DiagonalInertia((float(mass_kg), float(mass_kg), float(inertia_kgm2)))
 
 
 def wrench_about_origin_to_generalized(q, wrench_base) -> np.ndarray:
@@ -598,7 +578,7 @@ def parallel_mechanism(kind: str, actuated: Sequence[int] = ALL_SIX, senses: Seq
     return Mechanism(
         name=name or f"{kind.lower()}3{label}",
         transmission=tr,
-        body=PlatformBody(),
+        body=platform_body(),
         lines=lines,
         joint_names=("x", "y", "psi"),
         substep_s=1.0e-4,

@@ -211,12 +211,12 @@ class Plant:
 def kernel_covers(mechanism: Mechanism) -> bool:
     """True when plant.kernel implements this mechanism: a constant-A transmission with a
     diagonal or 2R body, or a 3-RRR / 3-RPR with its platform (or a diagonal) body."""
-    from mechanism.parallel import ParallelTransmission, PlatformBody
+    from mechanism.parallel import ParallelTransmission
 
     tr, body = mechanism.transmission, mechanism.body
     if isinstance(tr, LinearTransmission):
         return isinstance(body, (DiagonalInertia, Planar2R))
-    return isinstance(tr, ParallelTransmission) and isinstance(body, (DiagonalInertia, PlatformBody))
+    return isinstance(tr, ParallelTransmission) and isinstance(body, DiagonalInertia)
 
 
 def _fast_path(plant: Plant, kernel: str | None) -> "_FastStep | None":
@@ -261,7 +261,7 @@ class _FastStep:
         if isinstance(body, Planar2R):
             self.body_kind = kernel.BODY_PLANAR_2R
             self.body_params = np.array([float(getattr(body, name)) for name in kernel.PLANAR_2R_PARAMS])
-        else:  # DiagonalInertia or the parallel PlatformBody: M is a constant diagonal
+        else:  # DiagonalInertia (also the parallel platform): M is a constant diagonal
             self.body_kind = kernel.BODY_DIAGONAL
             # a fresh array: np.diag's read-only view would be a second numba specialization
             self.body_params = np.array(np.diag(body.mass_matrix(np.zeros(plant.n))), dtype=np.float64)

@@ -13,7 +13,7 @@ Covered transmissions (``trans_kind``):
   TRANS_RRR/RPR   ``mechanism.parallel.ParallelTransmission``: phi = h(q) by the
                   inverse kinematics, A(q) = (dh/dq)^T re-evaluated at every force evaluation
 Covered bodies (``body_kind``): diagonal constant inertia (``DiagonalInertia``,
-the parallel ``PlatformBody``) and ``Planar2R``.
+the parallel platform) and ``Planar2R``.
 
 Compile cost: one specialization only. Every argument has a fixed dtype and
 layout (float64 / int64, C-contiguous) and the kinds are int flags rather than
