@@ -15,16 +15,13 @@ import signal
 import time
 
 from . import busargs
-from .crossprocess import JOIN_SETTLE_S, TIMINGS, serve_rig, start_command, write_json
+from .crossprocess import add_common_arguments, JOIN_SETTLE_S, TIMINGS, serve_rig, start_command, write_json
 
 
 def register(sub) -> None:
     p = sub.add_parser("rig", help="the emulated drives + plant of a scenario on a python-can bus (cross-process)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
-    busargs.add_bus_arguments(p)
-    busargs.add_log_argument(p)
-    p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
+    add_common_arguments(p)
     p.add_argument("--timing", choices=TIMINGS, default=None,
                    help="lockstep: the SYNC's frames leave together once the period is integrated (TPDOs last); "
                         "realtime: TPDOs leave at once on SYNC, as a drive sends them. Use the supervisor's "

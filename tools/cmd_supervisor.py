@@ -22,17 +22,13 @@ from pathlib import Path
 
 from supervisor.master import BootError
 
-from . import busargs
-from .crossprocess import start_command, LOCKSTEP_RIG_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, TIMINGS, combine, run_supervisor, write_json
+from .crossprocess import add_common_arguments, start_command, LOCKSTEP_RIG_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, TIMINGS, combine, run_supervisor, write_json
 
 
 def register(sub) -> None:
     p = sub.add_parser("supervisor", help="the supervisor side of a scenario on a python-can bus (cross-process, real drives)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
-    busargs.add_bus_arguments(p)
-    busargs.add_log_argument(p)
-    p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
+    add_common_arguments(p)
     p.add_argument("--timing", choices=TIMINGS, default=None,
                    help="lockstep: step when every healthy drive's TPDO is in (or after --tpdo-timeout); "
                         "realtime: SYNC at the wall-clock period (default: the scenario's timing.mode)")

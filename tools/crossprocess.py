@@ -421,6 +421,16 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
     }
 
 
+def add_common_arguments(p) -> None:
+    """The arguments `hil rig` and `hil supervisor` share: scenario, python-can bus, log, priority."""
+    from . import busargs
+
+    p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
+    busargs.add_bus_arguments(p)
+    busargs.add_log_argument(p)
+    p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
+
+
 def start_command(args, prog: str):
     """The shared start of `hil rig` and `hil supervisor`: the scenario, the bus (python-can
     options), SCHED_FIFO when asked, and SIGINT/SIGTERM setting a stop event.
