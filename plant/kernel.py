@@ -126,6 +126,13 @@ def _transmission(trans_kind, a_const, tp, ratio6, actuated, q, a_out, h_out, th
 
 
 @njit(cache=True)
+def _advance(x, rate, step):
+    """x += step * rate, element by element (the kicks and drifts of velocity Verlet)."""
+    for i in range(x.shape[0]):
+        x[i] = x[i] + step * rate[i]
+
+
+@njit(cache=True)
 def _accelerations(a, h, line, body_kind, body_params, q, qd, phi, phid, xi_rows, row, tau_ext, qdd, phidd, f):
     """Plant.accelerations at one state, given A(q) = a and h(q) = h, with the motor
     torques xi_rows[row]; written into qdd, phidd, f."""
@@ -213,21 +220,15 @@ def integrate_period(trans_kind, a_const, trans_params, ratio6, actuated, line, 
         if _transmission(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
             return t_s, OUT_OF_REACH
         _accelerations(a, h, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
-        for j in range(n):
-            qd[j] = qd[j] + half * qdd[j]
-        for i in range(k):
-            phid[i] = phid[i] + half * phidd[i]
-        for j in range(n):
-            q[j] = q[j] + dt_s * qd[j]
-        for i in range(k):
-            phi[i] = phi[i] + dt_s * phid[i]
+        _advance(qd, qdd, half)
+        _advance(phid, phidd, half)
+        _advance(q, qd, dt_s)
+        _advance(phi, phid, dt_s)
         if _transmission(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
             return t_s, OUT_OF_REACH
         _accelerations(a, h, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
-        for j in range(n):
-            qd[j] = qd[j] + half * qdd[j]
-        for i in range(k):
-            phid[i] = phid[i] + half * phidd[i]
+        _advance(qd, qdd, half)
+        _advance(phid, phidd, half)
         t_s += dt_s
         # Contact bookkeeping (Plant._track_contact) on the end-of-step deflection; h is
         # still h(q) of the end-of-step q (the last kick changes velocities only).
