@@ -13,6 +13,8 @@ import threading
 import time
 
 import can
+
+from bus_helpers import recv_all
 import pytest
 
 from protocol.slcan_endpoint import SlcanEndpoint, format_frame as slcan_format, parse_frame as slcan_parse
@@ -32,16 +34,6 @@ def hub():
 
 def join(hub: SocketcandHub, channel: str = CHANNEL) -> can.BusABC:
     return can.Bus(interface="socketcand", host="127.0.0.1", port=hub.port, channel=channel, tcp_tune=True)
-
-
-def recv_all(bus: can.BusABC, n: int, timeout: float = 5.0) -> list[can.Message]:
-    got: list[can.Message] = []
-    deadline = time.monotonic() + timeout
-    while len(got) < n and time.monotonic() < deadline:
-        msg = bus.recv(0.05)
-        if msg is not None:
-            got.append(msg)
-    return got
 
 
 def assert_silent(bus: can.BusABC, wait: float = 0.15) -> None:

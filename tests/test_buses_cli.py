@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 
 import can
+
+from bus_helpers import recv_all
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,16 +82,6 @@ def join(port: int) -> can.BusABC:
     return can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0", tcp_tune=True)
 
 
-def recv_n(bus: can.BusABC, n: int, timeout: float = 5.0) -> list[can.Message]:
-    got = []
-    deadline = time.monotonic() + timeout
-    while len(got) < n and time.monotonic() < deadline:
-        msg = bus.recv(0.05)
-        if msg is not None:
-            got.append(msg)
-    return got
-
-
 def test_hil_bus_process_carries_frames_and_stops_on_sigterm(hub_process):
     hub = hub_process("--port", "0", "-v", "--stats-interval", "0.2")
     port = int(hub.expect(r"listening on 127\.0\.0\.1:(\d+)").group(1))
@@ -102,11 +94,11 @@ def test_hil_bus_process_carries_frames_and_stops_on_sigterm(hub_process):
                 can.Message(arbitration_id=0x18FF0001, is_extended_id=True, data=b"\x11\x22\x33")]
         for msg in sent:
             a.send(msg)
-        got = recv_n(b, 3)
+        got = recv_all(b, 3)
         assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got] == \
                [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent]
         b.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01\x02"))
-        assert [m.arbitration_id for m in recv_n(a, 1)] == [0x181]
+        assert [m.arbitration_id for m in recv_all(a, 1)] == [0x181]
         hub.expect(r"frames received 4, forwarded 4, dropped 0, bad commands 0, clients 2 \(2 connected\)")
     finally:
         a.shutdown()
@@ -145,10 +137,10 @@ def test_hil_bus_slcan_endpoint_joins_the_hub(hub_process):
     try:
         time.sleep(0.2)
         serial_client.send(can.Message(arbitration_id=0x601, is_extended_id=False, data=b"\x40\x41\x60\x00\x00\x00\x00\x00"))
-        got = recv_n(tcp_client, 1)
+        got = recv_all(tcp_client, 1)
         assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x601, b"\x40\x41\x60\x00\x00\x00\x00\x00")]
         tcp_client.send(can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=b"\x99"))
-        got = recv_n(serial_client, 1)
+        got = recv_all(serial_client, 1)
         assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got] == [(0x1ABCDEF, True, b"\x99")]
     finally:
         serial_client.shutdown()
