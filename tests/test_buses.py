@@ -13,12 +13,11 @@ import threading
 import time
 
 import can
-
-from bus_helpers import recv_all
 import pytest
 
 from protocol.slcan_endpoint import SlcanEndpoint, format_frame as slcan_format, parse_frame as slcan_parse
 from protocol.socketcand_hub import CommandError, SocketcandHub, format_frame, parse_send
+from bus_helpers import recv_all
 
 CHANNEL = "vcan0"
 

@@ -12,9 +12,8 @@ import time
 from pathlib import Path
 
 import can
-
-from bus_helpers import recv_all
 import pytest
+from bus_helpers import recv_all
 
 REPO = Path(__file__).resolve().parents[1]
 
