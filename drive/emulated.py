@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass
 from typing import Callable, Optional
 
 import can
+import numpy as np
 from canopen.sdo import SdoAbortedError, SdoServer
 
 from protocol import cia402 as p402
@@ -316,11 +317,35 @@ class EmulatedDrive:
 
     def advance_period(self, dt_s: float, n_substeps: int):
         """``n_substeps`` calls of advance(dt_s); returns the torques as a numpy array."""
-        import numpy as np
+        out = self._free_lag_period(dt_s, n_substeps)
+        if out is not None:
+            return out
         out = np.empty(n_substeps)
         adv = self.advance
         for i in range(n_substeps):
             out[i] = adv(dt_s)
+        return out
+
+    def _free_lag_period(self, dt_s: float, n_substeps: int):
+        """The common case in closed form: enabled, no fault, and neither the slew limit nor
+        the output clamp can act this period. The lag step shrinks geometrically and the
+        torque moves monotonically from one in-window value to another, so if the first
+        step is within the slew limit every step is, and no step leaves the window; then
+        tau_k = cmd + (tau_0 - cmd) (1 - alpha)^k, which is what advance() computes."""
+        if self._state is not S.OPERATION_ENABLED or self._faults or self._powered_off:
+            return None
+        if dt_s != self._alpha_dt:
+            self._loop_step(self._torque_nm, dt_s)  # refreshes alpha and the slew step only
+        cmd, tau0 = self._command_nm, self._torque_nm
+        lo, hi = self._out_lo, self._out_hi
+        if abs(cmd - tau0) * self._alpha > self._slew_step or not (lo <= cmd <= hi and lo <= tau0 <= hi):
+            return None
+        decay = self._decay_powers
+        if decay.shape[0] != n_substeps or self._decay_dt != dt_s:
+            decay = self._decay_powers = (1.0 - self._alpha) ** np.arange(1, n_substeps + 1)
+            self._decay_dt = dt_s
+        out = cmd + (tau0 - cmd) * decay
+        self._torque_nm = float(out[-1])
         return out
 
     def set_encoder(self, position_counts: int) -> None:
@@ -429,6 +454,8 @@ class EmulatedDrive:
         self._alpha_dt = -1.0
         self._alpha = 1.0
         self._slew_step = 0.0
+        self._decay_powers = np.empty(0)  # (1 - alpha)^k, k = 1..n: the free lag over a period
+        self._decay_dt = -1.0
         self._zero_nm = 1e-3 * self._rated_torque_nm
         self._ready_at_s = 0.0
         self._load_defaults(communication_only=False)

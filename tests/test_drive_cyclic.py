@@ -82,6 +82,23 @@ def test_first_order_lag_and_slew_limit():
     np.testing.assert_allclose(torques, slew * 1e-3 * np.arange(1, 11))
 
 
+def test_period_closed_form_equals_substep_loop():
+    # advance_period takes a closed form when no limit can act; it must give what
+    # advance() gives step by step, in every regime (free lag, slew-limited, clamped).
+    for slew, target in ((1e9, 700), (30.0, 900), (1e9, 1500)):
+        runs = []
+        for per_period in (True, False):
+            h = DriveHarness(node_id=3, rated_torque_nm=1.0, max_torque_nm=1.2, torque_bandwidth_hz=300.0,
+                             torque_slew_nm_per_s=slew)
+            h.enable()
+            h.cycle(0x0F, target)
+            out = []
+            for _ in range(3):
+                out.extend(h.drive.advance_period(1e-4, 10) if per_period else [h.drive.advance(1e-4) for _ in range(10)])
+            runs.append(np.array(out))
+        np.testing.assert_allclose(runs[0], runs[1], rtol=1e-12, atol=1e-15)
+
+
 def test_clamp_by_max_torque_and_window_counted():
     h = DriveHarness(node_id=3, rated_torque_nm=1.0, max_torque_nm=2.0,
                      positive_torque_limit_nm=1.5, negative_torque_limit_nm=0.5)

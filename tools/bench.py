@@ -21,7 +21,6 @@ import math
 import os
 import platform
 import resource
-import sys
 import time
 from contextlib import contextmanager
 
@@ -30,7 +29,7 @@ import numpy as np
 import mechanism
 from protocol import busload
 
-from .scenario import SCENARIO_DIR, build, load_scenario, run_scenario, shipped_scenarios
+from .scenario import SCENARIO_DIR, build, load_scenario, open_lockstep_bus, run_scenario, shipped_scenarios
 
 DEMO_SCENARIO = "demo"  # what `hil demo` runs (scenarios/demo.toml)
 LOCKSTEP_SCENARIOS = ("demo", "arm2_baseline", "rrr3_circle")
@@ -275,10 +274,8 @@ def measure_bus_load(sc, window_s: float = 0.01) -> dict:
 
     Frames of the boot (NMT, SDO configuration) happen before simulated time starts
     and are counted apart; every other frame is stamped with the rig's time."""
-    import can
-
     rig, master, sv, buses = build(sc)
-    sniffer = can.Bus(interface="virtual", channel=buses[0].channel_id)
+    sniffer = open_lockstep_bus(buses[0].channel_id)
     meter = busload.BusLoadMeter(bitrate_bps=int(sc.bus["bitrate"]), window_s=window_s)
 
     def drain(t_s: float) -> None:

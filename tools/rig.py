@@ -19,7 +19,7 @@ import copy
 import math
 import random
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import can

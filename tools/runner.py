@@ -7,7 +7,7 @@ from pathlib import Path
 
 import can
 
-from .scenario import RunResult, Scenario, build, _run
+from .scenario import RunResult, Scenario, _run, build, open_lockstep_bus
 
 
 def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", plot: Path | None = None, show_progress: bool = True) -> RunResult:
@@ -21,7 +21,7 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", p
 
             recorder = RunRecorder(folder, sc.mechanism.joint_names, [l.name for l in sc.mechanism.lines], can_log=can_log)
             # A passive node on the same virtual channel sees every frame, both directions.
-            sniffer = can.Bus(interface="virtual", channel=buses[0].channel_id)
+            sniffer = open_lockstep_bus(buses[0].channel_id)
             buses = (*buses, sniffer)
             rig.on_cycle = lambda: _drain_into(sniffer, recorder, rig.t_s)
         progress = _progress_bar(sc) if show_progress else None

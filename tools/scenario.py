@@ -27,6 +27,7 @@ import numpy as np
 import mechanism
 from mechanism import DiagonalInertia, Mechanism, MechanismError, Planar2R
 from mechanism.files import read_toml
+from protocol import lockstep_bus
 from protocol.busload import check_load, cyclic_load_fraction
 from plant import SensorConfig
 from supervisor.control import Hold, Piecewise, Quintic, Sine
@@ -429,11 +430,16 @@ def build_supervisor(sc: Scenario, bus: can.BusABC, pump=None) -> tuple[CanopenM
     return master, sv
 
 
+def open_lockstep_bus(channel, **kwargs) -> can.BusABC:
+    """One node on the in-process bus of a lockstep run (python-can, zero-copy plugin)."""
+    return can.Bus(interface=lockstep_bus.INTERFACE_NAME, channel=channel, **kwargs)
+
+
 def build(sc: Scenario, channel: str | None = None):
     """Rig + master + supervisor on an embedded virtual bus (lockstep, one process)."""
     channel = channel or f"hil-{sc.name}-{next(_channel_counter)}-{time.monotonic_ns()}"
-    rig_bus = can.Bus(interface="virtual", channel=channel, bitrate=sc.bus["bitrate"])
-    sv_bus = can.Bus(interface="virtual", channel=channel, bitrate=sc.bus["bitrate"])
+    rig_bus = open_lockstep_bus(channel, bitrate=sc.bus["bitrate"])
+    sv_bus = open_lockstep_bus(channel, bitrate=sc.bus["bitrate"])
     rig = build_rig(sc, rig_bus)
     master, sv = build_supervisor(sc, sv_bus, pump=rig.pump)
     return rig, master, sv, (rig_bus, sv_bus)
