@@ -133,12 +133,28 @@ class ParallelTransmission:
         return self._ratio.copy()
 
     def phi(self, q: np.ndarray) -> np.ndarray:
-        return self._ratio * self.joint_coordinates(q)[list(self.actuated)]
+        return self.structure_and_phi(q)[1]
 
     def structure_matrix(self, q: np.ndarray) -> np.ndarray:
         """A(q) = (dh/dq)^T, 3 x k, so that tau = A xi."""
-        jac = self.joint_jacobian(q)[list(self.actuated)]
-        return (self._ratio[:, None] * jac).T
+        return self.structure_and_phi(q)[0]
+
+    def structure_and_phi(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(A(q), h(q)) in one compiled call (mechanism.compiled, shared with the plant
+        kernel); the same equations as :meth:`joint_coordinates` / :meth:`joint_jacobian`,
+        which stay the reference. Raises MechanismError out of reach, as they do."""
+        from . import compiled
+
+        args = self.__dict__.get("_kernel_args")
+        if args is None:
+            args = compiled.pack(self, self.n)
+            object.__setattr__(self, "_kernel_args", args)
+        q = np.array(q, dtype=np.float64)  # a fresh writable array: one numba specialization
+        a, h = np.empty((self.n, self.k)), np.empty(self.k)
+        if compiled.transmission_kernel(*args, q, a, h, np.empty(6), np.empty((6, 3))) != compiled.OK:
+            self.joint_coordinates(q)  # raises the reference's error, which names the limit
+            raise MechanismError(f"pose {q.tolist()} out of reach of the 3-{self.kind}")
+        return a, h
 
     # -- geometry ----------------------------------------------------------------
     @property

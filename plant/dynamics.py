@@ -242,12 +242,14 @@ class _FastStep:
     specialization of plant.kernel.integrate_period, and runs it on a PlantState."""
 
     def __init__(self, plant: Plant):
+        from mechanism import compiled
+
         from . import kernel  # imported here: numba's import is not free and only this path needs it
 
         self._integrate = kernel.integrate_period
         self.plant = plant
         mech = plant.mechanism
-        self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated = _pack_transmission(kernel, mech.transmission, plant.n)
+        self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated = compiled.pack(mech.transmission, plant.n)
         line = np.empty((kernel.LINE_ROWS, plant.k))
         line[kernel.ROW_HALF_GAP] = plant._half_gap
         line[kernel.ROW_STIFFNESS] = plant._stiffness
@@ -311,30 +313,6 @@ class _FastStep:
         state.contact_losses, state.contact_regains, state.mesh_reversals = losses, regains, reversals
         state.time_out_of_contact_s = out_s
         return state
-
-
-def _pack_transmission(kernel, tr, n: int):
-    """(trans_kind, A or a placeholder of A's shape, trans_params, ratio6, actuated) for the kernel."""
-    from mechanism.parallel import ParallelTransmission
-
-    if isinstance(tr, LinearTransmission):
-        a = np.array(tr.structure_matrix(np.zeros(n)), dtype=np.float64)  # own, writable copy (one specialization)
-        return kernel.TRANS_LINEAR, a, np.zeros(kernel.N_TRANS_PARAMS), np.zeros(6), np.zeros(a.shape[1], np.int64)
-    assert isinstance(tr, ParallelTransmission)
-    p = np.zeros(kernel.N_TRANS_PARAMS)
-    # The transmission's own derived constants (base points, branch angles, angle
-    # references, gear ratios), so the kernel cannot drift from them.
-    p[kernel.P_BASE_X:kernel.P_BASE_X + 3] = tr._base[:, 0]
-    p[kernel.P_BASE_Y:kernel.P_BASE_Y + 3] = tr._base[:, 1]
-    p[kernel.P_GAMMA:kernel.P_GAMMA + 3] = tr._gamma
-    p[kernel.P_REF:kernel.P_REF + 3] = tr._ref
-    p[kernel.P_ELBOW:kernel.P_ELBOW + 3] = tr._elbow
-    p[kernel.P_LINK1], p[kernel.P_LINK2] = tr.link1_m, tr.link2_m
-    p[kernel.P_PLATFORM_R] = tr.platform_radius_m
-    p[kernel.P_STROKE_LO], p[kernel.P_STROKE_HI] = tr.stroke_m
-    kind = kernel.TRANS_RRR if tr.kind == "RRR" else kernel.TRANS_RPR
-    a_shape = np.zeros((n, tr.k))  # only its shape is used: A(q) is computed in the kernel
-    return kind, a_shape, p, np.array(tr._ratio6, dtype=np.float64), np.array(tr.actuated, dtype=np.int64)
 
 
 def _inplace(array, dtype) -> np.ndarray:

@@ -27,14 +27,9 @@ import math
 import numpy as np
 from numba import njit
 
-# Transmission kinds (``trans_kind``) and the layout of ``trans_params`` for the parallel ones.
-TRANS_LINEAR = 0  # trans_params unused; ``a`` is the constant structure matrix
-TRANS_RRR = 1
-TRANS_RPR = 2
-# trans_params of a ParallelTransmission (branch i = 0, 1, 2):
-P_BASE_X, P_BASE_Y, P_GAMMA, P_REF, P_ELBOW = 0, 3, 6, 9, 12  # + i
-P_LINK1, P_LINK2, P_PLATFORM_R, P_STROKE_LO, P_STROKE_HI = 15, 16, 17, 18, 19
-N_TRANS_PARAMS = 20
+# Transmission kinds, trans_params layout and the A(q)/h(q) kernel: one implementation in
+# mechanism.compiled, shared with the supervisor's model.
+from mechanism.compiled import OK, OUT_OF_REACH, transmission_kernel
 
 # Body kinds (``body_kind``).
 BODY_DIAGONAL = 0  # body_params = the n joint inertias (kg m^2, or kg for platform translations)
@@ -45,11 +40,6 @@ PLANAR_2R_PARAMS = ("alpha_kgm2", "beta_kgm2", "delta_kgm2", "gravity_mps2", "m1
 (ROW_HALF_GAP, ROW_STIFFNESS, ROW_DAMPING, ROW_INV_ROTOR, ROW_VISCOUS, ROW_COULOMB, ROW_COULOMB_VEL) = range(7)
 LINE_ROWS = 7
 
-# Return status of integrate_period (the wrapper raises the reference's MechanismError).
-OK = 0
-OUT_OF_REACH = 1  # a 3-RRR pose with |cos q2| > 1, or a 3-RPR leg outside its stroke
-
-
 @njit(cache=True)
 def _sign(x):
     # np.sign semantics: 0 at 0 (a mesh exactly at delta = 0 has no flank).
@@ -58,71 +48,6 @@ def _sign(x):
     if x < 0.0:
         return -1.0
     return 0.0
-
-
-@njit(cache=True)
-def _wrap(angle):
-    # as mechanism.parallel._wrap: float % is floored in Python, numpy and numba alike
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-@njit(cache=True)
-def _transmission(trans_kind, a_const, tp, ratio6, actuated, q, a_out, h_out, theta, jac):
-    """A(q) into a_out (n x k) and h(q) into h_out (k); returns OK or OUT_OF_REACH.
-    theta (6) and jac (6 x 3) are scratch for the parallel joint coordinates and d theta / d q.
-
-    Parallel: mechanism.parallel.ParallelTransmission.joint_coordinates and
-    joint_jacobian, one branch at a time, in the reference's operation order."""
-    n, k = a_out.shape
-    if trans_kind == TRANS_LINEAR:
-        for i in range(k):
-            h = 0.0
-            for j in range(n):
-                a_out[j, i] = a_const[j, i]
-                h += a_const[j, i] * q[j]
-            h_out[i] = h
-        return OK
-    r = tp[P_PLATFORM_R]
-    l1, l2 = tp[P_LINK1], tp[P_LINK2]
-    for b in range(3):
-        ang = tp[P_GAMMA + b] + q[2]
-        off_x, off_y = r * math.cos(ang), r * math.sin(ang)
-        dx = q[0] + off_x - tp[P_BASE_X + b]
-        dy = q[1] + off_y - tp[P_BASE_Y + b]
-        r2 = dx * dx + dy * dy
-        lead = math.atan2(dy, dx)
-        ref = tp[P_REF + b]
-        if trans_kind == TRANS_RRR:
-            c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
-            if abs(c2) > 1.0:
-                return OUT_OF_REACH
-            q2 = tp[P_ELBOW + b] * math.acos(c2)
-            q1 = lead - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
-            q1 = ref + _wrap(q1 - ref)
-            theta[b], theta[3 + b] = q1, q2
-            c1, s1, c12, s12 = math.cos(q1), math.sin(q1), math.cos(q1 + q2), math.sin(q1 + q2)
-            det = l1 * l2 * math.sin(q2)
-            i00 = l2 * c12 / det
-            i01 = l2 * s12 / det
-            i10 = -(l1 * c1 + l2 * c12) / det
-            i11 = -(l1 * s1 + l2 * s12) / det
-        else:  # TRANS_RPR
-            rho = math.sqrt(r2)
-            if rho < tp[P_STROKE_LO] or rho > tp[P_STROKE_HI]:
-                return OUT_OF_REACH
-            theta[b], theta[3 + b] = ref + _wrap(lead - ref), rho
-            ux, uy = dx / rho, dy / rho
-            i00, i01, i10, i11 = -uy / rho, ux / rho, ux, uy
-        jac[b, 0], jac[b, 1] = i00, i01
-        jac[3 + b, 0], jac[3 + b, 1] = i10, i11
-        jac[b, 2] = -i00 * off_y + i01 * off_x
-        jac[3 + b, 2] = -i10 * off_y + i11 * off_x
-    for i in range(k):
-        joint = actuated[i]
-        h_out[i] = ratio6[joint] * theta[joint]
-        for j in range(n):
-            a_out[j, i] = ratio6[joint] * jac[joint, j]
-    return OK
 
 
 @njit(cache=True)
@@ -217,14 +142,14 @@ def integrate_period(trans_kind, a_const, trans_params, ratio6, actuated, line, 
     per_substep = xi_rows_nm.shape[0] > 1
     for s in range(n_substeps):
         row = s if per_substep else 0  # an index, not a row view: nothing allocated per sub-step
-        if _transmission(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
+        if transmission_kernel(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
             return t_s, OUT_OF_REACH
         _accelerations(a, h, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
         _advance(qd, qdd, half)
         _advance(phid, phidd, half)
         _advance(q, qd, dt_s)
         _advance(phi, phid, dt_s)
-        if _transmission(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
+        if transmission_kernel(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
             return t_s, OUT_OF_REACH
         _accelerations(a, h, line, body_kind, body_params, q, qd, phi, phid, xi_rows_nm, row, tau_ext_nm, qdd, phidd, f)
         _advance(qd, qdd, half)

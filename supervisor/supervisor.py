@@ -102,6 +102,7 @@ class Supervisor:
         self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 2
         self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
         self._pinv: dict[bytes, np.ndarray] = {}  # constant A: pseudo-inverse per line set
+        self._hat: dict[bytes, np.ndarray] = {}  # constant A: least-squares hat matrix per line set
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
         self.coulomb = model.array("coulomb_friction_nm")
@@ -229,6 +230,32 @@ class Supervisor:
             return None  # out of the model's reach: no estimate this cycle
         return q
 
+    def _leave_one_out_phi(self, live: np.ndarray) -> np.ndarray:
+        """For each live line, the motor angle (rad) that the *other* live lines predict
+        (NaN where they do not span the joints): from one least-squares fit of all live
+        lines, by the leave-one-out (PRESS) identity y_i - e_i / (1 - h_ii), instead of one
+        fit per line. Linearised at the current estimate, as one Gauss-Newton step from it
+        would be (exact for a constant A)."""
+        lines = np.flatnonzero(live)
+        target = self.phi - self._delta
+        if self._pose_dependent:
+            y = target[lines] - self.model.phi(self.q)[lines]
+            hat = None
+        else:
+            y = target[lines]
+            hat = self._hat.get(live.tobytes())
+        if hat is None:
+            j = self.model.structure_matrix(self.q)[:, lines].T  # d phi / d q of the live lines
+            hat = j @ np.linalg.pinv(j)
+            if not self._pose_dependent:
+                self._hat[live.tobytes()] = hat
+        leverage_left = 1.0 - np.diag(hat)
+        e = y - hat @ y
+        out = np.full(self.k, np.nan)
+        ok = leverage_left > 1e-9
+        out[lines[ok]] = self.phi[lines[ok]] - e[ok] / leverage_left[ok]
+        return out
+
     def conditioning(self, a: np.ndarray, lines: np.ndarray) -> float:
         """sigma_min / sigma_max of the healthy columns, rows made commensurate and
         columns normalised: how far the remaining lines are from losing a direction."""
@@ -262,13 +289,11 @@ class Supervisor:
             found.append(Detection(int(i), "torque_stuck", cycle, f"torque actual off the command by {err[i]:.4f} N m"))
         # Encoder frozen: counts still while the other lines say it moved.
         if self._started and live.sum() > self.n:
+            predicted_phi = self._leave_one_out_phi(live)
             for i in np.flatnonzero(live):
-                others = live.copy()
-                others[i] = False
-                q_others = self._estimate_q(others, self.q, steps=1)  # warm start: one step is enough
-                if q_others is None:
+                if np.isnan(predicted_phi[i]):
                     continue
-                predicted = (self.model.phi(q_others)[i] + self._delta[i]) * self.counts_per_rad[i]
+                predicted = predicted_phi[i] * self.counts_per_rad[i]
                 counts = self.master.links[self.nodes[i]].last_tpdo.position_actual_counts
                 if counts == self.prev_counts[i]:
                     if self.frozen_count[i] == 0:

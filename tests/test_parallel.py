@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import mechanism
+from mechanism import MechanismError
 from mechanism import parallel_paths as pp
 from mechanism.parallel import (
     BASE_ONLY,
@@ -117,6 +118,22 @@ def test_structure_matrix_matches_finite_differences_of_h(name):
             a = tr.structure_matrix(q)
             fd = np.array([(tr.phi(q + e) - tr.phi(q - e)) / (2 * h) for e in np.eye(3) * h])
             assert np.max(np.abs(a - fd)) <= 1e-6 * np.max(np.abs(a))
+
+
+@pytest.mark.parametrize("name", ["rrr3", "rpr3", "rrr3-base", "rpr3-second"])
+def test_compiled_kinematics_equal_the_numpy_reference(name):
+    # phi / structure_matrix run the compiled kernel shared with the plant; the numpy
+    # joint_coordinates / joint_jacobian are the reference.
+    tr = mechanism.load(name).transmission
+    act = list(tr.actuated)
+    rng = np.random.default_rng(3)
+    for path in PATHS.values():
+        for q in path.poses[::7] + rng.normal(scale=[2e-3, 2e-3, 5e-3], size=(len(path.poses[::7]), 3)):
+            a, h = tr.structure_and_phi(q)
+            np.testing.assert_allclose(h, tr.gear_ratios * tr.joint_coordinates(q)[act], rtol=1e-13, atol=1e-13)
+            np.testing.assert_allclose(a, (tr.gear_ratios[:, None] * tr.joint_jacobian(q)[act]).T, rtol=1e-12, atol=1e-12)
+    with pytest.raises(MechanismError, match="out of reach|outside"):
+        tr.phi(np.array([5.0, 5.0, 0.0]))
 
 
 @pytest.mark.parametrize("kind", KINDS)

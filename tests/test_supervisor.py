@@ -181,3 +181,32 @@ def test_a_machine_leaving_its_model_ends_the_run_as_failed_not_as_a_crash():
             b.shutdown()
     assert not result.passed
     assert "out of reach (injected)" in result.criteria["completed"]["value"]
+
+
+@pytest.mark.parametrize("name", ["arm2_baseline", "rrr3_circle"])
+def test_leave_one_out_prediction_equals_refitting_without_the_line(name):
+    # The encoder-frozen detector predicts each line's angle from the others with one fit
+    # (the PRESS identity); it must be what a fit without that line gives.
+    import numpy as np
+
+    from tools.scenario import SCENARIO_DIR, build
+
+    sc = load_scenario(SCENARIO_DIR / f"{name}.toml")
+    rig, master, sv, buses = build(sc)
+    try:
+        sv.boot()
+        for _ in range(int(0.8 / sc.period_s)):
+            master.send_sync()
+            master.collect()
+            sv.step()
+        live = sv.healthy.copy()
+        predicted = sv._leave_one_out_phi(live)
+        for i in range(sv.k):
+            others = live.copy()
+            others[i] = False
+            q_others = sv._estimate_q(others, sv.q, steps=1)
+            refit = sv.model.phi(q_others)[i] + sv._delta[i]
+            assert abs(predicted[i] - refit) * sv.counts_per_rad[i] < 1e-3  # well below one count
+    finally:
+        for b in buses:
+            b.shutdown()

@@ -1,0 +1,121 @@
+"""Compiled kinematics of the transmissions: h(q) and A(q) = (dh/dq)^T in one numba call.
+
+One implementation for both sides of the bus: the plant kernel (plant.kernel) calls
+``transmission_kernel`` at every force evaluation, and ``ParallelTransmission.phi`` /
+``structure_matrix`` call it for the supervisor (its Gauss-Newton joint estimate and
+A(q) every cycle). The numpy code in mechanism.parallel (``joint_coordinates``,
+``joint_jacobian``) stays the readable reference; tests check agreement.
+
+Why compiled: for 3-element arrays numpy spends ~20 us per A(q) on call overhead,
+and the supervisor of a parallel machine needs a dozen per cycle.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Transmission kinds (``trans_kind``) and the layout of ``trans_params`` for the parallel ones.
+TRANS_LINEAR = 0  # trans_params unused; ``a`` is the constant structure matrix
+TRANS_RRR = 1
+TRANS_RPR = 2
+# trans_params of a ParallelTransmission (branch i = 0, 1, 2):
+P_BASE_X, P_BASE_Y, P_GAMMA, P_REF, P_ELBOW = 0, 3, 6, 9, 12  # + i
+P_LINK1, P_LINK2, P_PLATFORM_R, P_STROKE_LO, P_STROKE_HI = 15, 16, 17, 18, 19
+N_TRANS_PARAMS = 20
+
+# Return status (callers raise the reference's MechanismError).
+OK = 0
+OUT_OF_REACH = 1  # a 3-RRR pose with |cos q2| > 1, or a 3-RPR leg outside its stroke
+
+
+@njit(cache=True)
+def _wrap(angle):
+    # as mechanism.parallel._wrap: float % is floored in Python, numpy and numba alike
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, q, a_out, h_out, theta, jac):
+    """A(q) into a_out (n x k) and h(q) into h_out (k); returns OK or OUT_OF_REACH.
+    theta (6) and jac (6 x 3) are scratch for the parallel joint coordinates and d theta / d q.
+
+    Parallel: mechanism.parallel.ParallelTransmission.joint_coordinates and
+    joint_jacobian, one branch at a time, in the reference's operation order."""
+    n, k = a_out.shape
+    if trans_kind == TRANS_LINEAR:
+        for i in range(k):
+            h = 0.0
+            for j in range(n):
+                a_out[j, i] = a_const[j, i]
+                h += a_const[j, i] * q[j]
+            h_out[i] = h
+        return OK
+    r = tp[P_PLATFORM_R]
+    l1, l2 = tp[P_LINK1], tp[P_LINK2]
+    for b in range(3):
+        ang = tp[P_GAMMA + b] + q[2]
+        off_x, off_y = r * math.cos(ang), r * math.sin(ang)
+        dx = q[0] + off_x - tp[P_BASE_X + b]
+        dy = q[1] + off_y - tp[P_BASE_Y + b]
+        r2 = dx * dx + dy * dy
+        lead = math.atan2(dy, dx)
+        ref = tp[P_REF + b]
+        if trans_kind == TRANS_RRR:
+            c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+            if abs(c2) > 1.0:
+                return OUT_OF_REACH
+            q2 = tp[P_ELBOW + b] * math.acos(c2)
+            q1 = lead - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
+            q1 = ref + _wrap(q1 - ref)
+            theta[b], theta[3 + b] = q1, q2
+            c1, s1, c12, s12 = math.cos(q1), math.sin(q1), math.cos(q1 + q2), math.sin(q1 + q2)
+            det = l1 * l2 * math.sin(q2)
+            i00 = l2 * c12 / det
+            i01 = l2 * s12 / det
+            i10 = -(l1 * c1 + l2 * c12) / det
+            i11 = -(l1 * s1 + l2 * s12) / det
+        else:  # TRANS_RPR
+            rho = math.sqrt(r2)
+            if rho < tp[P_STROKE_LO] or rho > tp[P_STROKE_HI]:
+                return OUT_OF_REACH
+            theta[b], theta[3 + b] = ref + _wrap(lead - ref), rho
+            ux, uy = dx / rho, dy / rho
+            i00, i01, i10, i11 = -uy / rho, ux / rho, ux, uy
+        jac[b, 0], jac[b, 1] = i00, i01
+        jac[3 + b, 0], jac[3 + b, 1] = i10, i11
+        jac[b, 2] = -i00 * off_y + i01 * off_x
+        jac[3 + b, 2] = -i10 * off_y + i11 * off_x
+    for i in range(k):
+        joint = actuated[i]
+        h_out[i] = ratio6[joint] * theta[joint]
+        for j in range(n):
+            a_out[j, i] = ratio6[joint] * jac[joint, j]
+    return OK
+
+
+def pack(tr, n: int):
+    """(trans_kind, A or a placeholder of A's shape, trans_params, ratio6, actuated): the
+    arguments of ``transmission_kernel`` for a LinearTransmission or ParallelTransmission."""
+    from .model import LinearTransmission
+    from .parallel import ParallelTransmission
+
+    if isinstance(tr, LinearTransmission):
+        a = np.array(tr.structure_matrix(np.zeros(n)), dtype=np.float64)  # own, writable copy (one specialization)
+        return TRANS_LINEAR, a, np.zeros(N_TRANS_PARAMS), np.zeros(6), np.zeros(a.shape[1], np.int64)
+    assert isinstance(tr, ParallelTransmission)
+    p = np.zeros(N_TRANS_PARAMS)
+    # The transmission's own derived constants (base points, branch angles, angle
+    # references, gear ratios), so the kernel cannot drift from them.
+    p[P_BASE_X:P_BASE_X + 3] = tr._base[:, 0]
+    p[P_BASE_Y:P_BASE_Y + 3] = tr._base[:, 1]
+    p[P_GAMMA:P_GAMMA + 3] = tr._gamma
+    p[P_REF:P_REF + 3] = tr._ref
+    p[P_ELBOW:P_ELBOW + 3] = tr._elbow
+    p[P_LINK1], p[P_LINK2] = tr.link1_m, tr.link2_m
+    p[P_PLATFORM_R] = tr.platform_radius_m
+    p[P_STROKE_LO], p[P_STROKE_HI] = tr.stroke_m
+    kind = TRANS_RRR if tr.kind == "RRR" else TRANS_RPR
+    a_shape = np.zeros((n, tr.k))  # only its shape is used: A(q) is computed in the kernel
+    return kind, a_shape, p, np.array(tr._ratio6, dtype=np.float64), np.array(tr.actuated, dtype=np.int64)
