@@ -187,8 +187,6 @@ def test_a_machine_leaving_its_model_ends_the_run_as_failed_not_as_a_crash():
 def test_leave_one_out_prediction_equals_refitting_without_the_line(name):
     # The encoder-frozen detector predicts each line's angle from the others with one fit
     # (the PRESS identity); it must be what a fit without that line gives.
-    import numpy as np
-
     from tools.scenario import SCENARIO_DIR, build
 
     sc = load_scenario(SCENARIO_DIR / f"{name}.toml")

@@ -327,26 +327,30 @@ def _rss_bytes() -> int:
 
 
 def bench_memory(quick: bool, long_s: float | None = None) -> dict:
-    """Resident memory during one long run, read at the short run's length and at the end.
+    """Resident memory during one long run (the issue's 10 simulated minutes by default),
+    sampled as it goes. A run that does not grow with its length has a flat second half:
+    ``growth_bytes_per_simulated_s`` is measured from the half-way point to the end, so
+    the allocator's warm-up (about 1 MB over the first minute) does not count as growth.
 
     Why RSS and not tracemalloc: tracemalloc reports ~200 B per plant-kernel call as
     growth that RSS does not show (flat over 3e5 calls; numba's runtime allocations
     are not traced consistently), and RSS also counts C allocations. No tracing
     also means no slowdown, so the long run can be long."""
-    short_s = 1.0 if quick else 10.0
-    long_s = long_s or (3.0 if quick else 60.0)
+    long_s = long_s or (3.0 if quick else 600.0)
+    half_s = 0.5 * long_s
     sc = dataclasses.replace(_scenario("arm2_baseline"), duration_s=long_s)  # periodic sine: runs as long as asked
     samples: list[tuple[float, int]] = []
     run_scenario(sc, progress=lambda fraction: samples.append((fraction * long_s, _rss_bytes())))
     samples.append((long_s, _rss_bytes()))
-    at_short = next(rss for t, rss in samples if t >= short_s)
+    at_half = next(rss for t, rss in samples if t >= half_s)
     at_end = samples[-1][1]
-    per_s = (at_end - at_short) / (long_s - short_s)
+    per_s = (at_end - at_half) / (long_s - half_s)
     return {
         "scenario": sc.name,
-        "short_run_s": short_s,
+        "short_run_s": half_s,
         "long_run_s": long_s,
-        "rss_at_short_bytes": at_short,
+        "rss_at_start_bytes": samples[0][1],
+        "rss_at_short_bytes": at_half,
         "rss_at_long_bytes": at_end,
         "rss_max_during_run_bytes": max(rss for _, rss in samples),
         "growth_bytes_per_simulated_s": round(per_s, 1),
@@ -381,6 +385,9 @@ def bench_campaign(quick: bool) -> dict:
     for name in CAMPAIGN_SCENARIOS:
         path = SCENARIO_DIR / f"{name}.toml"
         variants.append(path if duration is None else _short_variant(path, duration))
+    # Each run twice: with 8 runs on 2 workers, the last run's tail (one worker idle)
+    # weighs half what it does with 4.
+    variants = variants * 2
     one = campaign_throughput(variants, 1)
     two = campaign_throughput(variants, 2)
     return {"runs": len(variants), "runs_per_s_1_worker": round(one, 3), "runs_per_s_2_workers": round(two, 3),

@@ -10,7 +10,7 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print every number as JSON (with date and machine)")
     p.add_argument("--quick", action="store_true", help="short runs (about a minute): for CI, not for the README table")
     p.add_argument("--memory-long-s", type=float, metavar="S", default=None,
-                   help="simulated length of the long memory run (default 30 s, --quick 1.5 s; the issue asks 600)")
+                   help="simulated length of the long memory run (default 600 s as the issue asks, --quick 3 s)")
     p.set_defaults(func=run)
 
 
