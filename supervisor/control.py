@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol, Sequence
 
 import numpy as np
@@ -35,11 +36,15 @@ class Sine:
     phase_rad: tuple[float, ...] | None = None
     ramp_s: float = 0.5
 
-    def sample(self, t_s: float):
+    @cached_property
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """offset, amplitude, angular frequency (rad/s), phase: built once, not per cycle."""
         off = np.array(self.offset_rad, float)
-        amp = np.array(self.amplitude_rad, float)
-        w = 2 * math.pi * np.array(self.frequency_hz, float)
         ph = np.zeros_like(off) if self.phase_rad is None else np.array(self.phase_rad, float)
+        return off, np.array(self.amplitude_rad, float), 2 * math.pi * np.array(self.frequency_hz, float), ph
+
+    def sample(self, t_s: float):
+        off, amp, w, ph = self._arrays
         # Smooth amplitude envelope e(t) (quintic step), and its derivatives.
         e, de, dde = _quintic_step(t_s, 0.0, self.ramp_s)
         s, c = np.sin(w * t_s + ph), np.cos(w * t_s + ph)

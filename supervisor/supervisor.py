@@ -102,6 +102,7 @@ class Supervisor:
         self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 2
         self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
         self._pinv: dict[bytes, np.ndarray] = {}  # constant A: pseudo-inverse per line set
+        self._torque_quantum_nm: np.ndarray | None = None
         self._hat: dict[bytes, np.ndarray] = {}  # constant A: least-squares hat matrix per line set
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
@@ -282,7 +283,9 @@ class Supervisor:
         live = self.healthy & fresh & (not gap)
         # Torque stuck: the drive's own torque actual departs from the lagged command.
         err = np.minimum(np.abs(self.torque_actual - expected), np.abs(self.torque_actual - expected_before))
-        quantum = np.array([self.master.links[nid].rated_torque_nm for nid in self.nodes]) / 1000.0
+        quantum = self._torque_quantum_nm
+        if quantum is None:  # one TPDO count (per mille of rated torque), known after boot
+            quantum = self._torque_quantum_nm = np.array([self.master.links[nid].rated_torque_nm for nid in self.nodes]) / 1000.0
         limit = fd.torque_stuck_quanta * quantum + fd.torque_stuck_step_fraction * np.abs(self.lag.applied - expected_before)
         self.stuck_count = np.where(live & (err > limit), self.stuck_count + 1, np.where(live, 0, self.stuck_count))
         for i in np.flatnonzero(self.stuck_count >= fd.torque_stuck_cycles):
