@@ -31,6 +31,7 @@ from __future__ import annotations
 import array
 import collections
 import dataclasses
+import gc
 import json
 import os
 import subprocess
@@ -89,6 +90,24 @@ def set_rt_priority(priority: int, pid: int = 0) -> str | None:
     return None
 
 
+def tune_for_realtime() -> None:
+    """Two things a real-time loop in CPython needs, done once the process is set up:
+    ``gc.freeze()`` moves every object alive now (modules, model, boot state) out of the
+    cyclic collector's sight, so its full collections stop scanning them (a multi-ms
+    pause inside some cycle otherwise); and on Linux a 1 us timer slack, so ``sleep()``
+    until the next SYNC wakes on time instead of up to 50 us late (the default slack of
+    a SCHED_OTHER thread). The caller unfreezes at the end of its loop."""
+    gc.collect()
+    gc.freeze()
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, ns
+        except (OSError, AttributeError):  # pragma: no cover - not a glibc/musl Linux
+            pass
+
+
 def _is_nmt_stop_all(msg: can.Message) -> bool:
     return msg.arbitration_id == cia301.COB_NMT and len(msg.data) == 2 and msg.data[0] == cia301.NmtCommand.STOP and msg.data[1] == 0
 
@@ -123,6 +142,8 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
 
     rig.on_cycle = on_cycle
     rig.warm_up()
+    if timing == "realtime":
+        tune_for_realtime()
     period_work = array.array("d")  # wall time the rig spends on each SYNC
     reason = None
     last_sync = None
@@ -146,6 +167,8 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
             rig.handle(msg)
             if _is_nmt_stop_all(msg):
                 reason = "NMT stop"
+    if timing == "realtime":
+        gc.unfreeze()
     work = _percentiles_us(period_work)
     return {
         "scenario": sc.name,
@@ -187,6 +210,8 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
     overruns = skipped = 0
     time.sleep(JOIN_SETTLE_S)
     sv.boot()
+    if realtime:
+        tune_for_realtime()
     wall0 = time.perf_counter()
     t_sync = wall0
 
@@ -244,6 +269,8 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         sv.request_safe_stop("interrupted")
         for _ in range(int(sv.config.brake_s / sc.period_s) + 2):
             one_cycle(record=False)
+    if realtime:
+        gc.unfreeze()
     # End of the run: every drive quick-stopped at the next SYNC, then NMT stop (the rig ends).
     master.send_targets([(nid, CW_QUICK_STOP, 0.0) for nid in sv.nodes])
     master.send_sync()
