@@ -105,6 +105,9 @@ class Rig:
         return None
 
     def _send(self, msg: can.Message) -> None:
+        if not self.config.bus_faults:
+            self._emit(msg)
+            return
         if self._active("loss_burst") is not None:
             self.dropped_frames += 1
             return
@@ -134,7 +137,7 @@ class Rig:
             self.bus.send(m)
 
     def handle(self, msg: can.Message) -> None:
-        lost = self._active("loss_burst") is not None
+        lost = bool(self.config.bus_faults) and self._active("loss_burst") is not None
         if lost:
             self.dropped_frames += 1
         if msg.arbitration_id == cia301.COB_SYNC and not msg.is_extended_id:
