@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from fractions import Fraction
+from functools import cached_property
 from typing import Protocol, Sequence
 
 import numpy as np
@@ -298,8 +299,7 @@ class Mechanism:
     def reflected_mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """Rigid-limit inertia M(q) + A J_m A^T (rotor inertias seen at the joints)."""
         a = self.structure_matrix(q)
-        jm = np.array([line.rotor_inertia_kgm2 for line in self.lines])
-        return self.mass_matrix(q) + (a * jm) @ a.T
+        return self.mass_matrix(q) + (a * self._rotor_inertias) @ a.T
 
     def reflected_bias_nm(self, q: np.ndarray, qd: np.ndarray, step: float = 1e-6) -> np.ndarray:
         """Rigid-limit bias of :meth:`reflected_mass_matrix`: body bias plus the Coriolis
@@ -311,7 +311,7 @@ class Mechanism:
         bias = self.bias_nm(q, qd)
         if isinstance(self.transmission, LinearTransmission):
             return bias
-        jm = self.array("rotor_inertia_kgm2")
+        jm = self._rotor_inertias
         c = np.zeros(self.n)
         for j in range(self.n):
             dq = np.zeros(self.n)
@@ -321,6 +321,11 @@ class Mechanism:
             c += qd[j] * (d_mr @ qd)
             c[j] -= 0.5 * qd @ d_mr @ qd
         return bias + c
+
+    @cached_property
+    def _rotor_inertias(self) -> np.ndarray:
+        """J_m per line (kg m^2), built once: the reflected inertia needs it every cycle."""
+        return self.array("rotor_inertia_kgm2")
 
     def array(self, field_name: str) -> np.ndarray:
         """Per-line parameter as an array, e.g. ``mech.array('clearance_rad')``."""
