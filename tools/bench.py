@@ -364,12 +364,16 @@ def bench_realtime(quick: bool) -> dict:
     from .crossprocess import realtime_crossprocess
 
     r = realtime_crossprocess(REALTIME_SECONDS[quick])
-    cycle = r["cycle_time_us"]
+    # The issue's "p99 cycle time <= 300 us of compute + I/O": the supervisor's own work in
+    # a cycle (SYNC out, step, RPDOs out), not the drives' answer time it waits through;
+    # the full SYNC -> RPDO cycle is reported beside it (cycle_time_us) and bounded by the
+    # deadline-miss count.
+    busy = r["compute_io_time_us"]
     miss_fraction = r["deadline_miss_fraction"]
     return {
         **r,
         "target_p99_cycle_us": 300.0,
-        "target_p99_met": cycle["p99_us"] is not None and cycle["p99_us"] <= 300.0,
+        "target_p99_met": busy["p99_us"] is not None and busy["p99_us"] <= 300.0,
         "target_miss_fraction": 0.005,
         "miss_fraction": round(miss_fraction, 5),
         "target_misses_met": miss_fraction < 0.005,
@@ -385,9 +389,9 @@ def bench_campaign(quick: bool) -> dict:
     for name in CAMPAIGN_SCENARIOS:
         path = SCENARIO_DIR / f"{name}.toml"
         variants.append(path if duration is None else _short_variant(path, duration))
-    # Each run twice: with 8 runs on 2 workers, the last run's tail (one worker idle)
-    # weighs half what it does with 4.
-    variants = variants * 2
+    # Full: each run twice; with 8 runs on 2 workers the last run's tail (one worker
+    # idle) weighs half what it does with 4.
+    variants = variants * (1 if quick else 2)
     one = campaign_throughput(variants, 1)
     two = campaign_throughput(variants, 2)
     return {"runs": len(variants), "runs_per_s_1_worker": round(one, 3), "runs_per_s_2_workers": round(two, 3),
@@ -481,7 +485,8 @@ def summary_text(report: dict) -> str:
     rt = s["realtime_cross_process"]
     lines.append(f"3 real time across processes ({rt['scenario']}, {rt['seconds']:g} s at {1 / rt['period_s']:g} Hz): "
                  f"{rt['achieved_rate_hz']} Hz achieved, cycle p50 / p99 / max {rt['cycle_time_us']['p50_us']} / "
-                 f"{rt['cycle_time_us']['p99_us']} / {rt['cycle_time_us']['max_us']} us, misses {100 * rt['miss_fraction']:.2f} % "
+                 f"{rt['cycle_time_us']['p99_us']} / {rt['cycle_time_us']['max_us']} us, compute + I/O p50 / p99 "
+                 f"{rt['compute_io_time_us']['p50_us']} / {rt['compute_io_time_us']['p99_us']} us, misses {100 * rt['miss_fraction']:.2f} % "
                  f"(targets p99 <= 300 us: {'met' if rt['target_p99_met'] else 'NOT met'}, < 0.5 %: {'met' if rt['target_misses_met'] else 'NOT met'})")
     lines.append("4 bus load (worst-case stuffing)   mean     peak/10ms  frames/cycle  status")
     for name, r in s["bus_load"].items():

@@ -207,6 +207,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
     q_ref, q_est = array.array("d"), array.array("d")
     mode_changes: list[list] = []
     cycle_time, tpdo_wait, late_tpdos = array.array("d"), array.array("d"), 0
+    busy_time = array.array("d")  # this side's compute + bus I/O of a cycle, without the waits
     overruns = skipped = 0
     time.sleep(JOIN_SETTLE_S)
     sv.boot()
@@ -225,6 +226,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
                 skipped += int((now - t_sync) / period)
                 t_sync = now
         start = t_sync if realtime else time.perf_counter()
+        woke = time.perf_counter()
         if realtime:
             # Synchronous window (CiA 301 0x1007): a TPDO that came after its cycle's collect
             # deadline is dispatched now, under its own (old) cycle, so that it is not taken
@@ -232,6 +234,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
             master.drain()
         sent = time.perf_counter()
         master.send_sync()
+        synced = time.perf_counter()
         healthy = [nid for nid, ok in zip(sv.nodes, sv.healthy) if ok]
         if realtime:
             all_in = master.wait_for_tpdos(healthy, t_sync + collect_fraction * period - time.perf_counter())
@@ -240,10 +243,12 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
             all_in = master.wait_for_tpdos(healthy, tpdo_timeout_s)
         if not all_in:
             late_tpdos += 1
-        tpdo_wait.append(time.perf_counter() - sent)
+        collected = time.perf_counter()
+        tpdo_wait.append(collected - sent)
         sv.step()
         end = time.perf_counter()
         cycle_time.append(end - start)
+        busy_time.append((synced - woke) + (end - collected))
         if realtime:
             t_sync += period
             if end > t_sync:
@@ -284,6 +289,8 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         "achieved_rate_hz": round(recorded / wall, 1) if wall > 0 else None,
         "cycle_time": _percentiles_us(cycle_time[:recorded]),
         "compute_time": _percentiles_us(sv.compute_times.samples()[:recorded]),
+        # drain + SYNC out, then step + RPDOs out: what this side spends, not the drives' answer
+        "compute_io_time": _percentiles_us(busy_time[:recorded]),
         "tpdo_wait": _percentiles_us(tpdo_wait[:recorded]),  # SYNC sent -> the cycle's TPDOs in (or the deadline)
         "late_tpdo_cycles": late_tpdos,
         "overruns": overruns if realtime else 0,
@@ -432,6 +439,7 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
         "achieved_rate_hz": t["achieved_rate_hz"],
         "cycle_time_us": t["cycle_time"],
         "compute_time_us": t["compute_time"],
+        "compute_io_time_us": t["compute_io_time"],
         "tpdo_wait_us": t["tpdo_wait"],
         "overruns": t["overruns"],
         "skipped_slots": t["skipped_slots"],
