@@ -662,19 +662,21 @@ class TorqueAllocator:
             raise ValueError(f"sense: values must be +1, -1 or 0, got {s}")
         return s
 
-    def _static_box(self, sense):
-        """(lo, hi, ref, sense) lists of sign + torque limit (cached per sense)."""
+    def _static_box(self, sense, preload=None):
+        """(lo, hi, ref, sense) lists of sign + torque limit (cached per sense; a
+        per-call ``preload`` (k,) is not cached)."""
         key = None if sense is None else tuple(sense.tolist())
-        hit = self._static_cache.get(key)
+        hit = self._static_cache.get(key) if preload is None else None
         if hit is not None:
             return hit
         s = self.sense if sense is None else sense
-        mx, p = self.max_torque, self.preload
+        mx = self.max_torque
+        p = self.preload if preload is None else np.minimum(np.maximum(preload, self.preload), mx)
         lo = np.where(s > 0, p, -mx)
         hi = np.where(s < 0, -p, mx)
         ref = s * p + 0.0      # preload point = min-norm point of the box (no -0.0)
         entry = (lo.tolist(), hi.tolist(), ref.tolist(), s.tolist())
-        if len(self._static_cache) < 64:
+        if preload is None and len(self._static_cache) < 64:
             self._static_cache[key] = entry
         return entry
 
@@ -683,10 +685,10 @@ class TorqueAllocator:
         s = None if sense is None else self._check_sense(sense)
         return np.array(self._static_box(s)[2])
 
-    def box(self, xi_prev=None, healthy=None, sense=None):
+    def box(self, xi_prev=None, healthy=None, sense=None, preload_nm=None):
         """Merged per-drive bounds ``(lo, hi)`` used by :meth:`solve`."""
         cyc = _Cycle()
-        self._merge_bounds(cyc, healthy, xi_prev, None, sense)
+        self._merge_bounds(cyc, healthy, xi_prev, None, sense, preload_nm)
         return np.array(cyc.lo), np.array(cyc.hi)
 
     def _check_healthy(self, healthy):
@@ -701,7 +703,7 @@ class TorqueAllocator:
             h = h.astype(bool)
         return None if h.all() else h.tolist()
 
-    def _setup(self, tau, A, healthy, xi_prev, xi_ref, sense):
+    def _setup(self, tau, A, healthy, xi_prev, xi_ref, sense, preload_nm=None):
         """Validate the per-cycle inputs and merge every bound into [lo, hi]."""
         n, k = self.n, self.k
         tau = np.asarray(tau, dtype=float)
@@ -718,14 +720,15 @@ class TorqueAllocator:
         cyc.A = A
         cyc.rows = rows
         cyc.key = A.tobytes()
-        self._merge_bounds(cyc, healthy, xi_prev, xi_ref, sense)
+        self._merge_bounds(cyc, healthy, xi_prev, xi_ref, sense, preload_nm)
         return cyc
 
-    def _merge_bounds(self, cyc, healthy, xi_prev, xi_ref, sense):
+    def _merge_bounds(self, cyc, healthy, xi_prev, xi_ref, sense, preload_nm=None):
         """Fill ``cyc`` with the box of sign/preload, limits, rate, failures."""
         k = self.k
+        preload = None if preload_nm is None else _vector(preload_nm, k, "preload_nm")
         slo, shi, sref, s = self._static_box(None if sense is None
-                                             else self._check_sense(sense))
+                                             else self._check_sense(sense), preload)
         h = self._check_healthy(healthy)
         cyc.sense = s
         cyc.healthy = h
@@ -773,11 +776,13 @@ class TorqueAllocator:
 
     # ------------------------------------------------------------------ solve
     def solve(self, tau_des, A, healthy=None, xi_prev=None, xi_ref=None, sense=None,
-              method="auto"):
-        """Allocate the joint torque ``tau_des`` (n,) with structure matrix ``A``."""
+              method="auto", preload_nm=None):
+        """Allocate the joint torque ``tau_des`` (n,) with structure matrix ``A``.
+        ``preload_nm`` (k,): this cycle's preload margins, raised above the constructor's
+        (never below), e.g. to keep the *mesh* torque loaded while a rotor accelerates."""
         if method != "auto" and method != "active_set":
             raise ValueError(f"method: expected 'auto' or 'active_set', got {method!r}")
-        cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense)
+        cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense, preload_nm)
         n = self.n
         t = cyc.t
         big = _absmax(t)
@@ -1057,11 +1062,11 @@ class TorqueAllocator:
         return self._ref_model[2], self._ref_model[3]
 
     def solve_reference(self, tau_des, A, healthy=None, xi_prev=None, xi_ref=None,
-                        sense=None, solver="CLARABEL", **solver_opts):
+                        sense=None, solver="CLARABEL", preload_nm=None, **solver_opts):
         """Same problem solved with the cvxpy model (hard first, then 2 stages)."""
         import cvxpy as cp
 
-        cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense)
+        cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense, preload_nm)
         n = self.n
         A = np.array(cyc.rows)
         tau = np.array(cyc.t)
@@ -1074,8 +1079,8 @@ class TorqueAllocator:
         if self._ref_model is None:
             self._build_reference()
         xi, P, main, resid = self._ref_model
-        ref = np.array(self._static_box(None if sense is None else
-                                        self._check_sense(sense))[2]) \
+        ref = np.array(self._static_box(None if sense is None else self._check_sense(sense),
+                                        None if preload_nm is None else _vector(preload_nm, self.k, "preload_nm"))[2]) \
             if xi_ref is None else np.asarray(xi_ref, float)
         if cyc.healthy is not None:
             ref = np.where(cyc.healthy, ref, 0.0)

@@ -10,6 +10,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from mechanism import parallel_paths
+
 
 class Trajectory(Protocol):
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
@@ -78,6 +80,35 @@ class Quintic:
 
 
 @dataclass(frozen=True)
+class CuttingPath:
+    """One pass along one of Mao's cutting paths (``mechanism.parallel_paths``: circle,
+    spiral, arc, arc-full), platform orientation fixed. The path parameter is a quintic
+    step s(t) from 0 to 1 over ``duration_s`` starting at ``start_s``, so the platform
+    starts and stops with zero velocity and acceleration (the printed paths are
+    parametrised at constant angular rate, which would start with a velocity jump)."""
+
+    path: str
+    duration_s: float
+    start_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.path not in parallel_paths.ALL_PATHS:
+            raise ValueError(f"path = {self.path!r}: expected one of {', '.join(parallel_paths.ALL_PATHS)}")
+
+    def sample(self, t_s: float):
+        s, ds, dds = _quintic_step(t_s, self.start_s, self.duration_s)
+        p = parallel_paths.point(self.path, s)
+        return p.pose, p.dpose_ds * ds, p.d2pose_ds2 * ds * ds + p.dpose_ds * dds
+
+    def process_wrench(self, t_s: float, force_n: float) -> np.ndarray:
+        """Generalized force (f_x N, f_y N, m_z N m about the platform centre) the drives
+        must produce against a cutting force of ``force_n`` tangent to the path at the
+        planned point s(t) (Mao eq. (3-1), (3-3), (3-4); 100 N there)."""
+        s = _quintic_step(t_s, self.start_s, self.duration_s)[0]
+        return parallel_paths.point(self.path, s).tau * (force_n / parallel_paths.CUT_FORCE_N)
+
+
+@dataclass(frozen=True)
 class Piecewise:
     """Segments (start time, trajectory), each used from its start until the next one."""
 
@@ -106,6 +137,7 @@ class JointTracker:
         self.period_s = period_s
         self.integral_limit = integral_limit_rad_s
         self.integral = np.zeros_like(self.kp)  # int (q_ref - q) dt, rad s
+        self.accel = np.zeros_like(self.kp)
 
     def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0, m=None, bias=None) -> np.ndarray:
         """``gain_scale`` s scales the loop to kp s^2, kd s, ki s^3 (same shape, s x bandwidth).
@@ -114,6 +146,7 @@ class JointTracker:
         if self.ki.any():
             self.integral = np.clip(self.integral + e * self.period_s, -self.integral_limit, self.integral_limit)
         accel = qdd_ref + (gain_scale**2 * self.kp) * e + (gain_scale * self.kd) * (qd_ref - qd) + (gain_scale**3 * self.ki) * self.integral
+        self.accel = accel  # the commanded joint acceleration (the supervisor needs the rotors' share of it)
         m = self.model.reflected_mass_matrix(q) if m is None else m
         bias = self.model.reflected_bias_nm(q, qd) if bias is None else bias
         return m @ accel + bias

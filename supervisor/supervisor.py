@@ -50,6 +50,12 @@ class SupervisorConfig:
     brake_s: float = 0.3  # safe stop: brake with what is left before quick-stopping all
     degraded_gain_scale: float = 0.3  # softer tracking through bidirectional meshes with backlash
     fdir: FdirConfig = field(default_factory=FdirConfig)
+    # Feedforward of a *known* process load (a machining controller knows its planned
+    # cutting force): t_s (supervisor clock) -> the generalized wrench the drives must
+    # add to hold it (the negative of the load acting on the machine). It enters the
+    # allocated wrench, so the sign-constrained allocation accounts for it, and the
+    # momentum observer's balance. None (default): loads are unknown disturbances.
+    planned_load: Callable[[float], np.ndarray] | None = None
 
 
 class CycleTimes:
@@ -105,6 +111,7 @@ class Supervisor:
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
         self.coulomb = model.array("coulomb_friction_nm")
+        self.rotor_inertia = model.array("rotor_inertia_kgm2")
         self.allocator = TorqueAllocator(
             n=self.n, k=self.k, sense=self.sense, preload_nm=config.preload_margin_nm, max_torque_nm=self.max_torque,
             period_s=config.period_s,
@@ -192,12 +199,24 @@ class Supervisor:
                 self.device_faults.setdefault(i, f"statusword 0x{tp.statusword:04X} ({state.value})")
         return fresh
 
+    def _motor_friction_nm(self, phid: np.ndarray) -> np.ndarray:
+        """The model's motor friction at motor speeds phid (Coulomb smoothed over 0.05 rad/s)."""
+        return self.viscous * phid + self.coulomb * np.tanh(phid / 0.05)
+
     def _mesh_torque_estimate(self, a: np.ndarray) -> np.ndarray:
         """Torque each healthy line hands to its mesh: reported motor torque less the
-        model's motor friction (Coulomb smoothed over 0.05 rad/s)."""
+        model's motor friction."""
+        return np.where(self.healthy, self.torque_actual - self._motor_friction_nm(a.T @ self.qd), 0.0)
+
+    def _rotor_share_nm(self, a: np.ndarray, accel: np.ndarray, q_ref: np.ndarray, qd_ref: np.ndarray, step: float = 1e-6) -> np.ndarray:
+        """Torque each motor spends on its own rotor (inertia + friction) for the joint
+        acceleration ``accel``: xi = mesh torque + this. With a pose-dependent A the
+        rotors accelerate hard near a stretched leg (phi'' = A^T q'' + (dA/dt)^T q'),
+        and a sign kept on xi alone would let the mesh torque reverse there."""
         phid = a.T @ self.qd
-        friction = self.viscous * phid + self.coulomb * np.tanh(phid / 0.05)
-        return np.where(self.healthy, self.torque_actual - friction, 0.0)
+        a_p, a_m = self.model.structure_matrix(q_ref + step * qd_ref), self.model.structure_matrix(q_ref - step * qd_ref)
+        phidd = a.T @ accel + ((a_p - a_m).T @ qd_ref) / (2.0 * step)  # (dA/dt)^T q' on the planned motion
+        return self.rotor_inertia * phidd + self._motor_friction_nm(phid)
 
     def _deflection_estimate(self) -> np.ndarray:
         """Expected mesh deflection from the reported torque (static mesh model)."""
@@ -416,7 +435,8 @@ class Supervisor:
         a = self._a = self.model.structure_matrix(self.q)
         m = self._m = self.model.reflected_mass_matrix(self.q)
         self._bias = self.model.reflected_bias_nm(self.q, self.qd)
-        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a), self._bias)
+        planned = np.zeros(self.n) if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
+        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, self._bias)
         for det in self._detect_torque_loss(r):
             if self.mode != SAFE_STOP:
                 self._fail(det)
@@ -440,15 +460,27 @@ class Supervisor:
                 q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
                 self.q_ref = q_ref
                 scale = 1.0 if self.mode == REDUNDANT else cfg.degraded_gain_scale
-                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=self._bias)
-                xi = self._allocate(self.tau, a)
+                bias = self._bias
+                if self._pose_dependent:
+                    # The rotors' Coriolis terms through A(q) grow like 1/sin^3 of a leg's
+                    # elbow angle near a stretched leg and flip sign as it passes: evaluated
+                    # at the filtered (lagging) velocity estimate they push the wrong way.
+                    # The planned motion gives them without that lag.
+                    bias = self.model.reflected_bias_nm(q_ref, qd_ref)
+                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=bias) + planned
+                preload = None
+                if self._pose_dependent:
+                    # Keep the mesh torque xi - rotor share on the preload side, not only xi.
+                    rotor = self._rotor_share_nm(a, self.tracker.accel, q_ref, qd_ref)
+                    preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
+                xi = self._allocate(self.tau, a, preload)
         self._verify(xi)
         self.xi_cmd = xi
         self.lag.command(np.where(self.healthy, xi, 0.0))
         self.master.send_targets([(nid, int(controlwords[i]), float(xi[i])) for i, nid in enumerate(self.nodes)])
         self.compute_times.add(time.perf_counter() - t0)
 
-    def _allocate(self, tau: np.ndarray, a: np.ndarray) -> np.ndarray:
+    def _allocate(self, tau: np.ndarray, a: np.ndarray, preload_nm: np.ndarray | None = None) -> np.ndarray:
         if self._pose_dependent and self._started:
             c = self.conditioning(a, self.healthy)
             if c < self.config.fdir.min_conditioning:
@@ -458,7 +490,7 @@ class Supervisor:
         # Lines opened only because the spare set could not hold a demand keep preferring
         # their preload sense: the sign-constrained solve is tried first every cycle.
         sense = np.where(self.bidirectional & ~self._relaxed, 0, self.sense)
-        res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense)
+        res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
         if res.status == STATUS_SATURATED and self.mode == DEGRADED and self.healthy.sum() > self.n:
             # Still redundant, but the remaining unidirectional lines cannot produce this
             # demand: let them reverse (backlash shows) rather than lose the trajectory.
@@ -468,7 +500,7 @@ class Supervisor:
                 self._relax_preload(relaxed)
                 res, sense = relaxed, zero
         self.last_allocation = res
-        self.bounds = self.allocator.box(healthy=self.healthy, sense=sense)
+        self.bounds = self.allocator.box(healthy=self.healthy, sense=sense, preload_nm=preload_nm)
         if res.status == STATUS_NOT_ALLOCATABLE:
             self._enter_safe_stop(None, "not allocatable: " + f"sigma_min/sigma_max = {res.sigma_min_ratio:.2e}")
             return self._safe_stop_torque(a)

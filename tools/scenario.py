@@ -26,10 +26,11 @@ import numpy as np
 
 import mechanism
 from mechanism import DiagonalInertia, Mechanism, MechanismError, Planar2R
+from mechanism import parallel_paths
 from mechanism.files import read_toml
 from protocol.busload import check_load, cyclic_load_fraction
 from plant import SensorConfig
-from supervisor.control import Hold, Piecewise, Quintic, Sine
+from supervisor.control import CuttingPath, Hold, Piecewise, Quintic, Sine
 from supervisor.fdir import FdirConfig
 from supervisor.master import CanopenMaster, MasterConfig
 from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, Supervisor, SupervisorConfig
@@ -220,6 +221,8 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     ki = control.get("ki_per_s3", None, _vector(n), f"{n} numbers (1/s^3)")
     preload = control.get("preload_margin_nm", 0.02, _nonneg, "a torque margin in N m >= 0")
     q0 = control.get("q0_rad", None, _vector(n), f"{n} joint angles (rad)")
+    if q0 is None and isinstance(traj, CuttingPath):
+        q0 = tuple(float(v) for v in traj.sample(0.0)[0])  # a platform path starts where it is homed
     control.finish()
 
     load = top.table("load")
@@ -301,9 +304,20 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
 
 
 def _trajectory(t: _Table, n: int):
-    kind = t.get("kind", "hold", lambda v: v if v in ("hold", "sine", "quintic", "piecewise") else None, '"hold", "sine", "quintic" or "piecewise"')
+    kind = t.get("kind", "hold", lambda v: v if v in ("hold", "sine", "quintic", "path", "piecewise") else None, '"hold", "sine", "quintic", "path" or "piecewise"')
     vec = _vector(n)
-    if kind == "hold":
+    if kind == "path":
+        if n != 3:
+            raise t.fail("kind", kind, "a joint-space kind: \"path\" is a planar platform path (x, y, psi) for the 3-RRR / 3-RPR")
+        name = t.get("path", None, lambda v: v if v in parallel_paths.ALL_PATHS else None, f"one of {list(parallel_paths.ALL_PATHS)}")
+        if name is None:
+            raise t.fail("path", None, f"one of {list(parallel_paths.ALL_PATHS)}")
+        traj = CuttingPath(
+            path=name,
+            duration_s=t.get("duration_s", 1.0, _positive, "a duration in s > 0"),
+            start_s=t.get("start_s", 0.0, _nonneg, "a start time in s >= 0"),
+        )
+    elif kind == "hold":
         traj = Hold(t.get("q_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"))
     elif kind == "sine":
         traj = Sine(
