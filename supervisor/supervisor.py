@@ -26,6 +26,7 @@ from .fdir import Detection, FdirConfig, MomentumObserver, SilenceDetector, Torq
 from .master import CanopenMaster
 
 REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
+STARTUP_S = 0.2  # hold the start pose while the preload builds up; the trajectory's t = 0 is here
 CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
@@ -46,7 +47,7 @@ class SupervisorConfig:
     period_s: float = 1e-3
     preload_margin_nm: float = 0.01
     drive_torque_bandwidth_hz: float = 500.0
-    startup_s: float = 0.2  # hold the start pose while the preload builds up
+    startup_s: float = STARTUP_S
     brake_s: float = 0.3  # safe stop: brake with what is left before quick-stopping all
     degraded_gain_scale: float = 0.3  # softer tracking through bidirectional meshes with backlash
     fdir: FdirConfig = field(default_factory=FdirConfig)

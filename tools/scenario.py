@@ -33,7 +33,7 @@ from plant import SensorConfig
 from supervisor.control import CuttingPath, Hold, Piecewise, Quintic, Sine
 from supervisor.fdir import FdirConfig
 from supervisor.master import CanopenMaster, MasterConfig
-from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, Supervisor, SupervisorConfig
+from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, STARTUP_S, Supervisor, SupervisorConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 ACTUATOR_FAULTS = {"power_loss", "internal", "torque_loss", "torque_stuck", "encoder_frozen"}
@@ -92,6 +92,8 @@ class Scenario:
     load_sine_phase_rad: tuple[float, ...] | None = None
     load_start_s: float = 0.0  # the load fades in over load_ramp_s from here (rig time)
     load_ramp_s: float = 0.0
+    load_path_force_n: float = 0.0  # cutting force tangent to a "path" trajectory (Mao: 100 N)
+    feedforward_load: bool = False  # the supervisor knows the planned load (SupervisorConfig.planned_load)
     sensors: SensorConfig = SensorConfig()
     tpdo_loss: float = 0.0
     faults: tuple[Fault, ...] = ()
@@ -221,6 +223,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     ki = control.get("ki_per_s3", None, _vector(n), f"{n} numbers (1/s^3)")
     preload = control.get("preload_margin_nm", 0.02, _nonneg, "a torque margin in N m >= 0")
     q0 = control.get("q0_rad", None, _vector(n), f"{n} joint angles (rad)")
+    feedforward_load = control.get("feedforward_load", False, lambda v: v if isinstance(v, bool) else None, "true or false")
     if q0 is None and isinstance(traj, CuttingPath):
         q0 = tuple(float(v) for v in traj.sample(0.0)[0])  # a platform path starts where it is homed
     control.finish()
@@ -232,7 +235,12 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     load_phase = load.get("sine_phase_rad", None, _vector(n), f"{n} phases (rad)")
     load_start = load.get("start_s", 0.0, _nonneg, "a time in s >= 0")
     load_ramp = load.get("ramp_s", 0.0, _nonneg, "a fade-in time in s >= 0")
+    path_force = load.get("path_force_n", 0.0, _nonneg, "a force in N >= 0")
+    if path_force and not isinstance(traj, CuttingPath):
+        raise load.fail("path_force_n", path_force, 'a force along a [trajectory] of kind "path" (it is tangent to that path)')
     load.finish()
+    if feedforward_load and load_constant is None and load_sine is None and not path_force:
+        raise control.fail("feedforward_load", True, "false, or a [load] to feed forward")
 
     noise = top.table("noise")
     sensors = SensorConfig(
@@ -298,7 +306,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         name=name, path=path, mechanism=mech, model=model, description=description, bus=bus, period_s=period_s,
         timing_mode=timing_mode, duration_s=duration_s, trajectory=traj, kp_per_s2=kp, kd_per_s=kd, ki_per_s3=ki,
         preload_margin_nm=preload, q0_rad=q0, load_constant_nm=load_constant, load_sine_nm=load_sine,
-        load_sine_hz=load_hz, load_sine_phase_rad=load_phase, load_start_s=load_start, load_ramp_s=load_ramp, sensors=sensors, tpdo_loss=tpdo_loss, faults=tuple(faults), criteria=criteria,
+        load_sine_hz=load_hz, load_sine_phase_rad=load_phase, load_start_s=load_start, load_ramp_s=load_ramp, load_path_force_n=path_force, feedforward_load=feedforward_load, sensors=sensors, tpdo_loss=tpdo_loss, faults=tuple(faults), criteria=criteria,
         node_ids=tuple(range(1, k + 1)), bus_load=bus_load, warnings=scenario_warnings,
     )  # fmt: skip
 
@@ -388,7 +396,10 @@ _channel_counter = itertools.count()
 
 
 def _load_fn(sc: Scenario):
-    if sc.load_constant_nm is None and sc.load_sine_nm is None:
+    """The external load tau_ext(t) acting on the machine (rig clock), or None. A path
+    cutting force is the reaction to the force the tool applies along the planned path
+    (the trajectory's time starts after the supervisor's start-up)."""
+    if sc.load_constant_nm is None and sc.load_sine_nm is None and not sc.load_path_force_n:
         return None
     n = sc.mechanism.n
     const = np.array(sc.load_constant_nm or (0.0,) * n)
@@ -398,9 +409,19 @@ def _load_fn(sc: Scenario):
 
     def load(t: float) -> np.ndarray:
         fade = _smooth_step(t, sc.load_start_s, sc.load_ramp_s)
-        return fade * (const + amp * np.sin(w * t + phase))
+        tau = const + amp * np.sin(w * t + phase)
+        if sc.load_path_force_n:
+            tau = tau - sc.trajectory.process_wrench(t - STARTUP_S, sc.load_path_force_n)
+        return fade * tau
 
     return load
+
+
+def _planned_load_fn(sc: Scenario):
+    """What the supervisor is told about the load when ``feedforward_load``: the wrench
+    its drives must add, -tau_ext(t), from the same definition the rig uses."""
+    load = _load_fn(sc) if sc.feedforward_load else None
+    return None if load is None else (lambda t: -load(t))
 
 
 def _smooth_step(t: float, start_s: float, ramp_s: float) -> float:
@@ -438,7 +459,7 @@ def build_supervisor(sc: Scenario, bus: can.BusABC, pump=None) -> tuple[CanopenM
     sv = Supervisor(
         master,
         SupervisorConfig(model=sc.model, node_ids=sc.node_ids, trajectory=sc.trajectory, kp_per_s2=sc.kp_per_s2, kd_per_s=sc.kd_per_s, ki_per_s3=sc.ki_per_s3,
-                         period_s=sc.period_s, preload_margin_nm=sc.preload_margin_nm, fdir=sc.fdir),
+                         period_s=sc.period_s, preload_margin_nm=sc.preload_margin_nm, fdir=sc.fdir, planned_load=_planned_load_fn(sc)),
     )  # fmt: skip
     return master, sv
 
