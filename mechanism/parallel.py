@@ -463,9 +463,10 @@ def _block_equalities(a_stack: np.ndarray, senses: np.ndarray, extra_cols: int):
 
 
 def pattern_margin(a_list: Sequence[np.ndarray], tau_list: Sequence[np.ndarray], senses: Sequence[int],
-                   xi_max_nm: float) -> float:
+                   xi_max_nm: float | np.ndarray) -> float:
     """max t s.t. A_p xi_p = tau_p, t <= s_i xi_ip, |xi_ip| <= xi_max at every point p
-    (one sparse LP). Returns -inf when the equalities cannot be met within xi_max."""
+    (one sparse LP). ``xi_max_nm``: a scalar or one bound per point and line, (m, k).
+    Returns -inf when the equalities cannot be met within xi_max."""
     from scipy.optimize import linprog
     from scipy.sparse import coo_matrix
 
@@ -478,8 +479,10 @@ def pattern_margin(a_list: Sequence[np.ndarray], tau_list: Sequence[np.ndarray],
     a_ub = coo_matrix((np.r_[-np.ones(nv), np.ones(nv)], (np.r_[r, r], np.r_[r, np.full(nv, nv)])), shape=(nv, nv + 1))
     c = np.zeros(nv + 1)
     c[-1] = -1.0
+    ub = np.broadcast_to(np.asarray(xi_max_nm, dtype=float), (m, k)).ravel()
+    bounds = np.column_stack([-np.r_[ub, ub.max()], np.r_[ub, ub.max()]])
     res = linprog(c, A_ub=a_ub.tocsr(), b_ub=np.zeros(nv), A_eq=a_eq, b_eq=np.ravel(tau_list),
-                  bounds=(-xi_max_nm, xi_max_nm), method="highs")  # fmt: skip
+                  bounds=bounds, method="highs")  # fmt: skip
     return float(res.x[-1]) if res.status == 0 else -math.inf
 
 

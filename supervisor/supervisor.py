@@ -10,6 +10,7 @@ event with time, cause and actuator.
 """
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -57,6 +58,11 @@ class SupervisorConfig:
     # allocated wrench, so the sign-constrained allocation accounts for it, and the
     # momentum observer's balance. None (default): loads are unknown disturbances.
     planned_load: Callable[[float], np.ndarray] | None = None
+    # Sign-pattern choice after a failure that leaves spare lines: planned motion this far
+    # ahead (one circle of the shipped scenarios), sampled at this many points.
+    pattern_horizon_s: float = 1.0
+    pattern_points: int = 50
+    pattern_headroom: float = 0.7  # fraction of max torque the plan may use; the rest is for feedback
 
 
 class CycleTimes:
@@ -120,7 +126,7 @@ class Supervisor:
         self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s, config.ki_per_s3, config.period_s)
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
-        self._relaxed = np.zeros(self.k, bool)  # opened for a spare set that lost its sign-feasible domain
+        self._pattern_search_s = -math.inf  # last sign-pattern search (rate limit while saturated)
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
         self.events: list[ModeEvent] = [ModeEvent(0.0, self.mode, "start", None, None)]
         self.detections: list[Detection] = []
@@ -209,14 +215,15 @@ class Supervisor:
         model's motor friction."""
         return np.where(self.healthy, self.torque_actual - self._motor_friction_nm(a.T @ self.qd), 0.0)
 
-    def _rotor_share_nm(self, a: np.ndarray, accel: np.ndarray, q_ref: np.ndarray, qd_ref: np.ndarray, step: float = 1e-6) -> np.ndarray:
-        """Torque each motor spends on its own rotor (inertia + friction) for the joint
-        acceleration ``accel``: xi = mesh torque + this. With a pose-dependent A the
-        rotors accelerate hard near a stretched leg (phi'' = A^T q'' + (dA/dt)^T q'),
+    def _rotor_share_nm(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float = 1e-6) -> np.ndarray:
+        """Torque each motor spends on its own rotor (inertia + friction) in the motion
+        (q, qd, qdd): xi = mesh torque + this. With a pose-dependent A the rotors
+        accelerate hard where a leg nears its stretched pose (phi'' = A^T q'' + (dA/dt)^T q'),
         and a sign kept on xi alone would let the mesh torque reverse there."""
-        phid = a.T @ self.qd
-        a_p, a_m = self.model.structure_matrix(q_ref + step * qd_ref), self.model.structure_matrix(q_ref - step * qd_ref)
-        phidd = a.T @ accel + ((a_p - a_m).T @ qd_ref) / (2.0 * step)  # (dA/dt)^T q' on the planned motion
+        a = self.model.structure_matrix(q)
+        a_p, a_m = self.model.structure_matrix(q + step * qd), self.model.structure_matrix(q - step * qd)
+        phid = a.T @ qd
+        phidd = a.T @ qdd + ((a_p - a_m).T @ qd) / (2.0 * step)
         return self.rotor_inertia * phidd + self._motor_friction_nm(phid)
 
     def _deflection_estimate(self) -> np.ndarray:
@@ -387,15 +394,75 @@ class Supervisor:
         spare = remaining - self.n
         note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
         self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
+        if spare > 0:
+            self._choose_sign_pattern(f"{self.model.lines[det.line].name} lost")
 
-    def _enter_safe_stop(self, det: Detection | None, cause: str = "") -> None:
+    def _choose_sign_pattern(self, why: str, report_kept: bool = True) -> None:
+        """Re-choose the preload senses of the healthy lines for the planned motion of the
+        next ``pattern_horizon_s``: among the patterns whose mesh torques can hold the
+        preload margin at every sampled point (A_H f = M q''_ref + c + planned load,
+        s_i f_i >= margin, one LP per pattern), the one with the fewest sign flips, then
+        the largest margin. The current pattern, when feasible, is kept. A flipped line
+        gets its new torque window over SDO and crosses its gap once (one contact loss).
+        No feasible pattern: a controlled SAFE_STOP with that cause -- never a machine
+        that keeps switching or runs with open windows. Poses ahead where the healthy
+        columns become near-singular are reported in the event."""
+        from mechanism.parallel import pattern_margin  # the static tool, on the planned motion
+
+        cfg = self.config
+        self._pattern_search_s = self.t_s
+        live = np.flatnonzero(self.healthy)
+        t0 = max(self.t_s - cfg.startup_s, 0.0)
+        a_list, tau_list, rotor_list, worst = [], [], [], (math.inf, t0)
+        for t in np.linspace(t0, t0 + cfg.pattern_horizon_s, cfg.pattern_points):
+            q, qd, qdd = cfg.trajectory.sample(t)
+            a = self.model.structure_matrix(q)
+            worst = min(worst, (self.conditioning(a, self.healthy), t))
+            tau = self.model.reflected_mass_matrix(q) @ qdd + self.model.reflected_bias_nm(q, qd)  # what the drives xi produce
+            if cfg.planned_load is not None:
+                tau = tau + np.asarray(cfg.planned_load(t + cfg.startup_s), float)
+            a_list.append(a[:, live])
+            tau_list.append(tau)
+            rotor_list.append(self._rotor_share_nm(q, qd, qdd)[live])
+        current = self.sense[live]
+        best = None  # (flips, -margin, senses)
+        for senses in itertools.product((1, -1), repeat=live.size):
+            flips = int(np.count_nonzero(np.asarray(senses) != current))
+            if best is not None and flips > best[0]:
+                continue
+            # Margin t on xi (the drive's window) *and* on the mesh torque xi - rotor share, as
+            # every cycle does: s xi >= t + d, d = max(0, s rotor); xi shifted by s d has a
+            # uniform margin t and the upper bound xi_max - d.
+            sv = np.asarray(senses, float)
+            d = np.maximum(0.0, sv * np.asarray(rotor_list))
+            shifted = [tau - a @ (sv * di) for a, tau, di in zip(a_list, tau_list, d)]
+            margin = pattern_margin(a_list, shifted, senses, cfg.pattern_headroom * self.max_torque[live] - d)
+            if margin >= cfg.preload_margin_nm and (best is None or (flips, -margin) < best[:2]):
+                best = (flips, -margin, np.asarray(senses))
+        names = [self.model.lines[i].name for i in live]
+        ahead = f"worst sigma_min/sigma_max ahead {worst[0]:.3f} at t = {worst[1] + cfg.startup_s:.3f} s"
+        if best is None:
+            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: no sign pattern of the healthy lines {names} holds the preload margin within {cfg.pattern_headroom:.0%} of max torque over the next {cfg.pattern_horizon_s} s of the plan; {ahead}")
+            return
+        label = "".join("+" if v > 0 else "-" for v in best[2])
+        if best[0] == 0:
+            if report_kept:
+                self._set_mode(self.mode, "sign pattern kept", None, f"{why}: {names} {label} stays feasible, margin {-best[1]:.3f} N m; {ahead}")
+            return
+        flipped = [int(i) for i, v in zip(live, best[2]) if v != self.sense[i]]
+        for i in flipped:
+            self.sense[i] = int(-self.sense[i])
+            self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
+        self._set_mode(self.mode, "sign pattern re-chosen", None, f"{why}: {names} -> {label} (flipped {[self.model.lines[i].name for i in flipped]}), margin {-best[1]:.3f} N m; {ahead}")
+
+    def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
         self.safe_stop_since = self.t_s
         for i in range(self.k):
             if not self.bidirectional[i] and self.healthy[i]:
                 self.bidirectional[i] = True
                 self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
         if det is None:
-            self._set_mode(SAFE_STOP, cause, None)
+            self._set_mode(SAFE_STOP, cause, None, detail)
         else:
             self._set_mode(SAFE_STOP, det.kind, det.line, det.detail)
 
@@ -460,7 +527,9 @@ class Supervisor:
                 self._started = True
                 q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
                 self.q_ref = q_ref
-                scale = 1.0 if self.mode == REDUNDANT else cfg.degraded_gain_scale
+                # Softer only through bidirectional meshes (backlash in the loop); a degraded
+                # machine that is still redundant keeps every mesh closed and its full gains.
+                scale = cfg.degraded_gain_scale if (self.bidirectional & self.healthy).any() else 1.0
                 bias = self._bias
                 if self._pose_dependent:
                     # The rotors' Coriolis terms through A(q) grow like 1/sin^3 of a leg's
@@ -472,7 +541,7 @@ class Supervisor:
                 preload = None
                 if self._pose_dependent:
                     # Keep the mesh torque xi - rotor share on the preload side, not only xi.
-                    rotor = self._rotor_share_nm(a, self.tracker.accel, q_ref, qd_ref)
+                    rotor = self._rotor_share_nm(q_ref, qd_ref, self.tracker.accel)
                     preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
                 xi = self._allocate(self.tau, a, preload)
         self._verify(xi)
@@ -488,35 +557,24 @@ class Supervisor:
                 # A force-uncertainty pose (Mao ch. 3): never drive into it blindly.
                 self._enter_safe_stop(None, f"near-singular pose: sigma_min/sigma_max = {c:.3f} at q = {np.round(self.q, 4).tolist()}")
                 return self._safe_stop_torque(a)
-        # Lines opened only because the spare set could not hold a demand keep preferring
-        # their preload sense: the sign-constrained solve is tried first every cycle.
-        sense = np.where(self.bidirectional & ~self._relaxed, 0, self.sense)
+        sense = np.where(self.bidirectional, 0, self.sense)
         res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
-        if res.status == STATUS_SATURATED and self.mode == DEGRADED and self.healthy.sum() > self.n:
-            # Still redundant, but the remaining unidirectional lines cannot produce this
-            # demand: let them reverse (backlash shows) rather than lose the trajectory.
-            zero = np.zeros(self.k, int)
-            relaxed = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=zero)
-            if relaxed.feasible:
-                self._relax_preload(relaxed)
-                res, sense = relaxed, zero
+        if (res.status == STATUS_SATURATED and self.mode == DEGRADED and self.healthy.sum() > self.n
+                and self.t_s - self._pattern_search_s >= 0.1):
+            # Still redundant, but this pattern cannot produce the demand: look again at the
+            # planned motion from here (kept when it is only this cycle's feedback; switched,
+            # or a controlled stop, when the plan itself needs it).
+            self._choose_sign_pattern("sign-constrained demand saturated", report_kept=False)
+            if self.mode == SAFE_STOP:
+                return self._safe_stop_torque(a)
+            sense = np.where(self.bidirectional, 0, self.sense)
+            res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
         self.last_allocation = res
         self.bounds = self.allocator.box(healthy=self.healthy, sense=sense, preload_nm=preload_nm)
         if res.status == STATUS_NOT_ALLOCATABLE:
             self._enter_safe_stop(None, "not allocatable: " + f"sigma_min/sigma_max = {res.sigma_min_ratio:.2e}")
             return self._safe_stop_torque(a)
         return np.asarray(res.xi, float)
-
-    def _relax_preload(self, res) -> None:
-        opening = self.healthy & ~self.bidirectional
-        if not opening.any():
-            return
-        for i in np.flatnonzero(opening):
-            self.bidirectional[i] = True
-            self.master.set_torque_window(self.nodes[i], *self._window_nm(int(i)))
-        self._relaxed |= opening
-        binding = ", ".join(f"line {i + 1} {side} ({why})" for i, side, why in res.binding) or "none"
-        self._set_mode(DEGRADED, "preload relaxed", None, f"the sign-constrained domain of the spare lines no longer holds the demand; torque windows opened on {[self.model.lines[i].name for i in np.flatnonzero(opening)]}; binding: {binding}")
 
     def _safe_stop_torque(self, a: np.ndarray) -> np.ndarray:
         """Brake the joints with whatever lines are healthy (least squares, bidirectional)."""
