@@ -95,6 +95,11 @@ class CuttingPath:
         if self.path not in parallel_paths.ALL_PATHS:
             raise ValueError(f"path = {self.path!r}: expected one of {', '.join(parallel_paths.ALL_PATHS)}")
 
+    @property
+    def end_s(self) -> float:
+        """Where the motion ends (the supervisor plans its sign pattern up to here)."""
+        return self.start_s + self.duration_s
+
     def sample(self, t_s: float):
         s, ds, dds = _quintic_step(t_s, self.start_s, self.duration_s)
         p = parallel_paths.point(self.path, s)

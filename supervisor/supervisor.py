@@ -127,6 +127,7 @@ class Supervisor:
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._pattern_search_s = -math.inf  # last sign-pattern search (rate limit while saturated)
+        self._booted = False
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
         self.events: list[ModeEvent] = [ModeEvent(0.0, self.mode, "start", None, None)]
         self.detections: list[Detection] = []
@@ -170,6 +171,12 @@ class Supervisor:
 
     # -- boot --------------------------------------------------------------------
     def boot(self) -> None:
+        if self._pose_dependent and self.k > self.n:
+            # The sign pattern is chosen per trajectory: the planned motion (and planned
+            # load) decides, before the first preload is applied; no feasible pattern on
+            # the plan = refused at the start (SAFE_STOP with the cause), never driven.
+            end = getattr(self.config.trajectory, "end_s", None)
+            self._choose_sign_pattern("planned trajectory", horizon_s=end)
         windows, maxima, cpr = {}, {}, {}
         for i, nid in enumerate(self.nodes):
             line = self.model.lines[i]
@@ -177,6 +184,12 @@ class Supervisor:
             maxima[nid] = line.max_torque_nm
             cpr[nid] = line.encoder_counts_per_rev
         self.master.boot(windows, maxima, cpr)
+        self._booted = True
+
+    def _send_window(self, i: int) -> None:
+        """Line i's torque window (0x60E0/0x60E1) over SDO; before boot, boot sends them all."""
+        if self._booted:
+            self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
 
     def _window_nm(self, i: int) -> tuple[float, float]:
         """(negative limit, positive limit) magnitudes for line i's 0x60E1 / 0x60E0."""
@@ -390,16 +403,16 @@ class Supervisor:
             for i in np.flatnonzero(self.healthy):
                 if not self.bidirectional[i]:
                     self.bidirectional[i] = True
-                    self.master.set_torque_window(self.nodes[i], *self._window_nm(int(i)))
+                    self._send_window(int(i))
         spare = remaining - self.n
         note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
         self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
         if spare > 0:
             self._choose_sign_pattern(f"{self.model.lines[det.line].name} lost")
 
-    def _choose_sign_pattern(self, why: str, report_kept: bool = True) -> None:
+    def _choose_sign_pattern(self, why: str, report_kept: bool = True, horizon_s: float | None = None) -> None:
         """Re-choose the preload senses of the healthy lines for the planned motion of the
-        next ``pattern_horizon_s``: among the patterns whose mesh torques can hold the
+        next ``horizon_s`` (default ``pattern_horizon_s``): among the patterns whose mesh torques can hold the
         preload margin at every sampled point (A_H f = M q''_ref + c + planned load,
         s_i f_i >= margin, one LP per pattern), the one with the fewest sign flips, then
         the largest margin. The current pattern, when feasible, is kept. A flipped line
@@ -413,8 +426,9 @@ class Supervisor:
         self._pattern_search_s = self.t_s
         live = np.flatnonzero(self.healthy)
         t0 = max(self.t_s - cfg.startup_s, 0.0)
+        horizon_s = cfg.pattern_horizon_s if horizon_s is None else horizon_s
         a_list, tau_list, rotor_list, worst = [], [], [], (math.inf, t0)
-        for t in np.linspace(t0, t0 + cfg.pattern_horizon_s, cfg.pattern_points):
+        for t in np.linspace(t0, t0 + horizon_s, cfg.pattern_points):
             q, qd, qdd = cfg.trajectory.sample(t)
             a = self.model.structure_matrix(q)
             worst = min(worst, (self.conditioning(a, self.healthy), t))
@@ -440,9 +454,13 @@ class Supervisor:
             if margin >= cfg.preload_margin_nm and (best is None or (flips, -margin) < best[:2]):
                 best = (flips, -margin, np.asarray(senses))
         names = [self.model.lines[i].name for i in live]
-        ahead = f"worst sigma_min/sigma_max ahead {worst[0]:.3f} at t = {worst[1] + cfg.startup_s:.3f} s"
+        times = np.linspace(t0, t0 + horizon_s, cfg.pattern_points)
+        rotor = np.abs(np.asarray(rotor_list))
+        p, j = np.unravel_index(int(np.argmax(rotor)), rotor.shape)  # near a stretched leg this one dominates
+        ahead = (f"worst sigma_min/sigma_max ahead {worst[0]:.3f} at t = {worst[1] + cfg.startup_s:.3f} s; "
+                 f"largest rotor torque {rotor[p, j]:.2f} N m on {names[j]} at t = {times[p] + cfg.startup_s:.3f} s")
         if best is None:
-            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: no sign pattern of the healthy lines {names} holds the preload margin within {cfg.pattern_headroom:.0%} of max torque over the next {cfg.pattern_horizon_s} s of the plan; {ahead}")
+            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: no sign pattern of the healthy lines {names} holds the preload margin within {cfg.pattern_headroom:.0%} of max torque over the next {horizon_s:g} s of the plan; {ahead}")
             return
         label = "".join("+" if v > 0 else "-" for v in best[2])
         if best[0] == 0:
@@ -452,7 +470,7 @@ class Supervisor:
         flipped = [int(i) for i, v in zip(live, best[2]) if v != self.sense[i]]
         for i in flipped:
             self.sense[i] = int(-self.sense[i])
-            self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
+            self._send_window(i)
         self._set_mode(self.mode, "sign pattern re-chosen", None, f"{why}: {names} -> {label} (flipped {[self.model.lines[i].name for i in flipped]}), margin {-best[1]:.3f} N m; {ahead}")
 
     def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
@@ -460,7 +478,7 @@ class Supervisor:
         for i in range(self.k):
             if not self.bidirectional[i] and self.healthy[i]:
                 self.bidirectional[i] = True
-                self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
+                self._send_window(i)
         if det is None:
             self._set_mode(SAFE_STOP, cause, None, detail)
         else:

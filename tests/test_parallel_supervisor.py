@@ -122,7 +122,7 @@ def choices_after_failure():
     rig, master, sv, buses = build(sc)
     out = {}
     try:
-        sv.t_s = 0.9
+        sv.t_s, sv._booted = 0.9, True
         windows = []
         sv.master.set_torque_window = lambda node, neg, pos: windows.append(node)
         for j, line in enumerate(sv.model.lines):
