@@ -88,6 +88,18 @@ class CycleTimes:
         return np.concatenate([self._ring[i:], self._ring[:i]])
 
 
+@dataclass(frozen=True)
+class PlannedMotion:
+    """Samples of the planned motion for a sign-pattern decision (Supervisor.planned_motion)."""
+
+    lines: np.ndarray  # indices of the healthy lines the columns belong to
+    t_s: np.ndarray  # supervisor clock of each sample
+    a: list  # A_H per sample, (n, len(lines))
+    tau: list  # wrench the drives produce per sample (n,)
+    rotor_nm: np.ndarray  # each drive's rotor share per sample, (samples, len(lines))
+    conditioning: np.ndarray  # sigma_min / sigma_max of A_H per sample
+
+
 @dataclass
 class ModeEvent:
     t_s: float
@@ -410,64 +422,76 @@ class Supervisor:
         if spare > 0:
             self._choose_sign_pattern(f"{self.model.lines[det.line].name} lost")
 
-    def _choose_sign_pattern(self, why: str, report_kept: bool = True, horizon_s: float | None = None) -> None:
-        """Re-choose the preload senses of the healthy lines for the planned motion of the
-        next ``horizon_s`` (default ``pattern_horizon_s``): among the patterns whose mesh torques can hold the
-        preload margin at every sampled point (A_H f = M q''_ref + c + planned load,
-        s_i f_i >= margin, one LP per pattern), the one with the fewest sign flips, then
-        the largest margin. The current pattern, when feasible, is kept. A flipped line
-        gets its new torque window over SDO and crosses its gap once (one contact loss).
-        No feasible pattern: a controlled SAFE_STOP with that cause -- never a machine
-        that keeps switching or runs with open windows. Poses ahead where the healthy
-        columns become near-singular are reported in the event."""
-        from mechanism.parallel import pattern_margin  # the static tool, on the planned motion
-
+    def planned_motion(self, horizon_s: float | None = None) -> PlannedMotion:
+        """The next ``horizon_s`` (default ``pattern_horizon_s``) of the trajectory from now,
+        at ``pattern_points`` points, for the healthy lines: structure matrix, the wrench the
+        drives produce (reflected inertia and bias + the planned load) and each drive's
+        rotor share of it."""
         cfg = self.config
-        self._pattern_search_s = self.t_s
         live = np.flatnonzero(self.healthy)
         t0 = max(self.t_s - cfg.startup_s, 0.0)
-        horizon_s = cfg.pattern_horizon_s if horizon_s is None else horizon_s
-        a_list, tau_list, rotor_list, worst = [], [], [], (math.inf, t0)
-        for t in np.linspace(t0, t0 + horizon_s, cfg.pattern_points):
+        times = np.linspace(t0, t0 + (cfg.pattern_horizon_s if horizon_s is None else horizon_s), cfg.pattern_points)
+        a_list, tau_list, rotor_list, cond = [], [], [], []
+        for t in times:
             q, qd, qdd = cfg.trajectory.sample(t)
             a = self.model.structure_matrix(q)
-            worst = min(worst, (self.conditioning(a, self.healthy), t))
-            tau = self.model.reflected_mass_matrix(q) @ qdd + self.model.reflected_bias_nm(q, qd)  # what the drives xi produce
+            tau = self.model.reflected_mass_matrix(q) @ qdd + self.model.reflected_bias_nm(q, qd)
             if cfg.planned_load is not None:
                 tau = tau + np.asarray(cfg.planned_load(t + cfg.startup_s), float)
             a_list.append(a[:, live])
             tau_list.append(tau)
             rotor_list.append(self._rotor_share_nm(q, qd, qdd)[live])
-        current = self.sense[live]
+            cond.append(self.conditioning(a, self.healthy))
+        return PlannedMotion(live, times + cfg.startup_s, a_list, tau_list, np.asarray(rotor_list), np.asarray(cond))
+
+    def pattern_margin(self, plan: PlannedMotion, senses) -> float:
+        """Largest uniform margin t of a sign pattern (of ``plan.lines``) over the plan, on
+        xi (the drive's window) *and* on the mesh torque xi - rotor share, as every cycle
+        holds them: s xi >= t + d with d = max(0, s rotor); xi shifted by s d has a uniform
+        margin t and the upper bound headroom * xi_max - d (one LP, mechanism.parallel)."""
+        from mechanism.parallel import pattern_margin
+
+        sv = np.asarray(senses, float)
+        d = np.maximum(0.0, sv * plan.rotor_nm)
+        shifted = [tau - a @ (sv * di) for a, tau, di in zip(plan.a, plan.tau, d)]
+        return pattern_margin(plan.a, shifted, sv, self.config.pattern_headroom * self.max_torque[plan.lines] - d)
+
+    def _choose_sign_pattern(self, why: str, report_kept: bool = True, horizon_s: float | None = None) -> None:
+        """Re-choose the preload senses of the healthy lines on the planned motion
+        (:meth:`planned_motion`): among the patterns whose :meth:`pattern_margin` reaches the
+        preload margin, the one with the fewest sign flips, then the largest margin; the
+        current pattern, when feasible, is kept. A flipped line gets its new torque window
+        over SDO and crosses its gap once. No feasible pattern: a controlled SAFE_STOP with
+        that cause -- never a machine that keeps switching or runs with open windows. The
+        event reports the worst conditioning of A_H ahead and the largest rotor torque
+        (what grows near a stretched or collapsed leg)."""
+        cfg = self.config
+        self._pattern_search_s = self.t_s
+        plan = self.planned_motion(horizon_s)
+        current = self.sense[plan.lines]
         best = None  # (flips, -margin, senses)
-        for senses in itertools.product((1, -1), repeat=live.size):
+        for senses in itertools.product((1, -1), repeat=plan.lines.size):
             flips = int(np.count_nonzero(np.asarray(senses) != current))
             if best is not None and flips > best[0]:
                 continue
-            # Margin t on xi (the drive's window) *and* on the mesh torque xi - rotor share, as
-            # every cycle does: s xi >= t + d, d = max(0, s rotor); xi shifted by s d has a
-            # uniform margin t and the upper bound xi_max - d.
-            sv = np.asarray(senses, float)
-            d = np.maximum(0.0, sv * np.asarray(rotor_list))
-            shifted = [tau - a @ (sv * di) for a, tau, di in zip(a_list, tau_list, d)]
-            margin = pattern_margin(a_list, shifted, senses, cfg.pattern_headroom * self.max_torque[live] - d)
+            margin = self.pattern_margin(plan, senses)
             if margin >= cfg.preload_margin_nm and (best is None or (flips, -margin) < best[:2]):
                 best = (flips, -margin, np.asarray(senses))
-        names = [self.model.lines[i].name for i in live]
-        times = np.linspace(t0, t0 + horizon_s, cfg.pattern_points)
-        rotor = np.abs(np.asarray(rotor_list))
-        p, j = np.unravel_index(int(np.argmax(rotor)), rotor.shape)  # near a stretched leg this one dominates
-        ahead = (f"worst sigma_min/sigma_max ahead {worst[0]:.3f} at t = {worst[1] + cfg.startup_s:.3f} s; "
-                 f"largest rotor torque {rotor[p, j]:.2f} N m on {names[j]} at t = {times[p] + cfg.startup_s:.3f} s")
+        names = [self.model.lines[i].name for i in plan.lines]
+        p, j = np.unravel_index(int(np.argmax(np.abs(plan.rotor_nm))), plan.rotor_nm.shape)
+        w = int(np.argmin(plan.conditioning))
+        ahead = (f"worst sigma_min/sigma_max ahead {plan.conditioning[w]:.3f} at t = {plan.t_s[w]:.3f} s; "
+                 f"largest rotor torque {abs(plan.rotor_nm[p, j]):.2f} N m on {names[j]} at t = {plan.t_s[p]:.3f} s")
         if best is None:
-            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: no sign pattern of the healthy lines {names} holds the preload margin within {cfg.pattern_headroom:.0%} of max torque over the next {horizon_s:g} s of the plan; {ahead}")
+            horizon = plan.t_s[-1] - plan.t_s[0]
+            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: no sign pattern of the healthy lines {names} holds the preload margin within {cfg.pattern_headroom:.0%} of max torque over the next {horizon:g} s of the plan; {ahead}")
             return
         label = "".join("+" if v > 0 else "-" for v in best[2])
         if best[0] == 0:
             if report_kept:
                 self._set_mode(self.mode, "sign pattern kept", None, f"{why}: {names} {label} stays feasible, margin {-best[1]:.3f} N m; {ahead}")
             return
-        flipped = [int(i) for i, v in zip(live, best[2]) if v != self.sense[i]]
+        flipped = [int(i) for i, v in zip(plan.lines, best[2]) if v != self.sense[i]]
         for i in flipped:
             self.sense[i] = int(-self.sense[i])
             self._send_window(i)

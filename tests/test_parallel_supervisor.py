@@ -2,7 +2,9 @@
 the "path" trajectory kind and its cutting force, the planned-load feedforward, the
 per-cycle preload of the allocator, and the sign-pattern choice after a drive failure.
 
-Measured here (rrr3 on the 1 Hz circle of scenarios/rrr3_circle.toml, failure at 0.9 s,
+Measured here: sign patterns feasible on the planned closed-loop motion (see the last
+test): 3-RRR circle 18, spiral 18, circle + 100 N 9, arc (1.2 s) 0 of 64; 3-RPR circle 10,
+spiral 9, arc 0. After a failure (rrr3 on the 1 Hz circle of scenarios/rrr3_circle.toml, failure at 0.9 s,
 sign patterns over the next 1 s of the plan with mesh and drive torque on the preload
 side, within 70 % of max torque):
   b1 lost: kept (-+-++), b2 lost: none feasible -> SAFE_STOP, b3 lost: ----+ (s2 flipped),
@@ -148,3 +150,30 @@ def test_sign_pattern_after_a_failure_fewest_flips_or_a_controlled_stop(choices_
     assert c["b3"] == ("DEGRADED", "sign pattern re-chosen", ["s2"], [4])  # new torque window on s2 only
     for stop in ("b2", "s1"):
         assert c[stop][:3] == ("SAFE_STOP", "no feasible sign pattern", [])
+
+
+def test_sign_patterns_feasible_on_the_planned_closed_loop_motion():
+    """Which of the 64 patterns hold the preload margin on drive *and* mesh torque (rotor
+    shares included) within 70 % of max torque, over each shipped trajectory as planned
+    (dynamics, not the static cutting-force table of test_parallel.py). The arcs in 1.2 s
+    have none: the rotors of the leg that nearly stretches (3-RRR) or collapses (3-RPR)."""
+    import itertools
+
+    counts, chosen = {}, {}
+    for name in ("rrr3_circle", "rrr3_spiral", "rrr3_arc", "rrr3_circle_cutting", "rpr3_circle", "rpr3_spiral", "rpr3_arc"):
+        sc = load_scenario(SCENARIO_DIR / f"{name}.toml")
+        rig, master, sv, buses = build(sc)
+        try:
+            plan = sv.planned_motion(getattr(sc.trajectory, "end_s", None))
+            ok = {s for s in itertools.product((1, -1), repeat=6) if sv.pattern_margin(plan, s) >= sc.preload_margin_nm}
+            counts[name] = len(ok)
+            sv.boot()  # plans the pattern on the trajectory: kept, re-chosen or refused
+            chosen[name] = None if sv.mode == "SAFE_STOP" else "".join("+" if v > 0 else "-" for v in sv.sense)
+            assert chosen[name] is None or tuple(sv.sense) in ok
+        finally:
+            for b in buses:
+                b.shutdown()
+    assert counts == {"rrr3_circle": 18, "rrr3_spiral": 18, "rrr3_arc": 0, "rrr3_circle_cutting": 9,
+                      "rpr3_circle": 10, "rpr3_spiral": 9, "rpr3_arc": 0}  # fmt: skip
+    assert chosen == {"rrr3_circle": "--+-++", "rrr3_spiral": "--+-++", "rrr3_arc": None, "rrr3_circle_cutting": "--+-++",
+                      "rpr3_circle": "-+-++-", "rpr3_spiral": "-+-+--", "rpr3_arc": None}  # fmt: skip
