@@ -106,17 +106,20 @@ warm_start=True)``
     ``weights`` = diagonal of W (k,); ``torque_weights`` = diagonal of V (n,).
 
 ``TorqueAllocator.solve(tau_des, A, healthy=None, xi_prev=None, xi_ref=None,
-sense=None, method="auto") -> AllocationResult``
+sense=None, method="auto", preload_nm=None) -> AllocationResult``
     ``healthy`` (k,) bools (None = all healthy); ``sense`` overrides the
     constructor senses for this call (degraded mode passes 0 for the remaining
-    drives); ``method`` = "auto" | "active_set" (skip the closed form).
+    drives); ``method`` = "auto" | "active_set" (skip the closed form);
+    ``preload_nm`` (k,) this cycle's preload margins, never below the
+    constructor's (the supervisor raises them by each rotor's own torque so the
+    mesh torque keeps its sign too).
 
 ``TorqueAllocator.solve_reference(..., solver="CLARABEL", **solver_opts)`` --
     same arguments and result type, from the cvxpy model (tests, benchmark;
     ~1-2 ms per call).  ``TorqueAllocator.reference_problems`` -> the two cvxpy
     problems (main, residual).
 
-``TorqueAllocator.box(xi_prev=None, healthy=None, sense=None) -> (lo, hi)``
+``TorqueAllocator.box(xi_prev=None, healthy=None, sense=None, preload_nm=None) -> (lo, hi)``
     the merged per-drive bounds used by ``solve``.
 
 ``TorqueAllocator.preload_point(sense=None) -> ndarray`` -- the default xi_ref.
