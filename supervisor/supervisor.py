@@ -10,6 +10,7 @@ event with time, cause and actuator.
 """
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from .fdir import Detection, FdirConfig, MomentumObserver, SilenceDetector, Torq
 from .master import CanopenMaster
 
 REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
+STARTUP_S = 0.2  # hold the start pose while the preload builds up; the trajectory's t = 0 is here
 CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
@@ -46,10 +48,21 @@ class SupervisorConfig:
     period_s: float = 1e-3
     preload_margin_nm: float = 0.01
     drive_torque_bandwidth_hz: float = 500.0
-    startup_s: float = 0.2  # hold the start pose while the preload builds up
+    startup_s: float = STARTUP_S
     brake_s: float = 0.3  # safe stop: brake with what is left before quick-stopping all
     degraded_gain_scale: float = 0.3  # softer tracking through bidirectional meshes with backlash
     fdir: FdirConfig = field(default_factory=FdirConfig)
+    # Feedforward of a *known* process load (a machining controller knows its planned
+    # cutting force): t_s (supervisor clock) -> the generalized wrench the drives must
+    # add to hold it (the negative of the load acting on the machine). It enters the
+    # allocated wrench, so the sign-constrained allocation accounts for it, and the
+    # momentum observer's balance. None (default): loads are unknown disturbances.
+    planned_load: Callable[[float], np.ndarray] | None = None
+    # Sign-pattern choice after a failure that leaves spare lines: planned motion this far
+    # ahead (one circle of the shipped scenarios), sampled at this many points.
+    pattern_horizon_s: float = 1.0
+    pattern_points: int = 50
+    pattern_headroom: float = 0.7  # fraction of max torque the plan may use; the rest is for feedback
 
 
 class CycleTimes:
@@ -73,6 +86,18 @@ class CycleTimes:
             return self._ring[:n].copy()
         i = n % cap
         return np.concatenate([self._ring[i:], self._ring[:i]])
+
+
+@dataclass(frozen=True)
+class PlannedMotion:
+    """Samples of the planned motion for a sign-pattern decision (Supervisor.planned_motion)."""
+
+    lines: np.ndarray  # indices of the healthy lines the columns belong to
+    t_s: np.ndarray  # supervisor clock of each sample
+    a: list  # A_H per sample, (n, len(lines))
+    tau: list  # wrench the drives produce per sample (n,)
+    rotor_nm: np.ndarray  # each drive's rotor share per sample, (samples, len(lines))
+    conditioning: np.ndarray  # sigma_min / sigma_max of A_H per sample
 
 
 @dataclass
@@ -107,6 +132,7 @@ class Supervisor:
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
         self.coulomb = model.array("coulomb_friction_nm")
+        self.rotor_inertia = model.array("rotor_inertia_kgm2")
         self.allocator = TorqueAllocator(
             n=self.n, k=self.k, sense=self.sense, preload_nm=config.preload_margin_nm, max_torque_nm=self.max_torque,
             period_s=config.period_s,
@@ -114,7 +140,8 @@ class Supervisor:
         self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s, config.ki_per_s3, config.period_s)
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
-        self._relaxed = np.zeros(self.k, bool)  # opened for a spare set that lost its sign-feasible domain
+        self._pattern_search_s = -math.inf  # last sign-pattern search (rate limit while saturated)
+        self._booted = False
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
         self.events: list[ModeEvent] = [ModeEvent(0.0, self.mode, "start", None, None)]
         self.detections: list[Detection] = []
@@ -158,6 +185,12 @@ class Supervisor:
 
     # -- boot --------------------------------------------------------------------
     def boot(self) -> None:
+        if self._pose_dependent and self.k > self.n:
+            # The sign pattern is chosen per trajectory: the planned motion (and planned
+            # load) decides, before the first preload is applied; no feasible pattern on
+            # the plan = refused at the start (SAFE_STOP with the cause), never driven.
+            end = getattr(self.config.trajectory, "end_s", None)
+            self._choose_sign_pattern("planned trajectory", horizon_s=end)
         windows, maxima, cpr = {}, {}, {}
         for i, nid in enumerate(self.nodes):
             line = self.model.lines[i]
@@ -165,6 +198,12 @@ class Supervisor:
             maxima[nid] = line.max_torque_nm
             cpr[nid] = line.encoder_counts_per_rev
         self.master.boot(windows, maxima, cpr)
+        self._booted = True
+
+    def _send_window(self, i: int) -> None:
+        """Line i's torque window (0x60E0/0x60E1) over SDO; before boot, boot sends them all."""
+        if self._booted:
+            self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
 
     def _window_nm(self, i: int) -> tuple[float, float]:
         """(negative limit, positive limit) magnitudes for line i's 0x60E1 / 0x60E0."""
@@ -194,12 +233,25 @@ class Supervisor:
                 self.device_faults.setdefault(i, f"statusword 0x{tp.statusword:04X} ({state.value})")
         return fresh
 
+    def _motor_friction_nm(self, phid: np.ndarray) -> np.ndarray:
+        """The model's motor friction at motor speeds phid (Coulomb smoothed over 0.05 rad/s)."""
+        return self.viscous * phid + self.coulomb * np.tanh(phid / 0.05)
+
     def _mesh_torque_estimate(self, a: np.ndarray) -> np.ndarray:
         """Torque each healthy line hands to its mesh: reported motor torque less the
-        model's motor friction (Coulomb smoothed over 0.05 rad/s)."""
-        phid = a.T @ self.qd
-        friction = self.viscous * phid + self.coulomb * np.tanh(phid / 0.05)
-        return np.where(self.healthy, self.torque_actual - friction, 0.0)
+        model's motor friction."""
+        return np.where(self.healthy, self.torque_actual - self._motor_friction_nm(a.T @ self.qd), 0.0)
+
+    def _rotor_share_nm(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float = 1e-6) -> np.ndarray:
+        """Torque each motor spends on its own rotor (inertia + friction) in the motion
+        (q, qd, qdd): xi = mesh torque + this. With a pose-dependent A the rotors
+        accelerate hard where a leg nears its stretched pose (phi'' = A^T q'' + (dA/dt)^T q'),
+        and a sign kept on xi alone would let the mesh torque reverse there."""
+        a = self.model.structure_matrix(q)
+        a_p, a_m = self.model.structure_matrix(q + step * qd), self.model.structure_matrix(q - step * qd)
+        phid = a.T @ qd
+        phidd = a.T @ qdd + ((a_p - a_m).T @ qd) / (2.0 * step)
+        return self.rotor_inertia * phidd + self._motor_friction_nm(phid)
 
     def _deflection_estimate(self) -> np.ndarray:
         """Expected mesh deflection from the reported torque (static mesh model)."""
@@ -391,19 +443,96 @@ class Supervisor:
             for i in np.flatnonzero(self.healthy):
                 if not self.bidirectional[i]:
                     self.bidirectional[i] = True
-                    self.master.set_torque_window(self.nodes[i], *self._window_nm(int(i)))
+                    self._send_window(int(i))
         spare = remaining - self.n
         note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
         self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
+        if spare > 0:
+            self._choose_sign_pattern(f"{self.model.lines[det.line].name} lost")
 
-    def _enter_safe_stop(self, det: Detection | None, cause: str = "") -> None:
+    def planned_motion(self, horizon_s: float | None = None) -> PlannedMotion:
+        """The next ``horizon_s`` (default ``pattern_horizon_s``) of the trajectory from now,
+        at ``pattern_points`` points, for the healthy lines: structure matrix, the wrench the
+        drives produce (reflected inertia and bias + the planned load) and each drive's
+        rotor share of it."""
+        cfg = self.config
+        live = np.flatnonzero(self.healthy)
+        t0 = max(self.t_s - cfg.startup_s, 0.0)
+        times = np.linspace(t0, t0 + (cfg.pattern_horizon_s if horizon_s is None else horizon_s), cfg.pattern_points)
+        a_list, tau_list, rotor_list, cond = [], [], [], []
+        for t in times:
+            q, qd, qdd = cfg.trajectory.sample(t)
+            a = self.model.structure_matrix(q)
+            tau = self.model.reflected_mass_matrix(q) @ qdd + self.model.reflected_bias_nm(q, qd)
+            if cfg.planned_load is not None:
+                tau = tau + np.asarray(cfg.planned_load(t + cfg.startup_s), float)
+            a_list.append(a[:, live])
+            tau_list.append(tau)
+            rotor_list.append(self._rotor_share_nm(q, qd, qdd)[live])
+            cond.append(self.conditioning(a, self.healthy))
+        return PlannedMotion(live, times + cfg.startup_s, a_list, tau_list, np.asarray(rotor_list), np.asarray(cond))
+
+    def pattern_margin(self, plan: PlannedMotion, senses) -> float:
+        """Largest uniform margin t of a sign pattern (of ``plan.lines``) over the plan, on
+        xi (the drive's window) *and* on the mesh torque xi - rotor share, as every cycle
+        holds them: s xi >= t + d with d = max(0, s rotor); xi shifted by s d has a uniform
+        margin t and the upper bound headroom * xi_max - d (one LP, mechanism.parallel)."""
+        from mechanism.parallel import pattern_margin
+
+        sv = np.asarray(senses, float)
+        d = np.maximum(0.0, sv * plan.rotor_nm)
+        shifted = [tau - a @ (sv * di) for a, tau, di in zip(plan.a, plan.tau, d)]
+        return pattern_margin(plan.a, shifted, sv, self.config.pattern_headroom * self.max_torque[plan.lines] - d)
+
+    def _choose_sign_pattern(self, why: str, report_kept: bool = True, horizon_s: float | None = None) -> None:
+        """Re-choose the preload senses of the healthy lines on the planned motion
+        (:meth:`planned_motion`): among the patterns whose :meth:`pattern_margin` reaches the
+        preload margin, the one with the fewest sign flips, then the largest margin; the
+        current pattern, when feasible, is kept. A flipped line gets its new torque window
+        over SDO and crosses its gap once. No feasible pattern: a controlled SAFE_STOP with
+        that cause -- never a machine that keeps switching or runs with open windows. The
+        event reports the worst conditioning of A_H ahead and the largest rotor torque
+        (what grows near a stretched or collapsed leg)."""
+        cfg = self.config
+        self._pattern_search_s = self.t_s
+        plan = self.planned_motion(horizon_s)
+        current = self.sense[plan.lines]
+        best = None  # (flips, -margin, senses)
+        for senses in itertools.product((1, -1), repeat=plan.lines.size):
+            flips = int(np.count_nonzero(np.asarray(senses) != current))
+            if best is not None and flips > best[0]:
+                continue
+            margin = self.pattern_margin(plan, senses)
+            if margin >= cfg.preload_margin_nm and (best is None or (flips, -margin) < best[:2]):
+                best = (flips, -margin, np.asarray(senses))
+        names = [self.model.lines[i].name for i in plan.lines]
+        p, j = np.unravel_index(int(np.argmax(np.abs(plan.rotor_nm))), plan.rotor_nm.shape)
+        w = int(np.argmin(plan.conditioning))
+        ahead = (f"worst sigma_min/sigma_max ahead {plan.conditioning[w]:.3f} at t = {plan.t_s[w]:.3f} s; "
+                 f"largest rotor torque {abs(plan.rotor_nm[p, j]):.2f} N m on {names[j]} at t = {plan.t_s[p]:.3f} s")
+        if best is None:
+            horizon = plan.t_s[-1] - plan.t_s[0]
+            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: no sign pattern of the healthy lines {names} holds the preload margin within {cfg.pattern_headroom:.0%} of max torque over the next {horizon:g} s of the plan; {ahead}")
+            return
+        label = "".join("+" if v > 0 else "-" for v in best[2])
+        if best[0] == 0:
+            if report_kept:
+                self._set_mode(self.mode, "sign pattern kept", None, f"{why}: {names} {label} stays feasible, margin {-best[1]:.3f} N m; {ahead}")
+            return
+        flipped = [int(i) for i, v in zip(plan.lines, best[2]) if v != self.sense[i]]
+        for i in flipped:
+            self.sense[i] = int(-self.sense[i])
+            self._send_window(i)
+        self._set_mode(self.mode, "sign pattern re-chosen", None, f"{why}: {names} -> {label} (flipped {[self.model.lines[i].name for i in flipped]}), margin {-best[1]:.3f} N m; {ahead}")
+
+    def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
         self.safe_stop_since = self.t_s
         for i in range(self.k):
             if not self.bidirectional[i] and self.healthy[i]:
                 self.bidirectional[i] = True
-                self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
+                self._send_window(i)
         if det is None:
-            self._set_mode(SAFE_STOP, cause, None)
+            self._set_mode(SAFE_STOP, cause, None, detail)
         else:
             self._set_mode(SAFE_STOP, det.kind, det.line, det.detail)
 
@@ -444,7 +573,8 @@ class Supervisor:
         a = self._a = self.model.structure_matrix(self.q)
         m = self._m = self.model.reflected_mass_matrix(self.q)
         self._bias = self.model.reflected_bias_nm(self.q, self.qd)
-        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a), self._bias)
+        planned = np.zeros(self.n) if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
+        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, self._bias)
         for det in self._detect_torque_loss(r):
             if self.mode != SAFE_STOP:
                 self._fail(det)
@@ -467,51 +597,54 @@ class Supervisor:
                 self._started = True
                 q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
                 self.q_ref = q_ref
-                scale = 1.0 if self.mode == REDUNDANT else cfg.degraded_gain_scale
-                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=self._bias)
-                xi = self._allocate(self.tau, a)
+                # Softer only through bidirectional meshes (backlash in the loop); a degraded
+                # machine that is still redundant keeps every mesh closed and its full gains.
+                scale = cfg.degraded_gain_scale if (self.bidirectional & self.healthy).any() else 1.0
+                bias = self._bias
+                if self._pose_dependent:
+                    # The rotors' Coriolis terms through A(q) grow like 1/sin^3 of a leg's
+                    # elbow angle near a stretched leg and flip sign as it passes: evaluated
+                    # at the filtered (lagging) velocity estimate they push the wrong way.
+                    # The planned motion gives them without that lag.
+                    bias = self.model.reflected_bias_nm(q_ref, qd_ref)
+                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=bias) + planned
+                preload = None
+                if self._pose_dependent:
+                    # Keep the mesh torque xi - rotor share on the preload side, not only xi.
+                    rotor = self._rotor_share_nm(q_ref, qd_ref, self.tracker.accel)
+                    preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
+                xi = self._allocate(self.tau, a, preload)
         self._verify(xi)
         self.xi_cmd = xi
         self.lag.command(np.where(self.healthy, xi, 0.0))
         self.master.send_targets([(nid, int(controlwords[i]), float(xi[i])) for i, nid in enumerate(self.nodes)])
         self.compute_times.add(time.perf_counter() - t0)
 
-    def _allocate(self, tau: np.ndarray, a: np.ndarray) -> np.ndarray:
+    def _allocate(self, tau: np.ndarray, a: np.ndarray, preload_nm: np.ndarray | None = None) -> np.ndarray:
         if self._pose_dependent and self._started:
             c = self.conditioning(a, self.healthy)
             if c < self.config.fdir.min_conditioning:
                 # A force-uncertainty pose (Mao ch. 3): never drive into it blindly.
                 self._enter_safe_stop(None, f"near-singular pose: sigma_min/sigma_max = {c:.3f} at q = {np.round(self.q, 4).tolist()}")
                 return self._safe_stop_torque(a)
-        # Lines opened only because the spare set could not hold a demand keep preferring
-        # their preload sense: the sign-constrained solve is tried first every cycle.
-        sense = np.where(self.bidirectional & ~self._relaxed, 0, self.sense)
-        res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense)
-        if res.status == STATUS_SATURATED and self.mode == DEGRADED and self.healthy.sum() > self.n:
-            # Still redundant, but the remaining unidirectional lines cannot produce this
-            # demand: let them reverse (backlash shows) rather than lose the trajectory.
-            zero = np.zeros(self.k, int)
-            relaxed = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=zero)
-            if relaxed.feasible:
-                self._relax_preload(relaxed)
-                res, sense = relaxed, zero
+        sense = np.where(self.bidirectional, 0, self.sense)
+        res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
+        if (res.status == STATUS_SATURATED and self.mode == DEGRADED and self.healthy.sum() > self.n
+                and self.t_s - self._pattern_search_s >= 0.1):
+            # Still redundant, but this pattern cannot produce the demand: look again at the
+            # planned motion from here (kept when it is only this cycle's feedback; switched,
+            # or a controlled stop, when the plan itself needs it).
+            self._choose_sign_pattern("sign-constrained demand saturated", report_kept=False)
+            if self.mode == SAFE_STOP:
+                return self._safe_stop_torque(a)
+            sense = np.where(self.bidirectional, 0, self.sense)
+            res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
         self.last_allocation = res
-        self.bounds = self.allocator.box(healthy=self.healthy, sense=sense)
+        self.bounds = self.allocator.box(healthy=self.healthy, sense=sense, preload_nm=preload_nm)
         if res.status == STATUS_NOT_ALLOCATABLE:
             self._enter_safe_stop(None, "not allocatable: " + f"sigma_min/sigma_max = {res.sigma_min_ratio:.2e}")
             return self._safe_stop_torque(a)
         return np.asarray(res.xi, float)
-
-    def _relax_preload(self, res) -> None:
-        opening = self.healthy & ~self.bidirectional
-        if not opening.any():
-            return
-        for i in np.flatnonzero(opening):
-            self.bidirectional[i] = True
-            self.master.set_torque_window(self.nodes[i], *self._window_nm(int(i)))
-        self._relaxed |= opening
-        binding = ", ".join(f"line {i + 1} {side} ({why})" for i, side, why in res.binding) or "none"
-        self._set_mode(DEGRADED, "preload relaxed", None, f"the sign-constrained domain of the spare lines no longer holds the demand; torque windows opened on {[self.model.lines[i].name for i in np.flatnonzero(opening)]}; binding: {binding}")
 
     def _safe_stop_torque(self, a: np.ndarray) -> np.ndarray:
         """Brake the joints with whatever lines are healthy (least squares, bidirectional)."""
