@@ -5,7 +5,6 @@ import random
 import numpy as np
 import pytest
 
-from drive import DriveConfig, EmulatedDrive
 from drive.testing import DriveHarness
 from protocol import cia301, units
 from protocol.cia301 import NmtCommand, NmtState

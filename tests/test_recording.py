@@ -1,9 +1,7 @@
 """Run recording (tools.recording) and the run plot (tools.plotting)."""
 from __future__ import annotations
 
-import json
 import math
-import os
 import signal
 import subprocess
 import sys
