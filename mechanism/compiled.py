@@ -95,6 +95,44 @@ def transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, q, a_out, h_o
     return OK
 
 
+@njit(cache=True)
+def rotor_coriolis_kernel(trans_kind, a_const, tp, ratio6, actuated, q, qd, jm, step, out):
+    """Coriolis terms of the rotor inertia seen through A(q) into out (n):
+    c_r = (dM_r/dt) qd - 1/2 d/dq (qd^T M_r qd), M_r = A diag(jm) A^T, by central
+    differences of A(q) -- the formula of Mechanism.reflected_bias_nm, whose numpy
+    version stays the reference. Returns OK or OUT_OF_REACH."""
+    n, k = a_const.shape
+    a_p, a_m = np.empty((n, k)), np.empty((n, k))
+    h, theta, jac = np.empty(k), np.empty(6), np.empty((6, 3))
+    qq, v_p, v_m = np.empty(n), np.empty(k), np.empty(k)
+    for i in range(n):
+        out[i] = 0.0
+    for j in range(n):
+        for i in range(n):
+            qq[i] = q[i]
+        qq[j] = q[j] + step
+        if transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, qq, a_p, h, theta, jac) != OK:
+            return OUT_OF_REACH
+        qq[j] = q[j] - step
+        if transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, qq, a_m, h, theta, jac) != OK:
+            return OUT_OF_REACH
+        quad = 0.0  # qd^T dM_r/dq_j qd * 2 step
+        for c in range(k):
+            sp, sm = 0.0, 0.0
+            for i in range(n):
+                sp += a_p[i, c] * qd[i]
+                sm += a_m[i, c] * qd[i]
+            v_p[c], v_m[c] = jm[c] * sp, jm[c] * sm  # J A^T qd at q +- step e_j
+            quad += sp * v_p[c] - sm * v_m[c]
+        for i in range(n):
+            d = 0.0  # (dM_r/dq_j qd)_i * 2 step
+            for c in range(k):
+                d += a_p[i, c] * v_p[c] - a_m[i, c] * v_m[c]
+            out[i] += qd[j] * d / (2.0 * step)
+        out[j] -= 0.5 * quad / (2.0 * step)
+    return OK
+
+
 def pack(tr, n: int):
     """(trans_kind, A or a placeholder of A's shape, trans_params, ratio6, actuated): the
     arguments of ``transmission_kernel`` for a LinearTransmission or ParallelTransmission."""

@@ -311,6 +311,15 @@ class Mechanism:
         bias = self.bias_nm(q, qd)
         if isinstance(self.transmission, LinearTransmission):
             return bias
+        compiled = getattr(self.transmission, "rotor_coriolis_nm", None)
+        if compiled is not None:  # the same differences in one compiled call (ParallelTransmission)
+            return bias + compiled(q, qd, self._rotor_inertias, step)
+        return bias + self.rotor_coriolis_reference_nm(q, qd, step)
+
+    def rotor_coriolis_reference_nm(self, q: np.ndarray, qd: np.ndarray, step: float = 1e-6) -> np.ndarray:
+        """The rotor Coriolis terms of :meth:`reflected_bias_nm` in numpy (the reference)."""
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
         jm = self._rotor_inertias
         c = np.zeros(self.n)
         for j in range(self.n):
@@ -320,7 +329,7 @@ class Mechanism:
             d_mr = ((a_p * jm) @ a_p.T - (a_m * jm) @ a_m.T) / (2 * step)
             c += qd[j] * (d_mr @ qd)
             c[j] -= 0.5 * qd @ d_mr @ qd
-        return bias + c
+        return c
 
     @cached_property
     def _rotor_inertias(self) -> np.ndarray:

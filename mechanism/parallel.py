@@ -143,18 +143,35 @@ class ParallelTransmission:
         """(A(q), h(q)) in one compiled call (mechanism.compiled, shared with the plant
         kernel); the same equations as :meth:`joint_coordinates` / :meth:`joint_jacobian`,
         which stay the reference. Raises MechanismError out of reach, as they do."""
-        from . import compiled
-
-        args = self.__dict__.get("_kernel_args")
-        if args is None:
-            args = compiled.pack(self, self.n)
-            object.__setattr__(self, "_kernel_args", args)
+        compiled, args = self._compiled()
         q = np.array(q, dtype=np.float64)  # a fresh writable array: one numba specialization
         a, h = np.empty((self.n, self.k)), np.empty(self.k)
         if compiled.transmission_kernel(*args, q, a, h, np.empty(6), np.empty((6, 3))) != compiled.OK:
-            self.joint_coordinates(q)  # raises the reference's error, which names the limit
-            raise MechanismError(f"pose {q.tolist()} out of reach of the 3-{self.kind}")
+            self._out_of_reach(q)
         return a, h
+
+    def rotor_coriolis_nm(self, q: np.ndarray, qd: np.ndarray, rotor_inertia_kgm2: np.ndarray, step: float) -> np.ndarray:
+        """The rotor Coriolis terms of Mechanism.reflected_bias_nm in one compiled call."""
+        compiled, args = self._compiled()
+        q = np.array(q, dtype=np.float64)
+        out = np.empty(self.n)
+        if compiled.rotor_coriolis_kernel(*args, q, np.array(qd, dtype=np.float64), rotor_inertia_kgm2, float(step), out) != compiled.OK:
+            self._out_of_reach(q)
+        return out
+
+    def _compiled(self):
+        """(mechanism.compiled, the kernel's packed arguments for this transmission), built once."""
+        packed = self.__dict__.get("_kernel_args")
+        if packed is None:
+            from . import compiled
+
+            packed = (compiled, compiled.pack(self, self.n))
+            object.__setattr__(self, "_kernel_args", packed)
+        return packed
+
+    def _out_of_reach(self, q: np.ndarray):
+        self.joint_coordinates(q)  # raises the reference's error, which names the limit
+        raise MechanismError(f"pose {q.tolist()} out of reach of the 3-{self.kind}")
 
     # -- geometry ----------------------------------------------------------------
     @property

@@ -136,6 +136,18 @@ def test_compiled_kinematics_equal_the_numpy_reference(name):
         tr.phi(np.array([5.0, 5.0, 0.0]))
 
 
+@pytest.mark.parametrize("name", ["rrr3", "rpr3"])
+def test_compiled_rotor_coriolis_equals_the_numpy_reference(name):
+    mech = mechanism.load(name)
+    rng = np.random.default_rng(5)
+    for q in PATHS["circle"].poses[::25]:
+        qd = rng.normal(scale=[0.3, 0.3, 1.0])
+        ref = mech.rotor_coriolis_reference_nm(q, qd)
+        fast = mech.reflected_bias_nm(q, qd) - mech.bias_nm(q, qd)
+        assert np.max(np.abs(ref)) > 1e-6  # a real term, not zero on both sides
+        np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref)))
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_structure_matrix_is_the_scaled_ars_matrix(kind):
     """Mao eq. (2-4): column j of A is G_j S'_j / (S'_j . S_j) -- screw theory and the
