@@ -290,6 +290,14 @@ class Mechanism:
     def phi(self, q: np.ndarray) -> np.ndarray:
         return self.transmission.phi(np.asarray(q, dtype=float))
 
+    def structure_and_phi(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(A(q), h(q)) together: one compiled call for a parallel machine."""
+        q = np.asarray(q, dtype=float)
+        both = getattr(self.transmission, "structure_and_phi", None)
+        if both is not None:
+            return both(q)
+        return self.transmission.structure_matrix(q), self.transmission.phi(q)
+
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         return self.body.mass_matrix(np.asarray(q, dtype=float))
 

@@ -33,6 +33,18 @@ CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
 
 
+def _sigma_ratio(a: np.ndarray) -> float:
+    """sigma_min / sigma_max of a wide n x k matrix, from the eigenvalues of the n x n
+    Gram matrix A A^T (a third of an SVD's cost at these sizes)."""
+    lam = np.linalg.eigvalsh(a @ a.T)
+    return float(math.sqrt(max(lam[0], 0.0) / lam[-1])) if lam[-1] > 0 else 0.0
+
+
+def _sigma_max(a: np.ndarray) -> float:
+    """Spectral norm of a wide n x k matrix (as np.linalg.norm(a, 2))."""
+    return float(math.sqrt(max(np.linalg.eigvalsh(a @ a.T)[-1], 0.0)))
+
+
 class SetpointViolation(AssertionError):
     """A setpoint about to be sent violates a sign or limit constraint: a bug."""
 
@@ -277,10 +289,11 @@ class Supervisor:
         q = (self.q if q_guess is None else q_guess).copy()
         try:
             for _ in range(steps or self._gauss_newton_steps):
-                a = self.model.structure_matrix(q)[:, use]
-                q += np.linalg.lstsq(a.T, target - self.model.phi(q)[use], rcond=None)[0]
-        except MechanismError:
-            return None  # out of the model's reach: no estimate this cycle
+                a, h = self.model.structure_and_phi(q)
+                a = a[:, use]  # normal equations: n x n, full rank whenever the lines span the joints
+                q += np.linalg.solve(a @ a.T, a @ (target - h[use]))
+        except (MechanismError, np.linalg.LinAlgError):
+            return None  # out of the model's reach, or the lines lost a direction: no estimate
         return q
 
     def _leave_one_out_phi(self, live: np.ndarray) -> np.ndarray:
@@ -299,7 +312,10 @@ class Supervisor:
             hat = self._hat.get(live.tobytes())
         if hat is None:
             j = self.model.structure_matrix(self.q)[:, lines].T  # d phi / d q of the live lines
-            hat = j @ np.linalg.pinv(j)
+            try:
+                hat = j @ np.linalg.solve(j.T @ j, j.T)
+            except np.linalg.LinAlgError:
+                return np.full(self.k, np.nan)  # the live lines do not span the joints
             if not self._pose_dependent:
                 self._hat[live.tobytes()] = hat
         leverage_left = 1.0 - np.diag(hat)
@@ -315,9 +331,8 @@ class Supervisor:
         if lines.sum() < self.n:
             return 0.0
         a_h = a[:, lines] * self._row_scale[:, None]
-        a_h = a_h / np.linalg.norm(a_h, axis=0)
-        s = np.linalg.svd(a_h, compute_uv=False)
-        return float(s[-1] / s[0]) if s[0] > 0 else 0.0
+        a_h = a_h / np.sqrt(np.einsum("ij,ij->j", a_h, a_h))
+        return _sigma_ratio(a_h)
 
     # -- FDIR ------------------------------------------------------------------
     def _detect(self, fresh: np.ndarray, gap: bool = False) -> list[Detection]:
@@ -373,7 +388,7 @@ class Supervisor:
         a = self._a
         live = [int(i) for i in np.flatnonzero(self.healthy)]
         # The floor scales with the machine: joint torque per unit drive torque times drive size.
-        a_norm = self._a_norm if not self._pose_dependent else float(np.linalg.norm(a, 2))
+        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
         floor = fd.torque_residual_floor * a_norm * float(np.mean(self.max_torque))
         scale = max(floor, fd.torque_residual_threshold * float(np.linalg.norm(a @ self.xi_cmd)))
         if float(np.linalg.norm(r)) < scale:
