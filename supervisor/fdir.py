@@ -39,7 +39,10 @@ class FdirConfig:
     torque_residual_floor: float = 0.008  # floor of the threshold, as a fraction of sigma_max(A) x mean max drive torque
     torque_cycles: int = 8
     fit_tolerance: float = 0.35  # max relative misfit of r to one column
-    min_conditioning: float = 0.1  # sigma_min / sigma_max of A_H below which degraded tracking is refused
+    min_conditioning: float = 0.1  # sigma_min / sigma_max of A(q) below which a pose-dependent machine stops (force-uncertainty pose)
+    # sigma_min / sigma_max of the remaining columns after a failure below which degraded
+    # tracking is refused: only near rank loss (arm2 without m3, 0.06, is tracked).
+    min_remainder_conditioning: float = 0.02
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,13 @@ class SupervisorConfig:
     drive_torque_bandwidth_hz: float = 500.0
     startup_s: float = 0.2  # hold the start pose while the preload builds up
     brake_s: float = 0.3  # safe stop: brake with what is left before quick-stopping all
-    degraded_gain_scale: float = 0.3  # softer tracking through bidirectional meshes with backlash
+    degraded_gain_scale: float = 0.3  # softer tracking while degraded but still redundant
+    # Non-redundant (n bidirectional lines left): track on the deviation from the reference
+    # low-passed at this corner, far below the rotor-on-mesh mode (sqrt(k / J_m) ~ 112 Hz
+    # for the servo line) that the open meshes ring at and the motor encoders see, with
+    # the loop bandwidth scaled to stay well below the corner. See README, FDIR.
+    non_redundant_gain_scale: float = 0.5
+    non_redundant_filter_hz: float = 6.0
     fdir: FdirConfig = field(default_factory=FdirConfig)
 
 
@@ -153,6 +159,10 @@ class Supervisor:
         self._q_measured = np.zeros(self.n)
         self._q_measured_s: float | None = None
         self._gap_before = False
+        self.q_filtered = self.q.copy()  # the low-passed joint estimate and its rate
+        self.qd_filtered = np.zeros(self.n)
+        self.deviation_filtered = np.zeros(self.n)  # low-passed q - q_ref and its rate
+        self.deviation_rate_filtered = np.zeros(self.n)
 
     # -- boot --------------------------------------------------------------------
     def boot(self) -> None:
@@ -353,9 +363,9 @@ class Supervisor:
         self.observer.reset()
         remaining = int(self.healthy.sum())
         conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)
-        if remaining < self.n or conditioning < self.config.fdir.min_conditioning:
-            # Too few lines, or a near-singular remainder: through backlash its joint
-            # estimate and torques are too weak to track with; stop under control.
+        if remaining < self.n or conditioning < self.config.fdir.min_remainder_conditioning:
+            # Too few lines, or a remainder close to rank loss: one joint direction is
+            # (almost) out of reach; stop under control.
             self._enter_safe_stop(Detection(det.line, det.kind, det.cycle, f"{det.detail}; remaining lines: sigma_min/sigma_max = {conditioning:.3f}"))
             return
         if remaining == self.n:
@@ -439,14 +449,36 @@ class Supervisor:
                 self._started = True
                 q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
                 self.q_ref = q_ref
-                scale = 1.0 if self.mode == REDUNDANT else cfg.degraded_gain_scale
-                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=self._bias)
+                self._filter_deviation(q_ref, qd_ref)
+                if self._non_redundant():
+                    # Open meshes: track on the low-passed estimate at the softer bandwidth.
+                    self.tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, gain_scale=cfg.non_redundant_gain_scale)
+                else:
+                    scale = 1.0 if self.mode == REDUNDANT else cfg.degraded_gain_scale
+                    self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=self._bias)
                 xi = self._allocate(self.tau, a)
         self._verify(xi)
         self.xi_cmd = xi
         self.lag.command(np.where(self.healthy, xi, 0.0))
         self.master.send_targets([(nid, int(controlwords[i]), float(xi[i])) for i, nid in enumerate(self.nodes)])
         self.compute_times.add(time.perf_counter() - t0)
+
+    def _non_redundant(self) -> bool:
+        return self.mode == DEGRADED and int(self.healthy.sum()) == self.n
+
+    def _filter_deviation(self, q_ref: np.ndarray, qd_ref: np.ndarray) -> None:
+        """Low-pass (2nd order, critically damped, ``non_redundant_filter_hz``) the
+        deviation of the joint estimate from the reference, not the estimate itself: the
+        reference motion passes without lag, the rotor mode (~115 Hz) that the open meshes
+        excite and the encoders see is cut by (f_c / f)^2 before the derivative term.
+        Run every cycle, so it is warm when a failure makes it the tracking input."""
+        w = 2 * math.pi * self.config.non_redundant_filter_hz
+        dt = self.config.period_s
+        acc = w * w * ((self.q - q_ref) - self.deviation_filtered) - 2 * w * self.deviation_rate_filtered
+        self.deviation_rate_filtered = self.deviation_rate_filtered + acc * dt
+        self.deviation_filtered = self.deviation_filtered + self.deviation_rate_filtered * dt
+        self.q_filtered = q_ref + self.deviation_filtered
+        self.qd_filtered = qd_ref + self.deviation_rate_filtered
 
     def _allocate(self, tau: np.ndarray, a: np.ndarray) -> np.ndarray:
         if self._pose_dependent and self._started:
