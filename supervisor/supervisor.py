@@ -93,6 +93,9 @@ class ModeEvent:
 
 class Supervisor:
     def __init__(self, master: CanopenMaster, config: SupervisorConfig):
+        if not 0.0 < 2 * math.pi * config.non_redundant_filter_hz * config.period_s <= 0.5:
+            # The filter is integrated explicitly once per period: keep w T small.
+            raise ValueError(f"non_redundant_filter_hz = {config.non_redundant_filter_hz}: expected 0 < 2 pi f T <= 0.5 at period_s = {config.period_s}")
         self.master = master
         self.config = config
         model = config.model

@@ -181,3 +181,37 @@ def test_a_machine_leaving_its_model_ends_the_run_as_failed_not_as_a_crash():
             b.shutdown()
     assert not result.passed
     assert "out of reach (injected)" in result.criteria["completed"]["value"]
+
+
+def test_losing_m3_is_tracked_only_on_the_low_passed_estimate_and_a_near_singular_remainder_stops():
+    """arm2 without m3 (sigma ratio 0.06): on the raw encoder estimate (the path of the
+    still-redundant modes) the derivative term feeds the rotor-on-mesh ringing (~112 Hz)
+    back into m1 and the loop diverges; on the deviation low-passed at 6 Hz it tracks.
+    Below min_remainder_conditioning the supervisor stops instead."""
+    import dataclasses
+
+    from tools.scenario import SCENARIO_DIR, _run, build, run_scenario
+
+    sc = load_scenario(SCENARIO_DIR / "arm2_power_loss_m3.toml")
+    sc = dataclasses.replace(sc, duration_s=2.0)
+    errors = {}
+    for filtered in (True, False):
+        rig, master, sv, buses = build(sc)
+        try:
+            if not filtered:
+                sv._non_redundant = lambda: False
+            result = _run(sc, rig, master, sv, None, None)
+        finally:
+            for b in buses:
+                b.shutdown()
+        assert result.metrics["modes"] == ["REDUNDANT", "DEGRADED"]
+        errors[filtered] = result.metrics["tracking_error_after_fault_rad"]
+    assert errors[True] < 0.05 and errors[False] > 0.3
+    strict = dataclasses.replace(sc, duration_s=1.7, fdir=dataclasses.replace(sc.fdir, min_remainder_conditioning=0.1))
+    assert run_scenario(strict).metrics["modes"] == ["REDUNDANT", "SAFE_STOP"]
+
+
+def test_non_redundant_filter_must_be_resolved_by_the_period():
+    mech = mechanism.load("arm2")
+    with pytest.raises(ValueError, match="non_redundant_filter_hz"):
+        Supervisor(None, SupervisorConfig(mech, (1, 2, 3), Hold((0.0, 1.0)), (400.0, 400.0), (40.0, 40.0), non_redundant_filter_hz=300.0))
