@@ -29,6 +29,7 @@ REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
 CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
+FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c tanh(w / this)
 
 
 class SetpointViolation(AssertionError):
@@ -52,7 +53,8 @@ class SupervisorConfig:
     # Non-redundant (n bidirectional lines left): track on the deviation from the reference
     # low-passed at this corner, far below the rotor-on-mesh mode (sqrt(k / J_m) ~ 112 Hz
     # for the servo line) that the open meshes ring at and the motor encoders see, with
-    # the loop bandwidth scaled to stay well below the corner. See README, FDIR.
+    # the loop bandwidth scaled to stay well below the corner, and the motor friction fed
+    # forward. See README, FDIR.
     non_redundant_gain_scale: float = 0.5
     non_redundant_filter_hz: float = 6.0
     fdir: FdirConfig = field(default_factory=FdirConfig)
@@ -209,7 +211,7 @@ class Supervisor:
         """Torque each healthy line hands to its mesh: reported motor torque less the
         model's motor friction (Coulomb smoothed over 0.05 rad/s)."""
         phid = a.T @ self.qd
-        friction = self.viscous * phid + self.coulomb * np.tanh(phid / 0.05)
+        friction = self.viscous * phid + self.coulomb * np.tanh(phid / FRICTION_SMOOTHING_RAD_S)
         return np.where(self.healthy, self.torque_actual - friction, 0.0)
 
     def _deflection_estimate(self) -> np.ndarray:
@@ -454,8 +456,10 @@ class Supervisor:
                 self.q_ref = q_ref
                 self._filter_deviation(q_ref, qd_ref)
                 if self._non_redundant():
-                    # Open meshes: track on the low-passed estimate at the softer bandwidth.
+                    # Open meshes: track on the low-passed deviation at the softer bandwidth,
+                    # with the model's motor friction fed forward (no preload hides it now).
                     self.tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, gain_scale=cfg.non_redundant_gain_scale)
+                    self.tau = self.tau + self._motor_friction_feedforward(a, qd_ref)
                 else:
                     scale = 1.0 if self.mode == REDUNDANT else cfg.degraded_gain_scale
                     self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=self._bias)
@@ -465,6 +469,14 @@ class Supervisor:
         self.lag.command(np.where(self.healthy, xi, 0.0))
         self.master.send_targets([(nid, int(controlwords[i]), float(xi[i])) for i, nid in enumerate(self.nodes)])
         self.compute_times.add(time.perf_counter() - t0)
+
+    def _motor_friction_feedforward(self, a: np.ndarray, qd_ref: np.ndarray) -> np.ndarray:
+        """Joint torque the model's motor friction takes at the reference velocity, for
+        every rotor, failed ones too (a stopped drive's rotor is dragged along by its
+        flank): at small demanded torques it is the main disturbance left (m3's Coulomb
+        friction through 24 is 0.024 N m at the elbow)."""
+        phid = a.T @ qd_ref
+        return a @ (self.viscous * phid + self.coulomb * np.tanh(phid / FRICTION_SMOOTHING_RAD_S))
 
     def _non_redundant(self) -> bool:
         return self.mode == DEGRADED and int(self.healthy.sum()) == self.n
