@@ -484,7 +484,7 @@ class Supervisor:
     def _filter_deviation(self, q_ref: np.ndarray, qd_ref: np.ndarray) -> None:
         """Low-pass (2nd order, critically damped, ``non_redundant_filter_hz``) the
         deviation of the joint estimate from the reference, not the estimate itself: the
-        reference motion passes without lag, the rotor mode (~115 Hz) that the open meshes
+        reference motion passes without lag, the rotor mode (~112 Hz) that the open meshes
         excite and the encoders see is cut by (f_c / f)^2 before the derivative term.
         Run every cycle, so it is warm when a failure makes it the tracking input."""
         w = 2 * math.pi * self.config.non_redundant_filter_hz
