@@ -31,6 +31,7 @@ STARTUP_S = 0.2  # hold the start pose while the preload builds up; the trajecto
 CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
+FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c tanh(w / this)
 
 
 def _sigma_ratio(a: np.ndarray) -> float:
@@ -62,7 +63,14 @@ class SupervisorConfig:
     drive_torque_bandwidth_hz: float = 500.0
     startup_s: float = STARTUP_S
     brake_s: float = 0.3  # safe stop: brake with what is left before quick-stopping all
-    degraded_gain_scale: float = 0.3  # softer tracking through bidirectional meshes with backlash
+    degraded_gain_scale: float = 0.3  # softer tracking while degraded but still redundant
+    # Non-redundant (n bidirectional lines left): track on the deviation from the reference
+    # low-passed at this corner, far below the rotor-on-mesh mode (sqrt(k / J_m) ~ 112 Hz
+    # for the servo line) that the open meshes ring at and the motor encoders see, with
+    # the loop bandwidth scaled to stay well below the corner, and the motor friction fed
+    # forward. See README, FDIR.
+    non_redundant_gain_scale: float = 0.5
+    non_redundant_filter_hz: float = 6.0
     fdir: FdirConfig = field(default_factory=FdirConfig)
     # Feedforward of a *known* process load (a machining controller knows its planned
     # cutting force): t_s (supervisor clock) -> the generalized wrench the drives must
@@ -124,6 +132,9 @@ class ModeEvent:
 
 class Supervisor:
     def __init__(self, master: CanopenMaster, config: SupervisorConfig):
+        if not 0.0 < 2 * math.pi * config.non_redundant_filter_hz * config.period_s <= 0.5:
+            # The filter is integrated explicitly once per period: keep w T small.
+            raise ValueError(f"non_redundant_filter_hz = {config.non_redundant_filter_hz}: expected 0 < 2 pi f T <= 0.5 at period_s = {config.period_s}")
         self.master = master
         self.config = config
         model = config.model
@@ -194,6 +205,10 @@ class Supervisor:
         self._q_measured = np.zeros(self.n)
         self._q_measured_s: float | None = None
         self._gap_before = False
+        self.q_filtered = self.q.copy()  # the low-passed joint estimate and its rate
+        self.qd_filtered = np.zeros(self.n)
+        self.deviation_filtered = np.zeros(self.n)  # low-passed q - q_ref and its rate
+        self.deviation_rate_filtered = np.zeros(self.n)
 
     # -- boot --------------------------------------------------------------------
     def boot(self) -> None:
@@ -246,8 +261,9 @@ class Supervisor:
         return fresh
 
     def _motor_friction_nm(self, phid: np.ndarray) -> np.ndarray:
-        """The model's motor friction at motor speeds phid (Coulomb smoothed over 0.05 rad/s)."""
-        return self.viscous * phid + self.coulomb * np.tanh(phid / 0.05)
+        """The model's motor friction at motor speeds phid (Coulomb smoothed over
+        FRICTION_SMOOTHING_RAD_S)."""
+        return self.viscous * phid + self.coulomb * np.tanh(phid / FRICTION_SMOOTHING_RAD_S)
 
     def _mesh_torque_estimate(self, a: np.ndarray) -> np.ndarray:
         """Torque each healthy line hands to its mesh: reported motor torque less the
@@ -448,9 +464,9 @@ class Supervisor:
         self.observer.reset()
         remaining = int(self.healthy.sum())
         conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)
-        if remaining < self.n or conditioning < self.config.fdir.min_conditioning:
-            # Too few lines, or a near-singular remainder: through backlash its joint
-            # estimate and torques are too weak to track with; stop under control.
+        if remaining < self.n or conditioning < self.config.fdir.min_remainder_conditioning:
+            # Too few lines, or a remainder close to rank loss: one joint direction is
+            # (almost) out of reach; stop under control.
             self._enter_safe_stop(Detection(det.line, det.kind, det.cycle, f"{det.detail}; remaining lines: sigma_min/sigma_max = {conditioning:.3f}"))
             return
         if remaining == self.n:
@@ -612,28 +628,59 @@ class Supervisor:
                 self._started = True
                 q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
                 self.q_ref = q_ref
-                # Softer only through bidirectional meshes (backlash in the loop); a degraded
-                # machine that is still redundant keeps every mesh closed and its full gains.
-                scale = cfg.degraded_gain_scale if (self.bidirectional & self.healthy).any() else 1.0
-                bias = self._bias
-                if self._pose_dependent:
-                    # The rotors' Coriolis terms through A(q) grow like 1/sin^3 of a leg's
-                    # elbow angle near a stretched leg and flip sign as it passes: evaluated
-                    # at the filtered (lagging) velocity estimate they push the wrong way.
-                    # The planned motion gives them without that lag.
-                    bias = self.model.reflected_bias_nm(q_ref, qd_ref)
-                self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=bias) + planned
+                self._filter_deviation(q_ref, qd_ref)
                 preload = None
-                if self._pose_dependent:
-                    # Keep the mesh torque xi - rotor share on the preload side, not only xi.
-                    rotor = self._rotor_share_nm(q_ref, qd_ref, self.tracker.accel)
-                    preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
+                if self._non_redundant():
+                    # Open meshes: track on the low-passed deviation at the softer bandwidth,
+                    # with the model's motor friction fed forward (no preload hides it now).
+                    self.tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, gain_scale=cfg.non_redundant_gain_scale)
+                    self.tau = self.tau + self._motor_friction_feedforward(a, qd_ref) + planned
+                else:
+                    # Softer only through bidirectional meshes (backlash in the loop); a degraded
+                    # machine that is still redundant keeps every mesh closed and its full gains.
+                    scale = cfg.degraded_gain_scale if (self.bidirectional & self.healthy).any() else 1.0
+                    bias = self._bias
+                    if self._pose_dependent:
+                        # The rotors' Coriolis terms through A(q) grow like 1/sin^3 of a leg's
+                        # elbow angle near a stretched leg and flip sign as it passes: evaluated
+                        # at the filtered (lagging) velocity estimate they push the wrong way.
+                        # The planned motion gives them without that lag.
+                        bias = self.model.reflected_bias_nm(q_ref, qd_ref)
+                    self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=bias) + planned
+                    if self._pose_dependent:
+                        # Keep the mesh torque xi - rotor share on the preload side, not only xi.
+                        rotor = self._rotor_share_nm(q_ref, qd_ref, self.tracker.accel)
+                        preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
                 xi = self._allocate(self.tau, a, preload)
         self._verify(xi)
         self.xi_cmd = xi
         self.lag.command(np.where(self.healthy, xi, 0.0))
         self.master.send_targets([(nid, int(controlwords[i]), float(xi[i])) for i, nid in enumerate(self.nodes)])
         self.compute_times.add(time.perf_counter() - t0)
+
+    def _motor_friction_feedforward(self, a: np.ndarray, qd_ref: np.ndarray) -> np.ndarray:
+        """Joint torque the model's motor friction takes at the reference velocity, for
+        every rotor, failed ones too (a stopped drive's rotor is dragged along by its
+        flank): at small demanded torques it is the main disturbance left (m3's Coulomb
+        friction through 24 is 0.024 N m at the elbow)."""
+        return a @ self._motor_friction_nm(a.T @ qd_ref)
+
+    def _non_redundant(self) -> bool:
+        return self.mode == DEGRADED and int(self.healthy.sum()) == self.n
+
+    def _filter_deviation(self, q_ref: np.ndarray, qd_ref: np.ndarray) -> None:
+        """Low-pass (2nd order, critically damped, ``non_redundant_filter_hz``) the
+        deviation of the joint estimate from the reference, not the estimate itself: the
+        reference motion passes without lag, the rotor mode (~112 Hz) that the open meshes
+        excite and the encoders see is cut by (f_c / f)^2 before the derivative term.
+        Run every cycle, so it is warm when a failure makes it the tracking input."""
+        w = 2 * math.pi * self.config.non_redundant_filter_hz
+        dt = self.config.period_s
+        acc = w * w * ((self.q - q_ref) - self.deviation_filtered) - 2 * w * self.deviation_rate_filtered
+        self.deviation_rate_filtered = self.deviation_rate_filtered + acc * dt
+        self.deviation_filtered = self.deviation_filtered + self.deviation_rate_filtered * dt
+        self.q_filtered = q_ref + self.deviation_filtered
+        self.qd_filtered = qd_ref + self.deviation_rate_filtered
 
     def _allocate(self, tau: np.ndarray, a: np.ndarray, preload_nm: np.ndarray | None = None) -> np.ndarray:
         if self._pose_dependent and self._started:
