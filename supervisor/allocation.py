@@ -159,7 +159,11 @@ import warnings
 import dataclasses
 from dataclasses import dataclass
 
+import os
+
 import numpy as np
+
+from . import allocation_kernel as _ak
 
 __all__ = [
     "AllocationError",
@@ -179,17 +183,17 @@ STATUS_NOT_ALLOCATABLE = "not_allocatable"
 _EPS = np.finfo(float).eps
 #: relative tolerance on the (scaled) torque residual below which a demand is
 #: considered attained (feasible).
-_FEAS_RTOL = 1e-9
+_FEAS_RTOL = _ak.FEAS_RTOL
 #: pre-clip box violation (relative to the torque scale) tolerated as round-off.
-_VIOLATION_RTOL = 1e-7
+_VIOLATION_RTOL = _ak.VIOLATION_RTOL
 #: a Gram matrix with det < _SINGULAR_RTOL (trace/n)^n is treated as singular
 #: (then a rank-revealing eigen-decomposition with cut _RANK_CUT is used).
-_SINGULAR_RTOL = 1e-10
-_RANK_CUT = 1e-10
+_SINGULAR_RTOL = _ak.SINGULAR_RTOL
+_RANK_CUT = _ak.RANK_CUT
 #: demands larger than this (in any unit) are shrunk radially before solving:
 #: far outside the domain this leaves the saturated answer unchanged at float
 #: precision and keeps every intermediate finite.
-_TAU_CLAMP = 1e150
+_TAU_CLAMP = _ak.TAU_CLAMP
 
 
 #: tight tolerances for the reference (the default 1e-8 gap leaves ~1e-4 of
@@ -550,6 +554,8 @@ def null_space_vector(A, sense=None):
 # ----------------------------------------------------------------------------
 
 _NO_PINS = {}
+KERNEL_ENV = "HIL_ALLOC_KERNEL"   # "reference" forces the plain-Python path
+_METHODS = {_ak.CLOSED_FORM: "closed_form", _ak.ACTIVE_SET: "active_set", _ak.NOT_ALLOCATABLE: "none"}
 
 
 class _Cycle:
@@ -564,7 +570,27 @@ class _Cycle:
     """
 
     __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
-                 "pin_side", "healthy", "sense", "cols", "key", "tau", "A")
+                 "pin_side", "healthy", "sense", "cols", "key", "tau", "A",
+                 "lo_a", "hi_a", "c_a", "cols_a", "any_fixed")
+
+
+def _arrays_of(cyc):
+    """Add the compiled path's views of a merged box to ``cyc``: float64 arrays
+    ``lo_a``, ``hi_a``, ``c_a``, the healthy indices ``cols_a`` (int64) and
+    ``any_fixed`` (a healthy drive with ``lo == hi``: its binding entry is
+    reported even when the working set is empty)."""
+    cyc.lo_a = np.array(cyc.lo, dtype=np.float64)
+    cyc.hi_a = np.array(cyc.hi, dtype=np.float64)
+    cyc.c_a = np.array(cyc.c, dtype=np.float64)
+    cyc.cols_a = np.array(list(cyc.cols), dtype=np.int64)
+    h = cyc.healthy
+    cyc.any_fixed = any(cyc.lo[i] == cyc.hi[i] and (h is None or h[i]) for i in range(len(cyc.lo)))
+
+
+def _array_key(value):
+    """Hashable key of a small per-cycle argument (array or sequence)."""
+    a = value if isinstance(value, np.ndarray) else np.asarray(value)
+    return a.dtype.str, a.shape, a.tobytes()
 
 
 class TorqueAllocator:
@@ -587,11 +613,14 @@ class TorqueAllocator:
     warm_start : start the active-set path from the previous solve's working
         set when the last two solves ended on the same one (same result,
         typically one sub-problem per cycle when tracking a trajectory).
+    kernel : None (default: "numba" unless $HIL_ALLOC_KERNEL=reference),
+        "numba" (:mod:`supervisor.allocation_kernel`, compiled) or
+        "reference" (the same algorithm in plain Python, this module).
     """
 
     def __init__(self, n, k, sense, preload_nm, max_torque_nm, rate_nm_per_s=None,
                  period_s=0.001, weights=None, rho=0.1, torque_weights=None,
-                 rank_tol=1e-6, warm_start=True):
+                 rank_tol=1e-6, warm_start=True, kernel=None):
         if int(n) != n or n < 1:
             raise ValueError(f"n: must be a positive integer, got {n!r}")
         if int(k) != k or k < 1:
@@ -652,13 +681,27 @@ class TorqueAllocator:
         self._as_cache = (None, None)     # scaled columns of the last A
         self.warm_start = bool(warm_start)
         self._warm = None     # (movable drives, final working set, same as the one before)
+        if kernel is None:
+            kernel = "reference" if os.environ.get(KERNEL_ENV, "").strip().lower() == "reference" \
+                else "numba"
+        if kernel not in ("numba", "reference"):
+            raise ValueError(f"kernel: expected None, 'numba' or 'reference', got {kernel!r}")
+        self.kernel = kernel
+        # compiled path: the same quantities as float64 arrays, warm-start memory,
+        # validated bounds per (sense, healthy) key (see _bounds)
+        self._q_a = np.array(self._q)
+        self._s_a = np.array(self._s)
+        self._v_a = np.array(self._v)
+        self._warm_a = np.zeros(k + 2, np.int64)
+        self._state_a = np.zeros(k, np.int64)
+        self._bounds_cache = {}
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):
         s = np.asarray(sense, dtype=float)
         if s.shape != (self.k,):
             raise ValueError(f"sense: expected shape ({self.k},), got {s.shape}")
-        if not np.isin(s, (-1.0, 0.0, 1.0)).all():
+        if not (np.abs(s) * (1.0 - np.abs(s)) == 0.0).all():     # each in {-1, 0, 1}
             raise ValueError(f"sense: values must be +1, -1 or 0, got {s}")
         return s
 
@@ -685,6 +728,9 @@ class TorqueAllocator:
 
     def box(self, xi_prev=None, healthy=None, sense=None):
         """Merged per-drive bounds ``(lo, hi)`` used by :meth:`solve`."""
+        if xi_prev is None:
+            b = self._bounds(sense, healthy)
+            return b.lo_a.copy(), b.hi_a.copy()
         cyc = _Cycle()
         self._merge_bounds(cyc, healthy, xi_prev, None, sense)
         return np.array(cyc.lo), np.array(cyc.hi)
@@ -696,7 +742,7 @@ class TorqueAllocator:
         if h.shape != (self.k,):
             raise ValueError(f"healthy: expected shape ({self.k},), got {h.shape}")
         if h.dtype != bool:
-            if not np.isin(h, (0, 1)).all():
+            if not ((h == 0) | (h == 1)).all():
                 raise ValueError(f"healthy: expected booleans, got {h}")
             h = h.astype(bool)
         return None if h.all() else h.tolist()
@@ -771,12 +817,72 @@ class TorqueAllocator:
             cyc.relaxed = tuple(i for i in cyc.relaxed if h[i])
         cyc.lo, cyc.hi, cyc.c = lo, hi, c
 
+    def _bounds(self, sense, healthy):
+        """Validated, merged bounds for ``xi_prev = xi_ref = None`` (the
+        supervisor's per-cycle call), cached per (sense, healthy): a cycle
+        with the same arguments costs a dict lookup instead of validation and
+        merging (``_merge_bounds``)."""
+        key = (None if sense is None else _array_key(sense),
+               None if healthy is None else _array_key(healthy))
+        hit = self._bounds_cache.get(key)
+        if hit is not None:
+            return hit
+        cyc = _Cycle()
+        self._merge_bounds(cyc, healthy, None, None, sense)
+        _arrays_of(cyc)
+        if len(self._bounds_cache) < 64:
+            self._bounds_cache[key] = cyc
+        return cyc
+
     # ------------------------------------------------------------------ solve
     def solve(self, tau_des, A, healthy=None, xi_prev=None, xi_ref=None, sense=None,
               method="auto"):
         """Allocate the joint torque ``tau_des`` (n,) with structure matrix ``A``."""
         if method != "auto" and method != "active_set":
             raise ValueError(f"method: expected 'auto' or 'active_set', got {method!r}")
+        if self.kernel == "reference":
+            return self._solve_python(tau_des, A, healthy, xi_prev, xi_ref, sense, method)
+        n, k = self.n, self.k
+        tau = np.asarray(tau_des, dtype=np.float64)
+        if tau.shape != (n,):
+            raise ValueError(f"tau_des: expected shape ({n},), got {tau.shape}")
+        A = np.asarray(A, dtype=np.float64)
+        if A.shape != (n, k):
+            raise ValueError(f"A: expected shape ({n}, {k}), got {A.shape}")
+        if not A.flags.c_contiguous:
+            A = np.ascontiguousarray(A)
+        if not tau.flags.c_contiguous:
+            tau = np.ascontiguousarray(tau)
+        if xi_prev is None and xi_ref is None:
+            b = self._bounds(sense, healthy)
+        else:
+            b = _Cycle()
+            self._merge_bounds(b, healthy, xi_prev, xi_ref, sense)
+            _arrays_of(b)
+        x = np.empty(k)
+        state = self._state_a
+        code, ratio, iters, feasible, known = _ak.allocate(
+            A, tau, b.lo_a, b.hi_a, b.c_a, b.cols_a, self._q_a, self._s_a, self._v_a,
+            method == "auto", self.rank_tol, self._max_iter, self._warm_a, self.warm_start,
+            x, state)
+        if code < 0:
+            bad = "tau_des" if code == _ak.BAD_TAU else "A"
+            raise ValueError(f"{bad}: values must be finite, got {tau if bad == 'tau_des' else A}")
+        unalloc = np.empty(n)
+        viol, exceeded, res_norm = _ak.finish(A, tau, b.lo_a, b.hi_a, x, state, known, unalloc)
+        if exceeded:
+            raise AllocationError(f"setpoint violates its box by {viol:g}: {x}")
+        st = state.tolist()
+        binding = self._binding(b, None, st, 0.0) if (b.any_fixed or any(st)) else ()
+        if code == _ak.NOT_ALLOCATABLE:
+            status, feasible = STATUS_NOT_ALLOCATABLE, False
+        else:
+            status = STATUS_OK if feasible else STATUS_SATURATED
+        return AllocationResult._fast(x, bool(feasible), unalloc, res_norm, binding, status,
+                                      ratio, iters, b.relaxed, _METHODS[code])
+
+    def _solve_python(self, tau_des, A, healthy, xi_prev, xi_ref, sense, method):
+        """:meth:`solve` in plain Python (``kernel="reference"``)."""
         cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense)
         n = self.n
         t = cyc.t

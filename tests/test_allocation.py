@@ -450,7 +450,7 @@ def test_huge_demand_saturates_with_right_sign(name):
 
 
 def test_verify_step_raises_on_out_of_box_internal_result(monkeypatch):
-    al = make(WRIST, [1, 1, 1, 1])
+    al = make(WRIST, [1, 1, 1, 1], kernel="reference")
 
     def broken(t, cyc, *args):
         x = list(cyc.lo)
@@ -460,6 +460,35 @@ def test_verify_step_raises_on_out_of_box_internal_result(monkeypatch):
     monkeypatch.setattr(al, "_active_set", broken)
     with pytest.raises(AllocationError):
         al.solve([0.0, 0.0, 0.0], WRIST, method="active_set")
+
+
+def test_verify_step_raises_on_out_of_box_compiled_result(monkeypatch):
+    """The compiled path verifies in a separate step (allocation_kernel.finish)."""
+    from supervisor import allocation_kernel
+
+    al = make(WRIST, [1, 1, 1, 1])
+    real = allocation_kernel.allocate
+
+    def broken(*args):
+        out = real(*args)
+        x = args[-2]
+        x[0] = -0.5           # wrong sign: must never be sent
+        return out
+
+    monkeypatch.setattr(allocation_kernel, "allocate", broken)
+    for method in ("auto", "active_set"):
+        with pytest.raises(AllocationError):
+            al.solve([0.0, 0.0, 0.0], WRIST, method=method)
+    x = al.box()[0].copy()
+    # a round-off sized excursion is clipped, never sent outside the box
+    def off_by_round_off(*args):
+        real(*args)
+        args[-2][:] = x - 1e-12
+        return allocation_kernel.ACTIVE_SET, 1.0, 1, True, False
+
+    monkeypatch.setattr(allocation_kernel, "allocate", off_by_round_off)
+    r = al.solve([0.0, 0.0, 0.0], WRIST)
+    assert np.array_equal(r.xi, x)
 
 
 def test_result_is_frozen():
