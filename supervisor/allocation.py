@@ -571,19 +571,19 @@ class _Cycle:
 
     __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
                  "pin_side", "healthy", "sense", "cols", "key", "tau", "A",
-                 "lo_a", "hi_a", "c_a", "cols_a", "any_fixed")
+                 "lo_a", "hi_a", "box_a", "any_fixed")
 
 
 def _arrays_of(cyc):
-    """Add the compiled path's views of a merged box to ``cyc``: float64 arrays
-    ``lo_a``, ``hi_a``, ``c_a``, the healthy indices ``cols_a`` (int64) and
-    ``any_fixed`` (a healthy drive with ``lo == hi``: its binding entry is
-    reported even when the working set is empty)."""
-    cyc.lo_a = np.array(cyc.lo, dtype=np.float64)
-    cyc.hi_a = np.array(cyc.hi, dtype=np.float64)
-    cyc.c_a = np.array(cyc.c, dtype=np.float64)
-    cyc.cols_a = np.array(list(cyc.cols), dtype=np.int64)
+    """Add the compiled path's view of a merged box to ``cyc``: ``box_a``
+    (allocation_kernel's (4, k) layout: lo, hi, c, healthy), ``lo_a``, ``hi_a``
+    (rows of it) and ``any_fixed`` (a healthy drive with ``lo == hi``: its
+    binding entry is reported even when the working set is empty)."""
     h = cyc.healthy
+    k = len(cyc.lo)
+    cyc.box_a = np.array([cyc.lo, cyc.hi, cyc.c, [1.0] * k if h is None else [float(x) for x in h]],
+                         dtype=np.float64)
+    cyc.lo_a, cyc.hi_a = cyc.box_a[_ak.BOX_LO], cyc.box_a[_ak.BOX_HI]
     cyc.any_fixed = any(cyc.lo[i] == cyc.hi[i] and (h is None or h[i]) for i in range(len(cyc.lo)))
 
 
@@ -689,11 +689,10 @@ class TorqueAllocator:
         self.kernel = kernel
         # compiled path: the same quantities as float64 arrays, warm-start memory,
         # validated bounds per (sense, healthy) key (see _bounds)
-        self._q_a = np.array(self._q)
-        self._s_a = np.array(self._s)
-        self._v_a = np.array(self._v)
-        self._warm_a = np.zeros(k + 2, np.int64)
-        self._state_a = np.zeros(k, np.int64)
+        self._params = np.array(self._q + self._s + self._v + [self.rank_tol, self._max_iter,
+                                                                 float(self.warm_start)])
+        assert self._params.shape == (_ak.params_size(n, k),)
+        self._iw = np.zeros(_ak.iw_size(k), np.int64)      # working set, warm start, results
         self._bounds_cache = {}
 
     # ------------------------------------------------------------------ setup
@@ -859,26 +858,25 @@ class TorqueAllocator:
             b = _Cycle()
             self._merge_bounds(b, healthy, xi_prev, xi_ref, sense)
             _arrays_of(b)
-        x = np.empty(k)
-        state = self._state_a
-        code, ratio, iters, feasible, known = _ak.allocate(
-            A, tau, b.lo_a, b.hi_a, b.c_a, b.cols_a, self._q_a, self._s_a, self._v_a,
-            method == "auto", self.rank_tol, self._max_iter, self._warm_a, self.warm_start,
-            x, state)
+        out = np.empty(k + n + _ak.OUT_SCALARS)         # x, unallocated, scalars
+        iw = self._iw
+        _ak.solve(A, tau, b.box_a, self._params, iw, out, method == "auto")
+        ints = iw.tolist()
+        code, iters, feasible, exceeded = ints[2 * k + 2:]
         if code < 0:
             bad = "tau_des" if code == _ak.BAD_TAU else "A"
             raise ValueError(f"{bad}: values must be finite, got {tau if bad == 'tau_des' else A}")
-        unalloc = np.empty(n)
-        viol, exceeded, res_norm = _ak.finish(A, tau, b.lo_a, b.hi_a, x, state, known, unalloc)
+        x = out[:k]
+        ratio, res_norm, viol = out[k + n:].tolist()
         if exceeded:
             raise AllocationError(f"setpoint violates its box by {viol:g}: {x}")
-        st = state.tolist()
+        st = ints[:k]
         binding = self._binding(b, None, st, 0.0) if (b.any_fixed or any(st)) else ()
         if code == _ak.NOT_ALLOCATABLE:
             status, feasible = STATUS_NOT_ALLOCATABLE, False
         else:
             status = STATUS_OK if feasible else STATUS_SATURATED
-        return AllocationResult._fast(x, bool(feasible), unalloc, res_norm, binding, status,
+        return AllocationResult._fast(x, feasible == 1, out[k:k + n], res_norm, binding, status,
                                       ratio, iters, b.relaxed, _METHODS[code])
 
     def _solve_python(self, tau_des, A, healthy, xi_prev, xi_ref, sense, method):

@@ -9,20 +9,22 @@ numba.  The Python implementation in ``allocation.py`` stays the readable
 reference: the tests hold the two to 1e-12 (and equal working sets and
 iteration counts) on random and adversarial demands.
 
-Two entry points, called once each per solve:
+Entry point ``solve`` (one call per cycle) runs two steps:
 
 ``allocate``  the solve proper: input finiteness, demand clamp, closed form
               for k_H = n + 1 (n <= 3), lexicographic active set otherwise,
               warm start.  Writes the setpoints ``x`` and the working set
               ``state`` (-1 lower / +1 upper / 0 free, per drive).
-``finish``    verify-and-clip of ``x`` into ``[lo, hi]`` (a separate step, so
-              it checks whatever ``allocate`` produced), the unallocated torque
-              and its norm, and the bound detection by value when no working set
-              is known (closed form with nothing pinned, hold point).
+``finish``    verify-and-clip of ``x`` into ``[lo, hi]`` (a separate step: it
+              checks whatever ``allocate`` produced), the unallocated torque and
+              its norm, and the bound detection by value when no working set is
+              known (closed form with nothing pinned, hold point).
 
-One specialization only: every array is float64 / int64, C-contiguous (the
-wrapper makes sure), flags are ints; compiled once (or loaded from the
-``cache=True`` file in __pycache__).
+Few arguments, packed (layouts below): with caches cold -- the supervisor
+runs other code between two cycles -- numba's dispatcher costs ~1 µs per
+argument, more than the solve itself.  One specialization only: every array
+is float64 / int64, C-contiguous (the wrapper makes sure); compiled once (or
+loaded from the ``cache=True`` file in __pycache__).
 
 Warm-start memory ``warm`` (int64, k + 2): ``warm[:k]`` the final working set
 of the last active-set solve, ``FIXED`` for drives that were not movable
@@ -53,6 +55,29 @@ CLOSED_FORM = 1
 ACTIVE_SET = 2
 
 FIXED = 9  # warm[i]: drive i was not movable in the last active-set solve
+
+# Layouts of the packed arguments of ``solve`` (k drives, n joints):
+#   box    float64 (4, k): rows lo, hi, c (target of the secondary objective), healthy (1.0 / 0.0)
+#   params float64 (2k + n + 3): q (k) = w^2 + rho, s (k) = 1/sqrt(q), v (n) torque weights,
+#          then rank_tol, max_iter, warm_enabled (0.0 / 1.0)
+#   iw     int64 (2k + 7): state (k), warm (k + 2, persistent), then the results
+#          code, iterations, feasible, exceeded (violation beyond round-off)
+#   out    float64 (k + n + 3): x (k), unallocated (n), sigma_min_ratio, residual norm, violation
+BOX_LO, BOX_HI, BOX_C, BOX_HEALTHY = 0, 1, 2, 3
+IW_RESULTS = 4   # iw[2k + 2:] holds code, iterations, feasible, exceeded
+OUT_SCALARS = 3  # out[k + n:] holds ratio, residual norm, violation
+
+
+def params_size(n, k):
+    return 2 * k + n + 3
+
+
+def iw_size(k):
+    return 2 * k + 2 + IW_RESULTS
+
+
+def out_size(n, k):
+    return k + n + OUT_SCALARS
 
 
 # ---------------------------------------------------------------- small dense algebra
@@ -723,3 +748,34 @@ def finish(A, tau, lo, hi, x, state, state_known, unalloc):
             norm += (unalloc[r] / big) ** 2
         norm = big * math.sqrt(norm)
     return viol, bad, norm
+
+
+@njit(cache=True)
+def solve(A, tau, box, params, iw, out, auto):
+    """``allocate`` then ``finish`` on the packed arguments (layouts above)."""
+    n, k = A.shape
+    lo, hi, c, healthy = box[BOX_LO], box[BOX_HI], box[BOX_C], box[BOX_HEALTHY]
+    kh = 0
+    for i in range(k):
+        if healthy[i] != 0.0:
+            kh += 1
+    cols = np.empty(kh, np.int64)
+    kh = 0
+    for i in range(k):
+        if healthy[i] != 0.0:
+            cols[kh] = i
+            kh += 1
+    q, s, v = params[:k], params[k:2 * k], params[2 * k:2 * k + n]
+    rank_tol = params[2 * k + n]
+    max_iter = int(params[2 * k + n + 1])
+    warm_enabled = params[2 * k + n + 2] != 0.0
+    state, warm, res = iw[:k], iw[k:2 * k + 2], iw[2 * k + 2:]
+    x, unalloc, scalars = out[:k], out[k:k + n], out[k + n:]
+    code, ratio, iters, feasible, known = allocate(A, tau, lo, hi, c, cols, q, s, v, auto, rank_tol,
+                                                   max_iter, warm, warm_enabled, x, state)
+    res[0], res[1], res[2], res[3] = code, iters, feasible, 0
+    if code < 0:
+        return
+    viol, bad, norm = finish(A, tau, lo, hi, x, state, known, unalloc)
+    res[3] = bad
+    scalars[0], scalars[1], scalars[2] = ratio, norm, viol

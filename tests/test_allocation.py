@@ -463,32 +463,33 @@ def test_verify_step_raises_on_out_of_box_internal_result(monkeypatch):
 
 
 def test_verify_step_raises_on_out_of_box_compiled_result(monkeypatch):
-    """The compiled path verifies in a separate step (allocation_kernel.finish)."""
-    from supervisor import allocation_kernel
+    """The compiled path verifies in a separate step (allocation_kernel.finish):
+    run ``solve`` interpreted (``py_func``) around a broken ``allocate``."""
+    from supervisor import allocation_kernel as ak
 
     al = make(WRIST, [1, 1, 1, 1])
-    real = allocation_kernel.allocate
+    real = ak.allocate
+    x_ok = al.box()[0].copy()
 
-    def broken(*args):
+    def wrong_sign(*args):
         out = real(*args)
-        x = args[-2]
-        x[0] = -0.5           # wrong sign: must never be sent
+        args[-2][0] = -0.5    # wrong sign: must never be sent
         return out
 
-    monkeypatch.setattr(allocation_kernel, "allocate", broken)
+    def round_off(*args):
+        real(*args)
+        args[-2][:] = x_ok - 1e-12
+        return ak.ACTIVE_SET, 1.0, 1, True, False
+
+    monkeypatch.setattr(ak, "solve", ak.solve.py_func)
+    monkeypatch.setattr(ak, "allocate", wrong_sign)
     for method in ("auto", "active_set"):
         with pytest.raises(AllocationError):
             al.solve([0.0, 0.0, 0.0], WRIST, method=method)
-    x = al.box()[0].copy()
     # a round-off sized excursion is clipped, never sent outside the box
-    def off_by_round_off(*args):
-        real(*args)
-        args[-2][:] = x - 1e-12
-        return allocation_kernel.ACTIVE_SET, 1.0, 1, True, False
-
-    monkeypatch.setattr(allocation_kernel, "allocate", off_by_round_off)
+    monkeypatch.setattr(ak, "allocate", round_off)
     r = al.solve([0.0, 0.0, 0.0], WRIST)
-    assert np.array_equal(r.xi, x)
+    assert np.array_equal(r.xi, x_ok)
 
 
 def test_result_is_frozen():
