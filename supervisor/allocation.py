@@ -555,6 +555,7 @@ def null_space_vector(A, sense=None):
 
 _NO_PINS = {}
 KERNEL_ENV = "HIL_ALLOC_KERNEL"   # "reference" forces the plain-Python path
+_COMPILED = []   # [allocation_kernel.compiled_solve()], filled at the first compiled solve
 _METHODS = {_ak.CLOSED_FORM: "closed_form", _ak.ACTIVE_SET: "active_set", _ak.NOT_ALLOCATABLE: "none"}
 
 
@@ -694,6 +695,7 @@ class TorqueAllocator:
         assert self._params.shape == (_ak.params_size(n, k),)
         self._iw = np.zeros(_ak.iw_size(k), np.int64)      # working set, warm start, results
         self._bounds_cache = {}
+        self._bounds_default = None
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):
@@ -821,6 +823,8 @@ class TorqueAllocator:
         supervisor's per-cycle call), cached per (sense, healthy): a cycle
         with the same arguments costs a dict lookup instead of validation and
         merging (``_merge_bounds``)."""
+        if sense is None and healthy is None and self._bounds_default is not None:
+            return self._bounds_default
         key = (None if sense is None else _array_key(sense),
                None if healthy is None else _array_key(healthy))
         hit = self._bounds_cache.get(key)
@@ -831,6 +835,8 @@ class TorqueAllocator:
         _arrays_of(cyc)
         if len(self._bounds_cache) < 64:
             self._bounds_cache[key] = cyc
+        if key == (None, None):
+            self._bounds_default = cyc
         return cyc
 
     # ------------------------------------------------------------------ solve
@@ -841,6 +847,8 @@ class TorqueAllocator:
             raise ValueError(f"method: expected 'auto' or 'active_set', got {method!r}")
         if self.kernel == "reference":
             return self._solve_python(tau_des, A, healthy, xi_prev, xi_ref, sense, method)
+        # Per-cycle path: few Python operations (with caches cold -- other code
+        # runs between two cycles -- each one costs), one compiled call.
         n, k = self.n, self.k
         tau = np.asarray(tau_des, dtype=np.float64)
         if tau.shape != (n,):
@@ -848,19 +856,19 @@ class TorqueAllocator:
         A = np.asarray(A, dtype=np.float64)
         if A.shape != (n, k):
             raise ValueError(f"A: expected shape ({n}, {k}), got {A.shape}")
-        if not A.flags.c_contiguous:
-            A = np.ascontiguousarray(A)
-        if not tau.flags.c_contiguous:
-            tau = np.ascontiguousarray(tau)
+        if not (A.flags.c_contiguous and tau.flags.c_contiguous):
+            A, tau = np.ascontiguousarray(A), np.ascontiguousarray(tau)
         if xi_prev is None and xi_ref is None:
             b = self._bounds(sense, healthy)
         else:
             b = _Cycle()
             self._merge_bounds(b, healthy, xi_prev, xi_ref, sense)
             _arrays_of(b)
+        if not _COMPILED:
+            _COMPILED.append(_ak.compiled_solve())
         out = np.empty(k + n + _ak.OUT_SCALARS)         # x, unallocated, scalars
         iw = self._iw
-        _ak.solve(A, tau, b.box_a, self._params, iw, out, method == "auto")
+        _COMPILED[0](A, tau, b.box_a, self._params, iw, out, method == "auto")
         ints = iw.tolist()
         code, iters, feasible, exceeded = ints[2 * k + 2:]
         if code < 0:

@@ -68,6 +68,25 @@ IW_RESULTS = 4   # iw[2k + 2:] holds code, iterations, feasible, exceeded
 OUT_SCALARS = 3  # out[k + n:] holds ratio, residual norm, violation
 
 
+def compiled_solve():
+    """``solve``'s compiled entry point for its one specialization, called
+    without numba's per-call type dispatch (~10 µs with caches cold, half the
+    cold-call cost).  The caller must pass exactly that specialization:
+    float64 / int64 C-contiguous arrays of the layouts above and a bool --
+    ``TorqueAllocator.solve`` makes sure.  Falls back to the dispatcher if
+    numba's internals differ."""
+    import numba
+
+    n, k = 1, 2
+    args = (np.zeros((n, k)), np.zeros(n), np.zeros((4, k)), np.zeros(params_size(n, k)),
+            np.zeros(iw_size(k), np.int64), np.zeros(out_size(n, k)), True)
+    solve(*args)                       # compile, or load from the cache
+    try:
+        return solve.overloads[tuple(numba.typeof(a) for a in args)].entry_point
+    except (AttributeError, KeyError):  # pragma: no cover - other numba versions
+        return solve
+
+
 def params_size(n, k):
     return 2 * k + n + 3
 

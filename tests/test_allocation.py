@@ -481,7 +481,9 @@ def test_verify_step_raises_on_out_of_box_compiled_result(monkeypatch):
         args[-2][:] = x_ok - 1e-12
         return ak.ACTIVE_SET, 1.0, 1, True, False
 
-    monkeypatch.setattr(ak, "solve", ak.solve.py_func)
+    from supervisor import allocation
+
+    monkeypatch.setattr(allocation, "_COMPILED", [ak.solve.py_func])
     monkeypatch.setattr(ak, "allocate", wrong_sign)
     for method in ("auto", "active_set"):
         with pytest.raises(AllocationError):
