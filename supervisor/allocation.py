@@ -1472,17 +1472,26 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
     torque scaled by 1.15 about the domain centre (mostly feasible, with
     saturated stretches); or an explicit (n_samples, n) array.
     Solves are timed one by one with ``time.perf_counter_ns``, in blocks of
-    ``block`` samples alternating fast path / general active set / cvxpy, so
-    machine noise hits all of them alike.  Other keyword arguments go to
+    ``block`` samples alternating fast path / general active set / the same
+    algorithm in plain Python (``kernel="reference"``) / cvxpy, so machine
+    noise hits all of them alike.  The first solve of each block runs with
+    caches cold (after 25 cvxpy solves): 4 % of the samples, so the p99 is a
+    cold-cache time.  Each method keeps one allocator for the whole run (as
+    the supervisor does: warm start and caches apply; with random demands the
+    warm start rarely triggers).  Other keyword arguments go to
     :class:`TorqueAllocator`.
 
     Returns a dict: ``fast_median_us``/``fast_p99_us`` (``solve``, closed
-    form when k = n + 1), ``active_set_*`` (``solve(method="active_set")``),
-    ``cvxpy_*`` (``solve_reference``), ``speedup_median``
-    (cvxpy / fast), ``max_violation`` (box, after repair; must be 0.0),
-    ``wrong_sign_count``, ``max_rel_diff`` (max |xi - xi_cvxpy| / (1 +
-    max |xi_cvxpy|) over both fast paths), ``n_feasible``, ``methods``
-    (counts of the path taken by ``solve``), ``mean_iterations``.
+    form when k = n + 1), ``closed_form_*`` (the fast-path solves that the
+    closed form answered; None if none), ``active_set_*``
+    (``solve(method="active_set")``), ``python_*`` (``solve`` with
+    ``kernel="reference"``), ``cvxpy_*`` (``solve_reference``),
+    ``speedup_median`` (cvxpy / fast), ``speedup_vs_python_median``,
+    ``max_violation`` (box, after repair; must be 0.0), ``wrong_sign_count``,
+    ``max_rel_diff`` (max |xi - xi_cvxpy| / (1 + max |xi_cvxpy|) over the
+    three fast paths), ``max_rel_diff_python`` (compiled vs plain Python),
+    ``n_feasible``, ``methods`` (counts of the path taken by ``solve``),
+    ``mean_iterations``.
     """
     As = np.asarray(A, dtype=float)
     if As.ndim == 2:
@@ -1490,17 +1499,19 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
     if As.shape[0] != n_samples:
         raise ValueError(f"A: expected (n, k) or ({n_samples}, n, k), got {As.shape}")
     n, k = As.shape[1:]
-    make = lambda: TorqueAllocator(n, k, sense, preload_nm, max_torque_nm,  # noqa: E731
-                                   **allocator_kwargs)
+    make = lambda **kw: TorqueAllocator(n, k, sense, preload_nm, max_torque_nm,  # noqa: E731
+                                        **allocator_kwargs, **kw)
     fast, general, ref = make(), make(), make()
+    python = make(kernel="reference")
     rng = np.random.default_rng(seed)
     lo, hi = fast.box()
     taus = _benchmark_demands(As, lo, hi, n_samples, demands, infeasible_fraction, rng)
-    fast.solve(taus[0], As[0])                       # warm-up (imports, caches)
+    fast.solve(taus[0], As[0])                       # warm-up (imports, compiled code)
+    python.solve(taus[0], As[0])
     ref.solve_reference(taus[0], As[0], solver=solver)
     clock = time.perf_counter_ns
-    t_fast, t_gen, t_ref = [], [], []
-    res_fast, res_gen, res_ref = [], [], []
+    t_fast, t_gen, t_py, t_ref = [], [], [], []
+    res_fast, res_gen, res_py, res_ref = [], [], [], []
     for b0 in range(0, n_samples, block):
         idx = range(b0, min(b0 + block, n_samples))
         for i in idx:
@@ -1515,16 +1526,23 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
             res_gen.append(r)
         for i in idx:
             t0 = clock()
+            r = python.solve(taus[i], As[i])
+            t_py.append(clock() - t0)
+            res_py.append(r)
+        for i in idx:
+            t0 = clock()
             r = ref.solve_reference(taus[i], As[i], solver=solver)
             t_ref.append(clock() - t0)
             res_ref.append(r)
     s = fast.sense
     max_viol = 0.0
     wrong_sign = 0
-    max_diff = 0.0
+    max_diff = max_diff_py = 0.0
     methods = {}
-    for rf, rg, rr in zip(res_fast, res_gen, res_ref):
-        for r in (rf, rg):
+    for rf, rg, rp, rr in zip(res_fast, res_gen, res_py, res_ref):
+        max_diff_py = max(max_diff_py, float(np.abs(rf.xi - rp.xi).max()) /
+                          (1.0 + float(np.abs(rp.xi).max())))
+        for r in (rf, rg, rp):
             max_viol = max(max_viol, float((lo - r.xi).max()), float((r.xi - hi).max()))
             wrong_sign += int(((s * r.xi) < 0).any())
             denom = 1.0 + float(np.abs(rr.xi).max())
@@ -1532,23 +1550,31 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
         methods[rf.method] = methods.get(rf.method, 0) + 1
 
     def stats(ts):
+        if not len(ts):
+            return None, None
         a = np.asarray(ts, dtype=float) / 1e3
         return float(np.median(a)), float(np.percentile(a, 99))
 
     fm, fp = stats(t_fast)
     am, ap = stats(t_gen)
+    pm, pp = stats(t_py)
     cm, cp99 = stats(t_ref)
+    xm, xp = stats([t for t, r in zip(t_fast, res_fast) if r.method == "closed_form"])
     return {
         "n": int(n), "k": int(k), "n_samples": int(n_samples),
         "demands": demands if isinstance(demands, str) else "explicit",
         "n_feasible": sum(r.feasible for r in res_fast),
         "fast_median_us": fm, "fast_p99_us": fp,
+        "closed_form_median_us": xm, "closed_form_p99_us": xp,
         "active_set_median_us": am, "active_set_p99_us": ap,
+        "python_median_us": pm, "python_p99_us": pp,
         "cvxpy_median_us": cm, "cvxpy_p99_us": cp99,
         "speedup_median": cm / fm if fm > 0 else math.inf,
+        "speedup_vs_python_median": pm / fm if fm > 0 else math.inf,
         "max_violation": max(max_viol, 0.0),
         "wrong_sign_count": wrong_sign,
         "max_rel_diff": max_diff,
+        "max_rel_diff_python": max_diff_py,
         "methods": methods,
         "mean_iterations": float(np.mean([r.iterations for r in res_fast])),
         "solver": solver,

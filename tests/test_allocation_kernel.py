@@ -227,7 +227,9 @@ def test_bad_numbers_name_the_argument():
     with pytest.raises(ValueError, match="tau_des"):
         jit.solve([np.nan, 0.0], ARM)
     with pytest.raises(ValueError, match="A"):
-        jit.solve([1.0, 0.0], ARM * np.array([1.0, np.inf, 1.0]))
+        bad = ARM.copy()
+        bad[0, 1] = np.inf
+        jit.solve([1.0, 0.0], bad)
     # non-contiguous inputs are accepted (copied)
     big = np.zeros((2, 6))
     big[:, ::2] = ARM

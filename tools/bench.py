@@ -107,8 +107,16 @@ def bench_allocation(quick: bool) -> dict:
         else:  # pose-dependent A(q): a new A every solve, along the circle (Mao 3.2.2)
             poses = [parallel_paths.at_time("circle", t, 1.0)[0] for t in np.linspace(0.0, 1.0, n_samples)]
             a = np.array([mech.structure_matrix(p) for p in poses])
-        res = benchmark_allocation(a, mech.array("preload_sense"), preload_nm=ALLOCATION_PRELOAD_NM,
-                                   max_torque_nm=mech.array("max_torque_nm"), n_samples=n_samples, seed=0)
+        kw = dict(preload_nm=ALLOCATION_PRELOAD_NM, max_torque_nm=mech.array("max_torque_nm"),
+                  n_samples=n_samples, seed=0)
+        # the numbers: independent random demands (cold: no useful warm start)
+        res = benchmark_allocation(a, mech.array("preload_sense"), **kw)
+        # and a smooth 1 kHz sequence as the supervisor sees it (warm start applies)
+        traj = benchmark_allocation(a, mech.array("preload_sense"), demands="trajectory", **kw)
+        res["trajectory"] = {key: traj[key] for key in (
+            "fast_median_us", "fast_p99_us", "active_set_median_us", "active_set_p99_us",
+            "python_median_us", "python_p99_us", "cvxpy_median_us", "cvxpy_p99_us", "speedup_median",
+            "max_violation", "wrong_sign_count", "max_rel_diff", "n_feasible", "methods", "mean_iterations")}
         res["mechanism"] = name
         res["pose_dependent_A"] = a.ndim == 3
         res["targets"] = {
@@ -432,8 +440,9 @@ def checks(report: dict) -> dict:
     s = report["sections"]
     out = {}
     for name, r in s["allocation"].items():
-        out[f"allocation_{name}_no_violation"] = r["max_violation"] == 0.0 and r["wrong_sign_count"] == 0
-        out[f"allocation_{name}_agrees_1e-6"] = r["max_rel_diff"] <= 1e-6
+        for label, run in ((name, r), (f"{name}_trajectory", r.get("trajectory", r))):
+            out[f"allocation_{label}_no_violation"] = run["max_violation"] == 0.0 and run["wrong_sign_count"] == 0
+            out[f"allocation_{label}_agrees_1e-6"] = run["max_rel_diff"] <= 1e-6
     for name, r in s["plant"].items():
         out[f"plant_{name}_kernel_agrees_1e-9"] = r["max_rel_diff_kernel_vs_reference"] <= 1e-9 and r["same_contact_counts"]
     for name, r in s["lockstep"].items():
@@ -449,11 +458,17 @@ def summary_text(report: dict) -> str:
     m, s = report["machine"], report["sections"]
     lines = [f"hil bench {'--quick ' if report['quick'] else ''}{m['date_utc']}  nproc {m['nproc']}  python {m['python']}  "
              f"numpy {m['numpy']}  numba {m['numba']}  load avg {m.get('load_average_1min')}"]
-    lines.append("1 allocation (median / p99 us)         fast            active set      cvxpy          speedup  viol  max rel diff")
+    lines.append("1 allocation (median / p99 us)         fast            active set      plain Python    cvxpy          speedup  viol  max rel diff")
     for name, r in s["allocation"].items():
-        lines.append(f"  {name:<8} k={r['k']}  {r['fast_median_us']:8.1f} / {r['fast_p99_us']:7.1f}  "
-                     f"{r['active_set_median_us']:7.1f} / {r['active_set_p99_us']:7.1f}  {r['cvxpy_median_us']:7.0f} / {r['cvxpy_p99_us']:6.0f}  "
-                     f"{r['speedup_median']:7.0f}x  {r['max_violation']:.0e}  {r['max_rel_diff']:.1e}")
+        for label, run in (("random", r), ("trajectory", r.get("trajectory"))):
+            if run is None:
+                continue
+            lines.append(f"  {name:<8} k={r['k']} {label:<10} {run['fast_median_us']:8.1f} / {run['fast_p99_us']:7.1f}  "
+                         f"{run['active_set_median_us']:7.1f} / {run['active_set_p99_us']:7.1f}  "
+                         f"{run['python_median_us']:7.1f} / {run['python_p99_us']:7.1f}  {run['cvxpy_median_us']:7.0f} / {run['cvxpy_p99_us']:6.0f}  "
+                         f"{run['speedup_median']:7.0f}x  {run['max_violation']:.0e}  {run['max_rel_diff']:.1e}")
+        if r.get("closed_form_median_us") is not None:
+            lines.append(f"  {'':<8}     closed form (random, k = n + 1 solves) {r['closed_form_median_us']:.1f} / {r['closed_form_p99_us']:.1f}")
     lines.append("  plant (us per sub-step)   reference   kernel   speedup   agreement")
     for name, r in s["plant"].items():
         lines.append(f"  {name:<8}                  {r['reference_us_per_substep']:8.2f}  {r['kernel_us_per_substep']:7.3f}  "
