@@ -866,25 +866,22 @@ class TorqueAllocator:
             _arrays_of(b)
         if not _COMPILED:
             _COMPILED.append(_ak.compiled_solve())
-        out = np.empty(k + n + _ak.OUT_SCALARS)         # x, unallocated, scalars
-        iw = self._iw
-        _COMPILED[0](A, tau, b.box_a, self._params, iw, out, method == "auto")
-        ints = iw.tolist()
-        code, iters, feasible, exceeded = ints[2 * k + 2:]
+        out = np.empty(k + n)                           # x, unallocated
+        code, iters, feasible, exceeded, n_bound, ratio, res_norm, viol = _COMPILED[0](
+            A, tau, b.box_a, self._params, self._iw, out, method == "auto")
         if code < 0:
             bad = "tau_des" if code == _ak.BAD_TAU else "A"
             raise ValueError(f"{bad}: values must be finite, got {tau if bad == 'tau_des' else A}")
         x = out[:k]
-        ratio, res_norm, viol = out[k + n:].tolist()
         if exceeded:
             raise AllocationError(f"setpoint violates its box by {viol:g}: {x}")
-        st = ints[:k]
-        binding = self._binding(b, None, st, 0.0) if (b.any_fixed or any(st)) else ()
+        binding = self._binding(b, None, self._iw[:k].tolist(), 0.0) \
+            if (n_bound or b.any_fixed) else ()
         if code == _ak.NOT_ALLOCATABLE:
-            status, feasible = STATUS_NOT_ALLOCATABLE, False
+            status = STATUS_NOT_ALLOCATABLE
         else:
             status = STATUS_OK if feasible else STATUS_SATURATED
-        return AllocationResult._fast(x, feasible == 1, out[k:k + n], res_norm, binding, status,
+        return AllocationResult._fast(x, feasible, out[k:], res_norm, binding, status,
                                       ratio, iters, b.relaxed, _METHODS[code])
 
     def _solve_python(self, tau_des, A, healthy, xi_prev, xi_ref, sense, method):

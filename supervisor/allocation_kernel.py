@@ -60,12 +60,9 @@ FIXED = 9  # warm[i]: drive i was not movable in the last active-set solve
 #   box    float64 (4, k): rows lo, hi, c (target of the secondary objective), healthy (1.0 / 0.0)
 #   params float64 (2k + n + 3): q (k) = w^2 + rho, s (k) = 1/sqrt(q), v (n) torque weights,
 #          then rank_tol, max_iter, warm_enabled (0.0 / 1.0)
-#   iw     int64 (2k + 7): state (k), warm (k + 2, persistent), then the results
-#          code, iterations, feasible, exceeded (violation beyond round-off)
-#   out    float64 (k + n + 3): x (k), unallocated (n), sigma_min_ratio, residual norm, violation
+#   iw     int64 (2k + 2): state (k), warm (k + 2, persistent)
+#   out    float64 (k + n): x (k), unallocated (n)
 BOX_LO, BOX_HI, BOX_C, BOX_HEALTHY = 0, 1, 2, 3
-IW_RESULTS = 4   # iw[2k + 2:] holds code, iterations, feasible, exceeded
-OUT_SCALARS = 3  # out[k + n:] holds ratio, residual norm, violation
 
 
 def compiled_solve():
@@ -79,7 +76,7 @@ def compiled_solve():
 
     n, k = 1, 2
     args = (np.zeros((n, k)), np.zeros(n), np.zeros((4, k)), np.zeros(params_size(n, k)),
-            np.zeros(iw_size(k), np.int64), np.zeros(out_size(n, k)), True)
+            np.zeros(iw_size(k), np.int64), np.zeros(k + n), True)
     solve(*args)                       # compile, or load from the cache
     try:
         return solve.overloads[tuple(numba.typeof(a) for a in args)].entry_point
@@ -92,11 +89,7 @@ def params_size(n, k):
 
 
 def iw_size(k):
-    return 2 * k + 2 + IW_RESULTS
-
-
-def out_size(n, k):
-    return k + n + OUT_SCALARS
+    return 2 * k + 2
 
 
 # ---------------------------------------------------------------- small dense algebra
@@ -771,7 +764,9 @@ def finish(A, tau, lo, hi, x, state, state_known, unalloc):
 
 @njit(cache=True)
 def solve(A, tau, box, params, iw, out, auto):
-    """``allocate`` then ``finish`` on the packed arguments (layouts above)."""
+    """``allocate`` then ``finish`` on the packed arguments (layouts above).
+    Returns (code, iterations, feasible, violation exceeds round-off, number of
+    drives at a bound in ``state``, sigma_min_ratio, residual norm, violation)."""
     n, k = A.shape
     lo, hi, c, healthy = box[BOX_LO], box[BOX_HI], box[BOX_C], box[BOX_HEALTHY]
     kh = 0
@@ -788,13 +783,15 @@ def solve(A, tau, box, params, iw, out, auto):
     rank_tol = params[2 * k + n]
     max_iter = int(params[2 * k + n + 1])
     warm_enabled = params[2 * k + n + 2] != 0.0
-    state, warm, res = iw[:k], iw[k:2 * k + 2], iw[2 * k + 2:]
-    x, unalloc, scalars = out[:k], out[k:k + n], out[k + n:]
+    state, warm = iw[:k], iw[k:]
+    x, unalloc = out[:k], out[k:]
     code, ratio, iters, feasible, known = allocate(A, tau, lo, hi, c, cols, q, s, v, auto, rank_tol,
                                                    max_iter, warm, warm_enabled, x, state)
-    res[0], res[1], res[2], res[3] = code, iters, feasible, 0
     if code < 0:
-        return
+        return code, 0, False, False, 0, 0.0, 0.0, 0.0
     viol, bad, norm = finish(A, tau, lo, hi, x, state, known, unalloc)
-    res[3] = bad
-    scalars[0], scalars[1], scalars[2] = ratio, norm, viol
+    n_bound = 0
+    for i in range(k):
+        if state[i] != 0:
+            n_bound += 1
+    return code, iters, feasible, bad, n_bound, ratio, norm, viol
