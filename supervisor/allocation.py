@@ -56,9 +56,16 @@ torque first when saturating.
 
 Algorithms
 ----------
-``solve`` (the per-cycle path) is exact up to floating point; plain Python
-float arithmetic on lists throughout (numpy costs ~1 µs per call on arrays
-this small):
+``solve`` (the per-cycle path) is exact up to floating point.  It is written
+twice, with the same steps, tolerances and summation order: in this module in
+plain Python float arithmetic on lists (the readable reference,
+``kernel="reference"``) and compiled with numba in
+:mod:`supervisor.allocation_kernel` (the default; 5-10 µs per call instead of
+15-60 µs, one compiled call per solve).  Tests hold the two to 1e-12 with the
+same working sets.  The compiled path caches the validated, merged bounds per
+(sense, healthy) value, so the supervisor's per-cycle call costs no
+validation or merging; factors of ``A`` are recomputed every call (cheaper
+compiled than a cache lookup).
 
 * ``k_H = n + 1`` healthy drives, ``n <= 3``: closed form of Chang & Tsai,
   ``xi = A+ tau + lambda mu``; the box becomes an interval on the scalar
@@ -77,8 +84,8 @@ this small):
   cycling.  Start: the unconstrained solution clipped into the box, or -- when
   the last two solves ended on the same working set (tracking) -- that working
   set (typically one sub-problem per cycle).
-* factors that depend on ``A`` only (``A+``, ``mu``, scaled columns, Gram
-  matrix, conditioning) are reused while ``A`` is unchanged (constant
+* reference path: factors that depend on ``A`` only (``A+``, ``mu``, scaled
+  columns, Gram matrix, conditioning) are reused while ``A`` is unchanged (constant
   structure matrices of geared serial mechanisms); a pose-dependent ``A``
   simply recomputes them.
 * demands larger than 1e150 are shrunk radially first: far outside the domain
@@ -100,10 +107,12 @@ Public API
 ----------
 ``TorqueAllocator(n, k, sense, preload_nm, max_torque_nm, rate_nm_per_s=None,
 period_s=0.001, weights=None, rho=0.1, torque_weights=None, rank_tol=1e-6,
-warm_start=True)``
+warm_start=True, kernel=None)``
     ``sense`` (k,) of +1/-1/0; ``preload_nm``, ``max_torque_nm``,
     ``rate_nm_per_s`` scalars or (k,) arrays (rate None or inf = unlimited);
-    ``weights`` = diagonal of W (k,); ``torque_weights`` = diagonal of V (n,).
+    ``weights`` = diagonal of W (k,); ``torque_weights`` = diagonal of V (n,);
+    ``kernel`` None (compiled unless ``$HIL_ALLOC_KERNEL=reference``),
+    ``"numba"`` or ``"reference"`` (plain Python, same algorithm).
 
 ``TorqueAllocator.solve(tau_des, A, healthy=None, xi_prev=None, xi_ref=None,
 sense=None, method="auto") -> AllocationResult``
@@ -143,8 +152,8 @@ sense=None, method="auto") -> AllocationResult``
 
 ``benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0,
 n_samples=200, demands="random", ...) -> dict`` -- fast path, general active
-    set and cvxpy timed side by side (median/p99 µs), max violation, wrong
-    signs, max difference; used by ``hil bench``.
+    set, the plain-Python path and cvxpy timed side by side (median/p99 µs),
+    max violation, wrong signs, max difference; used by ``hil bench``.
 
 Errors: bad input (NaN/inf, wrong sizes, negative limits, ...) raises
 ``ValueError`` naming the argument.  Huge but finite demands saturate.
@@ -696,6 +705,9 @@ class TorqueAllocator:
         self._iw = np.zeros(_ak.iw_size(k), np.int64)      # working set, warm start, results
         self._bounds_cache = {}
         self._bounds_default = None
+        if kernel == "numba" and not _COMPILED:
+            # load (or compile) now, ~0.5 s once per process: never in a control cycle
+            _COMPILED.append(_ak.compiled_solve())
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):
@@ -864,8 +876,6 @@ class TorqueAllocator:
             b = _Cycle()
             self._merge_bounds(b, healthy, xi_prev, xi_ref, sense)
             _arrays_of(b)
-        if not _COMPILED:
-            _COMPILED.append(_ak.compiled_solve())
         out = np.empty(k + n)                           # x, unallocated
         code, iters, feasible, exceeded, n_bound, ratio, res_norm, viol = _COMPILED[0](
             A, tau, b.box_a, self._params, self._iw, out, method == "auto")
