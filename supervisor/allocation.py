@@ -172,8 +172,6 @@ import os
 
 import numpy as np
 
-from . import allocation_kernel as _ak
-
 __all__ = [
     "AllocationError",
     "AllocationResult",
@@ -192,17 +190,18 @@ STATUS_NOT_ALLOCATABLE = "not_allocatable"
 _EPS = np.finfo(float).eps
 #: relative tolerance on the (scaled) torque residual below which a demand is
 #: considered attained (feasible).
-_FEAS_RTOL = _ak.FEAS_RTOL
+_FEAS_RTOL = 1e-9
 #: pre-clip box violation (relative to the torque scale) tolerated as round-off.
-_VIOLATION_RTOL = _ak.VIOLATION_RTOL
+_VIOLATION_RTOL = 1e-7
 #: a Gram matrix with det < _SINGULAR_RTOL (trace/n)^n is treated as singular
 #: (then a rank-revealing eigen-decomposition with cut _RANK_CUT is used).
-_SINGULAR_RTOL = _ak.SINGULAR_RTOL
-_RANK_CUT = _ak.RANK_CUT
+_SINGULAR_RTOL = 1e-10
+_RANK_CUT = 1e-10
 #: demands larger than this (in any unit) are shrunk radially before solving:
 #: far outside the domain this leaves the saturated answer unchanged at float
 #: precision and keeps every intermediate finite.
-_TAU_CLAMP = _ak.TAU_CLAMP
+_TAU_CLAMP = 1e150
+# (allocation_kernel repeats these five for the compiled path; a test checks that they agree)
 
 
 #: tight tolerances for the reference (the default 1e-8 gap leaves ~1e-4 of
@@ -564,8 +563,32 @@ def null_space_vector(A, sense=None):
 
 _NO_PINS = {}
 KERNEL_ENV = "HIL_ALLOC_KERNEL"   # "reference" forces the plain-Python path
-_COMPILED = []   # [allocation_kernel.compiled_solve()], filled at the first compiled solve
-_METHODS = {_ak.CLOSED_FORM: "closed_form", _ak.ACTIVE_SET: "active_set", _ak.NOT_ALLOCATABLE: "none"}
+# The compiled path is imported with the first allocator that uses it: importing
+# this module (the supervisor side) does not need numba.
+_ak = None        # supervisor.allocation_kernel once loaded
+_COMPILED = []    # [allocation_kernel.compiled_solve()]
+_METHODS = {}     # allocation_kernel return code -> AllocationResult.method
+
+
+def _load_kernel(required):
+    """Import and load the compiled path once per process (~0.5 s: at allocator
+    construction, never in a control cycle).  False when numba is missing and
+    the caller did not insist on it."""
+    global _ak
+    if _ak is not None:
+        return True
+    try:
+        from . import allocation_kernel
+    except ImportError:
+        if required:
+            raise
+        return False
+    _COMPILED.append(allocation_kernel.compiled_solve())
+    _METHODS.update({allocation_kernel.CLOSED_FORM: "closed_form",
+                     allocation_kernel.ACTIVE_SET: "active_set",
+                     allocation_kernel.NOT_ALLOCATABLE: "none"})
+    _ak = allocation_kernel
+    return True
 
 
 class _Cycle:
@@ -591,9 +614,9 @@ def _arrays_of(cyc):
     binding entry is reported even when the working set is empty)."""
     h = cyc.healthy
     k = len(cyc.lo)
-    cyc.box_a = np.array([cyc.lo, cyc.hi, cyc.c, [1.0] * k if h is None else [float(x) for x in h]],
+    cyc.box_a = np.array([cyc.lo, cyc.hi, cyc.c, [1.0] * k if h is None else [float(x) for x in h]],  # BOX_*
                          dtype=np.float64)
-    cyc.lo_a, cyc.hi_a = cyc.box_a[_ak.BOX_LO], cyc.box_a[_ak.BOX_HI]
+    cyc.lo_a, cyc.hi_a = cyc.box_a[0], cyc.box_a[1]
     cyc.any_fixed = any(cyc.lo[i] == cyc.hi[i] and (h is None or h[i]) for i in range(len(cyc.lo)))
 
 
@@ -691,23 +714,22 @@ class TorqueAllocator:
         self._as_cache = (None, None)     # scaled columns of the last A
         self.warm_start = bool(warm_start)
         self._warm = None     # (movable drives, final working set, same as the one before)
-        if kernel is None:
-            kernel = "reference" if os.environ.get(KERNEL_ENV, "").strip().lower() == "reference" \
-                else "numba"
-        if kernel not in ("numba", "reference"):
+        if kernel not in (None, "numba", "reference"):
             raise ValueError(f"kernel: expected None, 'numba' or 'reference', got {kernel!r}")
+        if kernel is None:
+            forced = os.environ.get(KERNEL_ENV, "").strip().lower() == "reference"
+            kernel = "numba" if not forced and _load_kernel(required=False) else "reference"
+        elif kernel == "numba":
+            _load_kernel(required=True)
         self.kernel = kernel
-        # compiled path: the same quantities as float64 arrays, warm-start memory,
-        # validated bounds per (sense, healthy) key (see _bounds)
+        # compiled path: the same quantities as float64 arrays (allocation_kernel's
+        # params layout), working set + warm-start memory, validated bounds per
+        # (sense, healthy) value (see _bounds)
         self._params = np.array(self._q + self._s + self._v + [self.rank_tol, self._max_iter,
                                                                  float(self.warm_start)])
-        assert self._params.shape == (_ak.params_size(n, k),)
-        self._iw = np.zeros(_ak.iw_size(k), np.int64)      # working set, warm start, results
+        self._iw = np.zeros(2 * k + 2, np.int64)
         self._bounds_cache = {}
         self._bounds_default = None
-        if kernel == "numba" and not _COMPILED:
-            # load (or compile) now, ~0.5 s once per process: never in a control cycle
-            _COMPILED.append(_ak.compiled_solve())
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):

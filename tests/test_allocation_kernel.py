@@ -237,9 +237,37 @@ def test_bad_numbers_name_the_argument():
     assert_same(r, TorqueAllocator(2, 3, [1, 1, 1], 0.05, 1.0, kernel="reference").solve([1.0, 0.1], ARM))
 
 
+def test_kernel_constants_and_layouts_agree_with_the_reference():
+    from supervisor import allocation, allocation_kernel as ak
+
+    for name in ("FEAS_RTOL", "VIOLATION_RTOL", "SINGULAR_RTOL", "RANK_CUT", "TAU_CLAMP"):
+        assert getattr(ak, name) == getattr(allocation, "_" + name), name
+    al = TorqueAllocator(3, 6, [1] * 6, 0.05, 1.0)
+    assert al._params.shape == (ak.params_size(3, 6),) and al._iw.shape == (ak.iw_size(6),)
+    assert (ak.BOX_LO, ak.BOX_HI, ak.BOX_C, ak.BOX_HEALTHY) == (0, 1, 2, 3)
+
+
 def test_kernel_choice(monkeypatch):
     assert TorqueAllocator(2, 3, [1, 1, 1], 0.05, 1.0).kernel == "numba"
     monkeypatch.setenv("HIL_ALLOC_KERNEL", "reference")
     assert TorqueAllocator(2, 3, [1, 1, 1], 0.05, 1.0).kernel == "reference"
     with pytest.raises(ValueError, match="kernel"):
         TorqueAllocator(2, 3, [1, 1, 1], 0.05, 1.0, kernel="fast")
+
+
+def test_falls_back_to_the_reference_without_numba(monkeypatch):
+    """The supervisor side must run without numba (real drives): kernel=None
+    then takes the plain-Python path; kernel="numba" insists."""
+    import sys
+
+    import supervisor
+    from supervisor import allocation
+
+    monkeypatch.setattr(allocation, "_ak", None)
+    monkeypatch.delattr(supervisor, "allocation_kernel", raising=False)
+    monkeypatch.setitem(sys.modules, "supervisor.allocation_kernel", None)
+    al = TorqueAllocator(2, 3, [1, 1, 1], 0.05, 1.0)
+    assert al.kernel == "reference"
+    assert al.solve([1.0, 0.1], ARM).feasible
+    with pytest.raises(ImportError):
+        TorqueAllocator(2, 3, [1, 1, 1], 0.05, 1.0, kernel="numba")
