@@ -241,6 +241,7 @@ class AllocationResult:
 
 
 _RESULT_FIELDS = tuple(f.name for f in dataclasses.fields(AllocationResult))
+_new_result = object.__new__     # AllocationResult without the frozen __init__ (see _fast)
 
 
 # ----------------------------------------------------------------------------
@@ -604,7 +605,7 @@ class _Cycle:
 
     __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
                  "pin_side", "healthy", "sense", "cols", "key", "tau", "A",
-                 "lo_a", "hi_a", "box_a", "any_fixed")
+                 "lo_a", "hi_a", "box_a", "any_fixed", "entries")
 
 
 def _arrays_of(cyc):
@@ -617,6 +618,13 @@ def _arrays_of(cyc):
     cyc.box_a = np.array([cyc.lo, cyc.hi, cyc.c, [1.0] * k if h is None else [float(x) for x in h]],  # BOX_*
                          dtype=np.float64)
     cyc.lo_a, cyc.hi_a = cyc.box_a[0], cyc.box_a[1]
+    # binding entries of drive i indexed by its state: entries[i][1] at the upper
+    # bound, entries[i][-1] at the lower one (what _binding reports when lo < hi)
+    s, rl, rh = cyc.sense, cyc.rate_lo, cyc.rate_hi
+    cyc.entries = [(None, (i, "upper", "rate" if rh is not None and rh[i] else
+                           ("sign" if s[i] < 0 else "max_torque")),
+                    (i, "lower", "rate" if rl is not None and rl[i] else
+                     ("sign" if s[i] > 0 else "max_torque"))) for i in range(k)]
     cyc.any_fixed = any(cyc.lo[i] == cyc.hi[i] and (h is None or h[i]) for i in range(len(cyc.lo)))
 
 
@@ -907,14 +915,22 @@ class TorqueAllocator:
         x = out[:k]
         if exceeded:
             raise AllocationError(f"setpoint violates its box by {viol:g}: {x}")
-        binding = self._binding(b, None, self._iw[:k].tolist(), 0.0) \
-            if (n_bound or b.any_fixed) else ()
+        if b.any_fixed:
+            binding = self._binding(b, None, self._iw[:k].tolist(), 0.0)
+        elif n_bound:
+            entries = b.entries
+            binding = tuple([entries[i][st] for i, st in enumerate(self._iw[:k].tolist()) if st])
+        else:
+            binding = ()
         if code == _ak.NOT_ALLOCATABLE:
             status = STATUS_NOT_ALLOCATABLE
         else:
             status = STATUS_OK if feasible else STATUS_SATURATED
-        return AllocationResult._fast(x, feasible, out[k:], res_norm, binding, status,
-                                      ratio, iters, b.relaxed, _METHODS[code])
+        res = _new_result(AllocationResult)
+        res.__dict__.update(xi=x, feasible=feasible, unallocated=out[k:], residual_norm=res_norm,
+                            binding=binding, status=status, sigma_min_ratio=ratio,
+                            iterations=iters, rate_relaxed=b.relaxed, method=_METHODS[code])
+        return res
 
     def _solve_python(self, tau_des, A, healthy, xi_prev, xi_ref, sense, method):
         """:meth:`solve` in plain Python (``kernel="reference"``)."""
