@@ -163,12 +163,11 @@ from __future__ import annotations
 import itertools
 import math
 import operator
+import os
 import time
 import warnings
 import dataclasses
 from dataclasses import dataclass
-
-import os
 
 import numpy as np
 
@@ -744,7 +743,7 @@ class TorqueAllocator:
         s = np.asarray(sense, dtype=float)
         if s.shape != (self.k,):
             raise ValueError(f"sense: expected shape ({self.k},), got {s.shape}")
-        if not (np.abs(s) * (1.0 - np.abs(s)) == 0.0).all():     # each in {-1, 0, 1}
+        if not ((s == 1.0) | (s == 0.0) | (s == -1.0)).all():
             raise ValueError(f"sense: values must be +1, -1 or 0, got {s}")
         return s
 
@@ -1519,9 +1518,9 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
     Solves are timed one by one with ``time.perf_counter_ns``, in blocks of
     ``block`` samples alternating fast path / general active set / the same
     algorithm in plain Python (``kernel="reference"``) / cvxpy, so machine
-    noise hits all of them alike.  The first solve of each block runs with
-    caches cold (after 25 cvxpy solves): 4 % of the samples, so the p99 is a
-    cold-cache time.  Each method keeps one allocator for the whole run (as
+    noise hits all of them alike.  The first fast-path solve of each block runs
+    with caches cold (after ``block`` cvxpy solves): 1/``block`` of the
+    samples (4 % by default), so the p99 is a cold-cache time.  Each method keeps one allocator for the whole run (as
     the supervisor does: warm start and caches apply; with random demands the
     warm start rarely triggers).  Other keyword arguments go to
     :class:`TorqueAllocator`.

@@ -20,7 +20,8 @@ Entry point ``solve`` (one call per cycle) runs two steps:
               its norm, and the bound detection by value when no working set is
               known (closed form with nothing pinned, hold point).
 
-Few arguments, packed (layouts below): with caches cold -- the supervisor
+Few arguments, packed (layouts below), and the wrapper calls the compiled
+entry point directly (``compiled_solve``): with caches cold -- the supervisor
 runs other code between two cycles -- numba's dispatcher costs ~1 µs per
 argument, more than the solve itself.  One specialization only: every array
 is float64 / int64, C-contiguous (the wrapper makes sure); compiled once (or
@@ -39,7 +40,8 @@ import math
 import numpy as np
 from numba import njit
 
-# Same constants as supervisor.allocation (that module imports them from here).
+# Same constants as supervisor.allocation (which must import without numba, so it
+# repeats them; tests/test_allocation_kernel.py checks that they agree).
 SINGULAR_RTOL = 1e-10
 RANK_CUT = 1e-10
 FEAS_RTOL = 1e-9
