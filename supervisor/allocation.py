@@ -56,9 +56,16 @@ torque first when saturating.
 
 Algorithms
 ----------
-``solve`` (the per-cycle path) is exact up to floating point; plain Python
-float arithmetic on lists throughout (numpy costs ~1 µs per call on arrays
-this small):
+``solve`` (the per-cycle path) is exact up to floating point.  It is written
+twice, with the same steps, tolerances and summation order: in this module in
+plain Python float arithmetic on lists (the readable reference,
+``kernel="reference"``) and compiled with numba in
+:mod:`supervisor.allocation_kernel` (the default; 5-10 µs per call instead of
+15-60 µs, one compiled call per solve).  Tests hold the two to 1e-12 with the
+same working sets.  The compiled path caches the validated, merged bounds per
+(sense, healthy) value, so the supervisor's per-cycle call costs no
+validation or merging; factors of ``A`` are recomputed every call (cheaper
+compiled than a cache lookup).
 
 * ``k_H = n + 1`` healthy drives, ``n <= 3``: closed form of Chang & Tsai,
   ``xi = A+ tau + lambda mu``; the box becomes an interval on the scalar
@@ -77,8 +84,8 @@ this small):
   cycling.  Start: the unconstrained solution clipped into the box, or -- when
   the last two solves ended on the same working set (tracking) -- that working
   set (typically one sub-problem per cycle).
-* factors that depend on ``A`` only (``A+``, ``mu``, scaled columns, Gram
-  matrix, conditioning) are reused while ``A`` is unchanged (constant
+* reference path: factors that depend on ``A`` only (``A+``, ``mu``, scaled
+  columns, Gram matrix, conditioning) are reused while ``A`` is unchanged (constant
   structure matrices of geared serial mechanisms); a pose-dependent ``A``
   simply recomputes them.
 * demands larger than 1e150 are shrunk radially first: far outside the domain
@@ -100,10 +107,12 @@ Public API
 ----------
 ``TorqueAllocator(n, k, sense, preload_nm, max_torque_nm, rate_nm_per_s=None,
 period_s=0.001, weights=None, rho=0.1, torque_weights=None, rank_tol=1e-6,
-warm_start=True)``
+warm_start=True, kernel=None)``
     ``sense`` (k,) of +1/-1/0; ``preload_nm``, ``max_torque_nm``,
     ``rate_nm_per_s`` scalars or (k,) arrays (rate None or inf = unlimited);
-    ``weights`` = diagonal of W (k,); ``torque_weights`` = diagonal of V (n,).
+    ``weights`` = diagonal of W (k,); ``torque_weights`` = diagonal of V (n,);
+    ``kernel`` None (compiled unless ``$HIL_ALLOC_KERNEL=reference``),
+    ``"numba"`` or ``"reference"`` (plain Python, same algorithm).
 
 ``TorqueAllocator.solve(tau_des, A, healthy=None, xi_prev=None, xi_ref=None,
 sense=None, method="auto", preload_nm=None) -> AllocationResult``
@@ -146,8 +155,8 @@ sense=None, method="auto", preload_nm=None) -> AllocationResult``
 
 ``benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0,
 n_samples=200, demands="random", ...) -> dict`` -- fast path, general active
-    set and cvxpy timed side by side (median/p99 µs), max violation, wrong
-    signs, max difference; used by ``hil bench``.
+    set, the plain-Python path and cvxpy timed side by side (median/p99 µs),
+    max violation, wrong signs, max difference; used by ``hil bench``.
 
 Errors: bad input (NaN/inf, wrong sizes, negative limits, ...) raises
 ``ValueError`` naming the argument.  Huge but finite demands saturate.
@@ -157,6 +166,7 @@ from __future__ import annotations
 import itertools
 import math
 import operator
+import os
 import time
 import warnings
 import dataclasses
@@ -193,6 +203,7 @@ _RANK_CUT = 1e-10
 #: far outside the domain this leaves the saturated answer unchanged at float
 #: precision and keeps every intermediate finite.
 _TAU_CLAMP = 1e150
+# (allocation_kernel repeats these five for the compiled path; a test checks that they agree)
 
 
 #: tight tolerances for the reference (the default 1e-8 gap leaves ~1e-4 of
@@ -232,6 +243,7 @@ class AllocationResult:
 
 
 _RESULT_FIELDS = tuple(f.name for f in dataclasses.fields(AllocationResult))
+_new_result = object.__new__     # AllocationResult without the frozen __init__ (see _fast)
 
 
 # ----------------------------------------------------------------------------
@@ -553,6 +565,33 @@ def null_space_vector(A, sense=None):
 # ----------------------------------------------------------------------------
 
 _NO_PINS = {}
+KERNEL_ENV = "HIL_ALLOC_KERNEL"   # "reference" forces the plain-Python path
+# The compiled path is imported with the first allocator that uses it: importing
+# this module (the supervisor side) does not need numba.
+_ak = None        # supervisor.allocation_kernel once loaded
+_COMPILED = []    # [allocation_kernel.compiled_solve()]
+_METHODS = {}     # allocation_kernel return code -> AllocationResult.method
+
+
+def _load_kernel(required):
+    """Import and load the compiled path once per process (~0.5 s: at allocator
+    construction, never in a control cycle).  False when numba is missing and
+    the caller did not insist on it."""
+    global _ak
+    if _ak is not None:
+        return True
+    try:
+        from . import allocation_kernel
+    except ImportError:
+        if required:
+            raise
+        return False
+    _COMPILED.append(allocation_kernel.compiled_solve())
+    _METHODS.update({allocation_kernel.CLOSED_FORM: "closed_form",
+                     allocation_kernel.ACTIVE_SET: "active_set",
+                     allocation_kernel.NOT_ALLOCATABLE: "none"})
+    _ak = allocation_kernel
+    return True
 
 
 class _Cycle:
@@ -567,7 +606,34 @@ class _Cycle:
     """
 
     __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
-                 "pin_side", "healthy", "sense", "cols", "key", "tau", "A")
+                 "pin_side", "healthy", "sense", "cols", "key", "tau", "A",
+                 "lo_a", "hi_a", "box_a", "any_fixed", "entries")
+
+
+def _arrays_of(cyc):
+    """Add the compiled path's view of a merged box to ``cyc``: ``box_a``
+    (allocation_kernel's (4, k) layout: lo, hi, c, healthy), ``lo_a``, ``hi_a``
+    (rows of it) and ``any_fixed`` (a healthy drive with ``lo == hi``: its
+    binding entry is reported even when the working set is empty)."""
+    h = cyc.healthy
+    k = len(cyc.lo)
+    cyc.box_a = np.array([cyc.lo, cyc.hi, cyc.c, [1.0] * k if h is None else [float(x) for x in h]],  # BOX_*
+                         dtype=np.float64)
+    cyc.lo_a, cyc.hi_a = cyc.box_a[0], cyc.box_a[1]
+    # binding entries of drive i indexed by its state: entries[i][1] at the upper
+    # bound, entries[i][-1] at the lower one (what _binding reports when lo < hi)
+    s, rl, rh = cyc.sense, cyc.rate_lo, cyc.rate_hi
+    cyc.entries = [(None, (i, "upper", "rate" if rh is not None and rh[i] else
+                           ("sign" if s[i] < 0 else "max_torque")),
+                    (i, "lower", "rate" if rl is not None and rl[i] else
+                     ("sign" if s[i] > 0 else "max_torque"))) for i in range(k)]
+    cyc.any_fixed = any(cyc.lo[i] == cyc.hi[i] and (h is None or h[i]) for i in range(len(cyc.lo)))
+
+
+def _array_key(value):
+    """Hashable key of a small per-cycle argument (array or sequence)."""
+    a = value if isinstance(value, np.ndarray) else np.asarray(value)
+    return a.dtype.str, a.shape, a.tobytes()
 
 
 class TorqueAllocator:
@@ -590,11 +656,14 @@ class TorqueAllocator:
     warm_start : start the active-set path from the previous solve's working
         set when the last two solves ended on the same one (same result,
         typically one sub-problem per cycle when tracking a trajectory).
+    kernel : None (default: "numba" unless $HIL_ALLOC_KERNEL=reference),
+        "numba" (:mod:`supervisor.allocation_kernel`, compiled) or
+        "reference" (the same algorithm in plain Python, this module).
     """
 
     def __init__(self, n, k, sense, preload_nm, max_torque_nm, rate_nm_per_s=None,
                  period_s=0.001, weights=None, rho=0.1, torque_weights=None,
-                 rank_tol=1e-6, warm_start=True):
+                 rank_tol=1e-6, warm_start=True, kernel=None):
         if int(n) != n or n < 1:
             raise ValueError(f"n: must be a positive integer, got {n!r}")
         if int(k) != k or k < 1:
@@ -655,13 +724,29 @@ class TorqueAllocator:
         self._as_cache = (None, None)     # scaled columns of the last A
         self.warm_start = bool(warm_start)
         self._warm = None     # (movable drives, final working set, same as the one before)
+        if kernel not in (None, "numba", "reference"):
+            raise ValueError(f"kernel: expected None, 'numba' or 'reference', got {kernel!r}")
+        if kernel is None:
+            forced = os.environ.get(KERNEL_ENV, "").strip().lower() == "reference"
+            kernel = "numba" if not forced and _load_kernel(required=False) else "reference"
+        elif kernel == "numba":
+            _load_kernel(required=True)
+        self.kernel = kernel
+        # compiled path: the same quantities as float64 arrays (allocation_kernel's
+        # params layout), working set + warm-start memory, validated bounds per
+        # (sense, healthy) value (see _bounds)
+        self._params = np.array(self._q + self._s + self._v + [self.rank_tol, self._max_iter,
+                                                                 float(self.warm_start)])
+        self._iw = np.zeros(2 * k + 2, np.int64)
+        self._bounds_cache = {}
+        self._bounds_default = None
 
     # ------------------------------------------------------------------ setup
     def _check_sense(self, sense):
         s = np.asarray(sense, dtype=float)
         if s.shape != (self.k,):
             raise ValueError(f"sense: expected shape ({self.k},), got {s.shape}")
-        if not np.isin(s, (-1.0, 0.0, 1.0)).all():
+        if not ((s == 1.0) | (s == 0.0) | (s == -1.0)).all():
             raise ValueError(f"sense: values must be +1, -1 or 0, got {s}")
         return s
 
@@ -690,6 +775,9 @@ class TorqueAllocator:
 
     def box(self, xi_prev=None, healthy=None, sense=None, preload_nm=None):
         """Merged per-drive bounds ``(lo, hi)`` used by :meth:`solve`."""
+        if xi_prev is None and preload_nm is None:
+            b = self._bounds(sense, healthy)
+            return b.lo_a.copy(), b.hi_a.copy()
         cyc = _Cycle()
         self._merge_bounds(cyc, healthy, xi_prev, None, sense, preload_nm)
         return np.array(cyc.lo), np.array(cyc.hi)
@@ -701,7 +789,7 @@ class TorqueAllocator:
         if h.shape != (self.k,):
             raise ValueError(f"healthy: expected shape ({self.k},), got {h.shape}")
         if h.dtype != bool:
-            if not np.isin(h, (0, 1)).all():
+            if not ((h == 0) | (h == 1)).all():
                 raise ValueError(f"healthy: expected booleans, got {h}")
             h = h.astype(bool)
         return None if h.all() else h.tolist()
@@ -777,6 +865,27 @@ class TorqueAllocator:
             cyc.relaxed = tuple(i for i in cyc.relaxed if h[i])
         cyc.lo, cyc.hi, cyc.c = lo, hi, c
 
+    def _bounds(self, sense, healthy):
+        """Validated, merged bounds for ``xi_prev = xi_ref = None`` (the
+        supervisor's per-cycle call), cached per (sense, healthy): a cycle
+        with the same arguments costs a dict lookup instead of validation and
+        merging (``_merge_bounds``)."""
+        if sense is None and healthy is None and self._bounds_default is not None:
+            return self._bounds_default
+        key = (None if sense is None else _array_key(sense),
+               None if healthy is None else _array_key(healthy))
+        hit = self._bounds_cache.get(key)
+        if hit is not None:
+            return hit
+        cyc = _Cycle()
+        self._merge_bounds(cyc, healthy, None, None, sense)
+        _arrays_of(cyc)
+        if len(self._bounds_cache) < 64:
+            self._bounds_cache[key] = cyc
+        if key == (None, None):
+            self._bounds_default = cyc
+        return cyc
+
     # ------------------------------------------------------------------ solve
     def solve(self, tau_des, A, healthy=None, xi_prev=None, xi_ref=None, sense=None,
               method="auto", preload_nm=None):
@@ -785,6 +894,53 @@ class TorqueAllocator:
         (never below), e.g. to keep the *mesh* torque loaded while a rotor accelerates."""
         if method != "auto" and method != "active_set":
             raise ValueError(f"method: expected 'auto' or 'active_set', got {method!r}")
+        if self.kernel == "reference":
+            return self._solve_python(tau_des, A, healthy, xi_prev, xi_ref, sense, method, preload_nm)
+        # Per-cycle path: few Python operations (with caches cold -- other code
+        # runs between two cycles -- each one costs), one compiled call.
+        n, k = self.n, self.k
+        tau = np.asarray(tau_des, dtype=np.float64)
+        if tau.shape != (n,):
+            raise ValueError(f"tau_des: expected shape ({n},), got {tau.shape}")
+        A = np.asarray(A, dtype=np.float64)
+        if A.shape != (n, k):
+            raise ValueError(f"A: expected shape ({n}, {k}), got {A.shape}")
+        if not (A.flags.c_contiguous and tau.flags.c_contiguous):
+            A, tau = np.ascontiguousarray(A), np.ascontiguousarray(tau)
+        if xi_prev is None and xi_ref is None and preload_nm is None:
+            b = self._bounds(sense, healthy)
+        else:  # per-cycle bounds (a per-cycle preload: the parallel machines' mesh-sign margin)
+            b = _Cycle()
+            self._merge_bounds(b, healthy, xi_prev, xi_ref, sense, preload_nm)
+            _arrays_of(b)
+        out = np.empty(k + n)                           # x, unallocated
+        code, iters, feasible, exceeded, n_bound, ratio, res_norm, viol = _COMPILED[0](
+            A, tau, b.box_a, self._params, self._iw, out, method == "auto")
+        if code < 0:
+            bad = "tau_des" if code == _ak.BAD_TAU else "A"
+            raise ValueError(f"{bad}: values must be finite, got {tau if bad == 'tau_des' else A}")
+        x = out[:k]
+        if exceeded:
+            raise AllocationError(f"setpoint violates its box by {viol:g}: {x}")
+        if b.any_fixed:
+            binding = self._binding(b, None, self._iw[:k].tolist(), 0.0)
+        elif n_bound:
+            entries = b.entries
+            binding = tuple([entries[i][st] for i, st in enumerate(self._iw[:k].tolist()) if st])
+        else:
+            binding = ()
+        if code == _ak.NOT_ALLOCATABLE:
+            status = STATUS_NOT_ALLOCATABLE
+        else:
+            status = STATUS_OK if feasible else STATUS_SATURATED
+        res = _new_result(AllocationResult)
+        res.__dict__.update(xi=x, feasible=feasible, unallocated=out[k:], residual_norm=res_norm,
+                            binding=binding, status=status, sigma_min_ratio=ratio,
+                            iterations=iters, rate_relaxed=b.relaxed, method=_METHODS[code])
+        return res
+
+    def _solve_python(self, tau_des, A, healthy, xi_prev, xi_ref, sense, method, preload_nm=None):
+        """:meth:`solve` in plain Python (``kernel="reference"``)."""
         cyc = self._setup(tau_des, A, healthy, xi_prev, xi_ref, sense, preload_nm)
         n = self.n
         t = cyc.t
@@ -1368,17 +1524,26 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
     torque scaled by 1.15 about the domain centre (mostly feasible, with
     saturated stretches); or an explicit (n_samples, n) array.
     Solves are timed one by one with ``time.perf_counter_ns``, in blocks of
-    ``block`` samples alternating fast path / general active set / cvxpy, so
-    machine noise hits all of them alike.  Other keyword arguments go to
+    ``block`` samples alternating fast path / general active set / the same
+    algorithm in plain Python (``kernel="reference"``) / cvxpy, so machine
+    noise hits all of them alike.  The first fast-path solve of each block runs
+    with caches cold (after ``block`` cvxpy solves): 1/``block`` of the
+    samples (4 % by default), so the p99 is a cold-cache time.  Each method keeps one allocator for the whole run (as
+    the supervisor does: warm start and caches apply; with random demands the
+    warm start rarely triggers).  Other keyword arguments go to
     :class:`TorqueAllocator`.
 
     Returns a dict: ``fast_median_us``/``fast_p99_us`` (``solve``, closed
-    form when k = n + 1), ``active_set_*`` (``solve(method="active_set")``),
-    ``cvxpy_*`` (``solve_reference``), ``speedup_median``
-    (cvxpy / fast), ``max_violation`` (box, after repair; must be 0.0),
-    ``wrong_sign_count``, ``max_rel_diff`` (max |xi - xi_cvxpy| / (1 +
-    max |xi_cvxpy|) over both fast paths), ``n_feasible``, ``methods``
-    (counts of the path taken by ``solve``), ``mean_iterations``.
+    form when k = n + 1), ``closed_form_*`` (the fast-path solves that the
+    closed form answered; None if none), ``active_set_*``
+    (``solve(method="active_set")``), ``python_*`` (``solve`` with
+    ``kernel="reference"``), ``cvxpy_*`` (``solve_reference``),
+    ``speedup_median`` (cvxpy / fast), ``speedup_vs_python_median``,
+    ``max_violation`` (box, after repair; must be 0.0), ``wrong_sign_count``,
+    ``max_rel_diff`` (max |xi - xi_cvxpy| / (1 + max |xi_cvxpy|) over the
+    three fast paths), ``max_rel_diff_python`` (compiled vs plain Python),
+    ``n_feasible``, ``methods`` (counts of the path taken by ``solve``),
+    ``mean_iterations``.
     """
     As = np.asarray(A, dtype=float)
     if As.ndim == 2:
@@ -1386,17 +1551,19 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
     if As.shape[0] != n_samples:
         raise ValueError(f"A: expected (n, k) or ({n_samples}, n, k), got {As.shape}")
     n, k = As.shape[1:]
-    make = lambda: TorqueAllocator(n, k, sense, preload_nm, max_torque_nm,  # noqa: E731
-                                   **allocator_kwargs)
+    make = lambda **kw: TorqueAllocator(n, k, sense, preload_nm, max_torque_nm,  # noqa: E731
+                                        **allocator_kwargs, **kw)
     fast, general, ref = make(), make(), make()
+    python = make(kernel="reference")
     rng = np.random.default_rng(seed)
     lo, hi = fast.box()
     taus = _benchmark_demands(As, lo, hi, n_samples, demands, infeasible_fraction, rng)
-    fast.solve(taus[0], As[0])                       # warm-up (imports, caches)
+    fast.solve(taus[0], As[0])                       # warm-up (imports, compiled code)
+    python.solve(taus[0], As[0])
     ref.solve_reference(taus[0], As[0], solver=solver)
     clock = time.perf_counter_ns
-    t_fast, t_gen, t_ref = [], [], []
-    res_fast, res_gen, res_ref = [], [], []
+    t_fast, t_gen, t_py, t_ref = [], [], [], []
+    res_fast, res_gen, res_py, res_ref = [], [], [], []
     for b0 in range(0, n_samples, block):
         idx = range(b0, min(b0 + block, n_samples))
         for i in idx:
@@ -1411,16 +1578,23 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
             res_gen.append(r)
         for i in idx:
             t0 = clock()
+            r = python.solve(taus[i], As[i])
+            t_py.append(clock() - t0)
+            res_py.append(r)
+        for i in idx:
+            t0 = clock()
             r = ref.solve_reference(taus[i], As[i], solver=solver)
             t_ref.append(clock() - t0)
             res_ref.append(r)
     s = fast.sense
     max_viol = 0.0
     wrong_sign = 0
-    max_diff = 0.0
+    max_diff = max_diff_py = 0.0
     methods = {}
-    for rf, rg, rr in zip(res_fast, res_gen, res_ref):
-        for r in (rf, rg):
+    for rf, rg, rp, rr in zip(res_fast, res_gen, res_py, res_ref):
+        max_diff_py = max(max_diff_py, float(np.abs(rf.xi - rp.xi).max()) /
+                          (1.0 + float(np.abs(rp.xi).max())))
+        for r in (rf, rg, rp):
             max_viol = max(max_viol, float((lo - r.xi).max()), float((r.xi - hi).max()))
             wrong_sign += int(((s * r.xi) < 0).any())
             denom = 1.0 + float(np.abs(rr.xi).max())
@@ -1428,23 +1602,31 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
         methods[rf.method] = methods.get(rf.method, 0) + 1
 
     def stats(ts):
+        if not len(ts):
+            return None, None
         a = np.asarray(ts, dtype=float) / 1e3
         return float(np.median(a)), float(np.percentile(a, 99))
 
     fm, fp = stats(t_fast)
     am, ap = stats(t_gen)
+    pm, pp = stats(t_py)
     cm, cp99 = stats(t_ref)
+    xm, xp = stats([t for t, r in zip(t_fast, res_fast) if r.method == "closed_form"])
     return {
         "n": int(n), "k": int(k), "n_samples": int(n_samples),
         "demands": demands if isinstance(demands, str) else "explicit",
         "n_feasible": sum(r.feasible for r in res_fast),
         "fast_median_us": fm, "fast_p99_us": fp,
+        "closed_form_median_us": xm, "closed_form_p99_us": xp,
         "active_set_median_us": am, "active_set_p99_us": ap,
+        "python_median_us": pm, "python_p99_us": pp,
         "cvxpy_median_us": cm, "cvxpy_p99_us": cp99,
         "speedup_median": cm / fm if fm > 0 else math.inf,
+        "speedup_vs_python_median": pm / fm if fm > 0 else math.inf,
         "max_violation": max(max_viol, 0.0),
         "wrong_sign_count": wrong_sign,
         "max_rel_diff": max_diff,
+        "max_rel_diff_python": max_diff_py,
         "methods": methods,
         "mean_iterations": float(np.mean([r.iterations for r in res_fast])),
         "solver": solver,

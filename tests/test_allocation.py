@@ -450,7 +450,7 @@ def test_huge_demand_saturates_with_right_sign(name):
 
 
 def test_verify_step_raises_on_out_of_box_internal_result(monkeypatch):
-    al = make(WRIST, [1, 1, 1, 1])
+    al = make(WRIST, [1, 1, 1, 1], kernel="reference")
 
     def broken(t, cyc, *args):
         x = list(cyc.lo)
@@ -460,6 +460,38 @@ def test_verify_step_raises_on_out_of_box_internal_result(monkeypatch):
     monkeypatch.setattr(al, "_active_set", broken)
     with pytest.raises(AllocationError):
         al.solve([0.0, 0.0, 0.0], WRIST, method="active_set")
+
+
+def test_verify_step_raises_on_out_of_box_compiled_result(monkeypatch):
+    """The compiled path verifies in a separate step (allocation_kernel.finish):
+    run ``solve`` interpreted (``py_func``) around a broken ``allocate``."""
+    from supervisor import allocation_kernel as ak
+
+    al = make(WRIST, [1, 1, 1, 1])
+    real = ak.allocate
+    x_ok = al.box()[0].copy()
+
+    def wrong_sign(*args):
+        out = real(*args)
+        args[-2][0] = -0.5    # wrong sign: must never be sent
+        return out
+
+    def round_off(*args):
+        real(*args)
+        args[-2][:] = x_ok - 1e-12
+        return ak.ACTIVE_SET, 1.0, 1, True, False
+
+    from supervisor import allocation
+
+    monkeypatch.setattr(allocation, "_COMPILED", [ak.solve.py_func])
+    monkeypatch.setattr(ak, "allocate", wrong_sign)
+    for method in ("auto", "active_set"):
+        with pytest.raises(AllocationError):
+            al.solve([0.0, 0.0, 0.0], WRIST, method=method)
+    # a round-off sized excursion is clipped, never sent outside the box
+    monkeypatch.setattr(ak, "allocate", round_off)
+    r = al.solve([0.0, 0.0, 0.0], WRIST)
+    assert np.array_equal(r.xi, x_ok)
 
 
 def test_result_is_frozen():
