@@ -58,6 +58,13 @@ class LockstepBus(BusABC):
             if peer._waiting:
                 peer._arrived.set()
 
+    def recv(self, timeout: Optional[float] = None) -> Optional[Message]:
+        # The lockstep loop polls with a frame waiting and no filters set: hand it over
+        # without BusABC.recv's clock reads and per-frame debug-log call.
+        if self._queue and self._filters is None and self._open:
+            return self._queue.popleft()
+        return super().recv(timeout)
+
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[Message], bool]:
         if not self._open:
             raise CanOperationError("Cannot operate on a closed bus")
