@@ -70,7 +70,7 @@ def test_lockstep_runs_are_sane(report):
         assert run["contact_losses_redundant"] == 0
     assert lock["demo"]["target_real_time_factor"] == 20.0
     breakdown = lock["demo"]["breakdown_per_cycle"]
-    assert {"supervisor_step_us", "rig_integrate_period_us", "virtual_bus_send_us"} <= set(breakdown)
+    assert {"supervisor_step_us", "rig_integrate_period_us", "bus_send_us", "supervisor_allocation_us"} <= set(breakdown)
     assert 0 < breakdown["rig_integrate_period_us"] <= breakdown["rig_handle_all_frames_us"]  # nested in handle
 
 

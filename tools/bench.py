@@ -233,18 +233,19 @@ def _timed_methods(targets: dict[str, tuple[type, str]], totals_s: dict[str, flo
 
 def lockstep_breakdown(sc) -> dict:
     """Where a lockstep cycle goes (us per cycle), from a separate, instrumented run."""
-    from can.interfaces.virtual import VirtualBus
-
+    from protocol.lockstep_bus import LockstepBus
+    from supervisor.allocation import TorqueAllocator
     from supervisor.supervisor import Supervisor
 
     from .rig import Rig
 
     targets = {
-        "supervisor_step": (Supervisor, "step"),
+        "supervisor_step": (Supervisor, "step"),  # includes the allocation below
+        "supervisor_allocation": (TorqueAllocator, "solve"),
         "rig_handle_all_frames": (Rig, "handle"),  # drives' on_message, the SYNC period, TPDO sends
         "rig_integrate_period": (Rig, "_integrate_period"),  # drives' torque loops + plant
-        "virtual_bus_send": (VirtualBus, "send"),  # python-can deep-copies each frame per receiver
-        "virtual_bus_recv": (VirtualBus, "recv"),
+        "bus_send": (LockstepBus, "send"),  # both ends (python-can plugin, zero-copy)
+        "bus_recv": (LockstepBus, "recv"),
     }
     with _timed_methods(targets, {}) as totals_s:
         res = run_scenario(sc)
