@@ -334,6 +334,17 @@ def _closed_form(A, t, cols, G, lo, hi, c, q, n, x, state):
 
 # ---------------------------------------------------------------- lexicographic active set
 @njit(cache=True)
+def _free_columns_dot(cols, free, f, n, pi, zf):
+    """zf[jj] = Ah_F[:, jj] . pi for the f free columns (zf = Ah_F^T pi)."""
+    for jj in range(f):
+        col = cols[free[jj]]
+        acc = 0.0
+        for r in range(n):
+            acc += col[r] * pi[r]
+        zf[jj] = acc
+
+
+@njit(cache=True)
 def _eqp(cols, n, free, f, d, pi, zf):
     """Equality sub-problem on the free columns (``allocation._eqp``):
     ``pi = pinv(G) d``, ``G = Ah_F Ah_F^T``, ``zf = Ah_F^T pi``.  Returns
@@ -353,12 +364,7 @@ def _eqp(cols, n, free, f, d, pi, zf):
             for p in range(r):
                 G[r, p] = G[p, r]
         if _solve_sym(G, d, n, pi):
-            for jj in range(f):
-                col = cols[free[jj]]
-                acc = 0.0
-                for r in range(n):
-                    acc += col[r] * pi[r]
-                zf[jj] = acc
+            _free_columns_dot(cols, free, f, n, pi, zf)
             return True
     else:
         # fewer free columns than joints: zf = (Ah_F^T Ah_F)^-1 Ah_F^T d and
@@ -414,12 +420,7 @@ def _eqp_pinv(cols, n, free, f, d, pi, zf):
                 pi[r] += U[r, e] * acc
         else:
             full = False
-    for jj in range(f):
-        col = cols[free[jj]]
-        acc = 0.0
-        for r in range(n):
-            acc += col[r] * pi[r]
-        zf[jj] = acc
+    _free_columns_dot(cols, free, f, n, pi, zf)
     return full
 
 
