@@ -1562,30 +1562,23 @@ def benchmark_allocation(A, sense, preload_nm=0.0, max_torque_nm=1.0, n_samples=
     python.solve(taus[0], As[0])
     ref.solve_reference(taus[0], As[0], solver=solver)
     clock = time.perf_counter_ns
-    t_fast, t_gen, t_py, t_ref = [], [], [], []
-    res_fast, res_gen, res_py, res_ref = [], [], [], []
+    # method -> (times, results); each timed one solve at a time, block by block
+    solvers = {
+        "fast": lambda i: fast.solve(taus[i], As[i]),
+        "general": lambda i: general.solve(taus[i], As[i], method="active_set"),
+        "python": lambda i: python.solve(taus[i], As[i]),
+        "cvxpy": lambda i: ref.solve_reference(taus[i], As[i], solver=solver),
+    }
+    runs = {name: ([], []) for name in solvers}
     for b0 in range(0, n_samples, block):
-        idx = range(b0, min(b0 + block, n_samples))
-        for i in idx:
-            t0 = clock()
-            r = fast.solve(taus[i], As[i])
-            t_fast.append(clock() - t0)
-            res_fast.append(r)
-        for i in idx:
-            t0 = clock()
-            r = general.solve(taus[i], As[i], method="active_set")
-            t_gen.append(clock() - t0)
-            res_gen.append(r)
-        for i in idx:
-            t0 = clock()
-            r = python.solve(taus[i], As[i])
-            t_py.append(clock() - t0)
-            res_py.append(r)
-        for i in idx:
-            t0 = clock()
-            r = ref.solve_reference(taus[i], As[i], solver=solver)
-            t_ref.append(clock() - t0)
-            res_ref.append(r)
+        for name, solve in solvers.items():
+            times, results = runs[name]
+            for i in range(b0, min(b0 + block, n_samples)):
+                t0 = clock()
+                r = solve(i)
+                times.append(clock() - t0)
+                results.append(r)
+    (t_fast, res_fast), (t_gen, res_gen), (t_py, res_py), (t_ref, res_ref) = runs.values()
     s = fast.sense
     max_viol = 0.0
     wrong_sign = 0
