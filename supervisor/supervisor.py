@@ -119,6 +119,13 @@ class PlannedMotion:
     rotor_nm: np.ndarray  # each drive's rotor share per sample, (samples, len(lines))
     conditioning: np.ndarray  # sigma_min / sigma_max of A_H per sample
 
+    def every(self, stride: int) -> "PlannedMotion":
+        """Every ``stride``-th sample (and the last): a cheap screen, since a pattern
+        infeasible on some samples is infeasible on all."""
+        idx = sorted(set(range(0, len(self.a), stride)) | {len(self.a) - 1})
+        return PlannedMotion(self.lines, self.t_s[idx], [self.a[i] for i in idx], [self.tau[i] for i in idx],
+                             self.rotor_nm[idx], self.conditioning[idx])
+
 
 @dataclass
 class ModeEvent:
@@ -529,12 +536,19 @@ class Supervisor:
         plan = self.planned_motion(horizon_s)
         current = self.sense[plan.lines]
         best = None  # (flips, -margin, senses)
-        for senses in itertools.product((1, -1), repeat=plan.lines.size):
+        # Fewest flips first: the first flip count with a feasible pattern is the answer
+        # (one LP when the current pattern holds), the largest margin among its patterns.
+        patterns = sorted(itertools.product((1, -1), repeat=plan.lines.size),
+                          key=lambda senses: int(np.count_nonzero(np.asarray(senses) != current)))
+        screen = plan.every(6)
+        for senses in patterns:
             flips = int(np.count_nonzero(np.asarray(senses) != current))
             if best is not None and flips > best[0]:
+                break
+            if self.pattern_margin(screen, senses) < cfg.preload_margin_nm:
                 continue
             margin = self.pattern_margin(plan, senses)
-            if margin >= cfg.preload_margin_nm and (best is None or (flips, -margin) < best[:2]):
+            if margin >= cfg.preload_margin_nm and (best is None or -margin < best[1]):
                 best = (flips, -margin, np.asarray(senses))
         names = [self.model.lines[i].name for i in plan.lines]
         p, j = np.unravel_index(int(np.argmax(np.abs(plan.rotor_nm))), plan.rotor_nm.shape)
