@@ -34,6 +34,8 @@ def test_report_names_date_machine_and_every_section(report):
     assert rt["cycles"] > 0 and rt["achieved_rate_hz"] > 0 and rt["cycle_time_us"]["p50_us"] > 0
     # the supervisor's own compute + I/O is part of the full SYNC -> RPDO cycle
     assert 0 < rt["compute_io_time_us"]["p50_us"] <= rt["cycle_time_us"]["p50_us"]
+    idle = rt["supervisor_step_idle_gap"]
+    assert idle["back_to_back"]["p50_us"] > 0 and idle["after_idle_gap"]["p50_us"] > 0 and idle["p50_ratio"] > 0
     assert 0.0 <= rt["miss_fraction"] <= 1.0 and isinstance(rt["target_p99_met"], bool)
     camp = report["sections"]["campaign_throughput"]
     assert camp["runs"] == 4 and camp["runs_per_s_1_worker"] > 0 and camp["runs_per_s_2_workers"] > 0

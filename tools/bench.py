@@ -368,10 +368,42 @@ def bench_memory(quick: bool, long_s: float | None = None) -> dict:
     }
 
 
+def step_time_with_idle_gap(cycles: int, gap_s: float = 0.0005) -> dict:
+    """The supervisor's step, in process (lockstep, arm2_baseline), back to back and with
+    the process asleep ``gap_s`` before each step, as a real-time loop sleeps until its
+    SYNC: the same work, timed side by side. The ratio is what sleeping costs the next
+    cycle on this machine (caches and a descheduled vCPU are cold again)."""
+    sc = _scenario("arm2_baseline")
+    out = {}
+    for label, gap in (("back_to_back", 0.0), ("after_idle_gap", gap_s)):
+        rig, master, sv, buses = build(sc)
+        try:
+            sv.boot()
+            times = []
+            for _ in range(cycles):
+                master.send_sync()
+                master.collect()
+                if gap:
+                    time.sleep(gap)
+                t0 = time.perf_counter()
+                sv.step()
+                times.append(time.perf_counter() - t0)
+        finally:
+            for b in buses:
+                b.shutdown()
+        a = np.asarray(times[cycles // 10:]) * 1e6  # after the start-up ramp
+        out[label] = {"p50_us": _r(float(np.median(a)), 1), "p99_us": _r(float(np.percentile(a, 99)), 1)}
+    out["gap_s"] = gap_s
+    out["p50_ratio"] = _r(out["after_idle_gap"]["p50_us"] / out["back_to_back"]["p50_us"], 2)
+    return out
+
+
 def bench_realtime(quick: bool) -> dict:
-    """Item 3: the real-time closed loop across processes (tools.crossprocess)."""
+    """Item 3: the real-time closed loop across processes (tools.crossprocess), and the
+    supervisor step with and without an idle gap before it (in process)."""
     from .crossprocess import realtime_crossprocess
 
+    idle = step_time_with_idle_gap(300 if quick else 3000)
     r = realtime_crossprocess(REALTIME_SECONDS[quick])
     # The issue's "p99 cycle time <= 300 us of compute + I/O": the supervisor's own work in
     # a cycle (SYNC out, step, RPDOs out), not the drives' answer time it waits through;
@@ -386,6 +418,7 @@ def bench_realtime(quick: bool) -> dict:
         "target_miss_fraction": 0.005,
         "miss_fraction": round(miss_fraction, 5),
         "target_misses_met": miss_fraction < 0.005,
+        "supervisor_step_idle_gap": idle,
     }
 
 
@@ -504,6 +537,9 @@ def summary_text(report: dict) -> str:
                  f"{rt['cycle_time_us']['p99_us']} / {rt['cycle_time_us']['max_us']} us, compute + I/O p50 / p99 "
                  f"{rt['compute_io_time_us']['p50_us']} / {rt['compute_io_time_us']['p99_us']} us, misses {100 * rt['miss_fraction']:.2f} % "
                  f"(targets p99 <= 300 us: {'met' if rt['target_p99_met'] else 'NOT met'}, < 0.5 %: {'met' if rt['target_misses_met'] else 'NOT met'})")
+    idle = rt["supervisor_step_idle_gap"]
+    lines.append(f"  supervisor step in process, p50 / p99: back to back {idle['back_to_back']['p50_us']} / {idle['back_to_back']['p99_us']} us, "
+                 f"after {idle['gap_s'] * 1e3:g} ms asleep {idle['after_idle_gap']['p50_us']} / {idle['after_idle_gap']['p99_us']} us ({idle['p50_ratio']}x)")
     lines.append("4 bus load (worst-case stuffing)   mean     peak/10ms  frames/cycle  status")
     for name, r in s["bus_load"].items():
         if "error" in r:
