@@ -15,9 +15,13 @@ Why: the stiff part of this system is the conservative mesh spring; Verlet is
 symplectic, second order and explicit, so energy does not drift (it oscillates
 at O((w dt)^2)) and stiff contact stays stable for w dt < 2 on the stiffest
 mesh mode, which the built-in step keeps below 0.1. Velocity-dependent terms
-(damping, friction, Coriolis) are evaluated with the latest velocity. It is
-deterministic: pure float arithmetic in a fixed order, no adaptive steps, no
-random numbers (sensor noise lives in plant.sensors with its own seed).
+(damping, friction, Coriolis) are evaluated with the latest velocity, which is
+stable for c dt < 4 on the mesh damping. With a pose-dependent A(q) both grow
+near a folded or short leg (the mesh seen by the light platform through large
+A), so :meth:`Plant.substeps_for` gives each period more (equal) sub-steps there.
+It is deterministic: pure float arithmetic in a fixed order, the sub-step count
+a function of the pose at the period's start, no random numbers (sensor noise
+lives in plant.sensors with its own seed).
 
 Two implementations of :meth:`Plant.step`: this numpy code is the reference and
 covers every mechanism; ``plant.kernel`` is a numba-compiled copy of the same
@@ -27,6 +31,7 @@ scheme for constant-A transmissions with a diagonal or planar-2R body and for th
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
@@ -36,6 +41,11 @@ from mechanism import DiagonalInertia, LinearTransmission, Mechanism, MechanismE
 
 # "reference" forces the numpy path everywhere; anything else (or unset) = automatic.
 KERNEL_ENV = "HIL_PLANT_KERNEL"
+
+# Stability of this Verlet scheme on x'' = -w^2 x - c x' (damping taken at the latest
+# velocity): c h < 4 and w h < ~1.8 (scanned numerically). A step is kept at half of each.
+MAX_DAMPING_RATE_STEP = 2.0  # h * largest eigenvalue of M^-1 C (mesh damping, both sides)
+MAX_MODE_FREQUENCY_STEP = 1.0  # h * largest mesh-mode angular frequency
 
 
 @dataclass
@@ -87,6 +97,7 @@ class Plant:
         # enough that its slope F_c / w_eps stays explicit-stable at this step.
         self._coulomb_vel = np.maximum(1e-3, 4.0 * self._coulomb * self.substep_s * self._inv_rotor)
         self._zero_k = np.zeros(self.k)
+        self._constant_a = isinstance(m.transmission, LinearTransmission)
         self._fast = _fast_path(self, kernel)
         self.kernel = "reference" if self._fast is None else "numba"
 
@@ -139,28 +150,58 @@ class Plant:
         qdd = np.linalg.solve(mech.body.mass_matrix(q), rhs)
         return qdd, phidd, f
 
+    def substeps_for(self, q: np.ndarray, period_s: float) -> int:
+        """Sub-steps for one period starting at pose q: period / substep_s, or more where
+        the mechanism's meshes, seen through a pose-dependent A(q), make the mesh modes
+        stiffer than ``substep_s`` integrates stably. Why: near a folded leg of the 3-RRR
+        (or a short leg of the 3-RPR) A's entries grow like 1/rho, and the mesh damping
+        reflected onto the 2 kg platform, A C A^T / m, like 1/rho^2: on Mao's arc it reaches
+        1.3e5 /s, 12.5 per 100 us step, far past the explicit limit of 4 -- the plant itself
+        went unstable there. Bounds: MAX_DAMPING_RATE_STEP, MAX_MODE_FREQUENCY_STEP, from
+        the linearised (platform + rotors) system with every mesh in contact. A constant A
+        keeps the modes the mechanism's substep_s was chosen for."""
+        nominal = max(1, round(period_s / self.substep_s))
+        if self._constant_a:
+            return nominal
+        mech = self.mechanism
+        a = mech.transmission.structure_matrix(q)
+        # The linearised system diag(M, J) x'' = -B D B^T x, B = [A; -I], has the nonzero
+        # eigenvalues of D^1/2 (A^T M^-1 A + J^-1) D^1/2 (k x k), for D = damping and stiffness.
+        g = a.T @ np.linalg.solve(mech.body.mass_matrix(q), a) + np.diag(self._inv_rotor)
+
+        def largest(per_line: np.ndarray) -> float:
+            r = np.sqrt(per_line)
+            return float(np.linalg.eigvalsh(r[:, None] * g * r[None, :])[-1])
+
+        rate = largest(self._damping)
+        omega = math.sqrt(max(largest(self._stiffness), 0.0))
+        h_max = min(MAX_DAMPING_RATE_STEP / rate if rate > 0 else math.inf, MAX_MODE_FREQUENCY_STEP / omega if omega > 0 else math.inf)
+        return max(nominal, math.ceil(period_s / h_max))
+
     def step(self, state: PlantState, xi_nm, tau_ext_nm=None, n_substeps: int = 1) -> PlantState:
         """Advance ``n_substeps`` fixed steps with constant inputs (in place; returns state)."""
         if self._fast is not None:
-            return self._fast.step(state, np.asarray(xi_nm, dtype=np.float64).reshape(1, self.k), tau_ext_nm, n_substeps)
+            return self._fast.step(state, np.asarray(xi_nm, dtype=np.float64).reshape(1, self.k), tau_ext_nm, n_substeps, self.substep_s)
         return self._step_reference(state, xi_nm, tau_ext_nm, n_substeps)
 
-    def step_period(self, state: PlantState, xi_per_substep_nm, tau_ext_nm=None) -> PlantState:
-        """One sub-step per row of ``xi_per_substep_nm`` (shape (n_substeps, k)): the motor
-        torques change every sub-step (the drives' torque loops), the load does not."""
+    def step_period(self, state: PlantState, xi_per_substep_nm, tau_ext_nm=None, substep_s: float | None = None) -> PlantState:
+        """One sub-step (of ``substep_s``, default the plant's) per row of ``xi_per_substep_nm``
+        (shape (n_substeps, k)): the motor torques change every sub-step (the drives' torque
+        loops), the load does not."""
         xi_rows = np.asarray(xi_per_substep_nm, dtype=np.float64)
         if xi_rows.ndim != 2 or xi_rows.shape[1] != self.k:
             raise ValueError(f"xi_per_substep_nm: expected shape (n_substeps, {self.k}), got {xi_rows.shape}")
+        dt = self.substep_s if substep_s is None else float(substep_s)
         if self._fast is not None:
-            return self._fast.step(state, xi_rows, tau_ext_nm, xi_rows.shape[0])
+            return self._fast.step(state, xi_rows, tau_ext_nm, xi_rows.shape[0], dt)
         for xi in xi_rows:
-            self._step_reference(state, xi, tau_ext_nm, 1)
+            self._step_reference(state, xi, tau_ext_nm, 1, dt)
         return state
 
-    def _step_reference(self, state: PlantState, xi_nm, tau_ext_nm=None, n_substeps: int = 1) -> PlantState:
+    def _step_reference(self, state: PlantState, xi_nm, tau_ext_nm=None, n_substeps: int = 1, substep_s: float | None = None) -> PlantState:
         xi = np.asarray(xi_nm, dtype=float)
         tau_ext = np.zeros(self.n) if tau_ext_nm is None else np.asarray(tau_ext_nm, dtype=float)
-        dt = self.substep_s
+        dt = self.substep_s if substep_s is None else substep_s
         half = 0.5 * dt
         q, qd, phi, phid = state.q, state.qd, state.phi, state.phid
         for _ in range(n_substeps):
@@ -282,7 +323,7 @@ class _FastStep:
             np.zeros(n), np.zeros(n), f.copy(), f.copy(), f.copy(), i.copy(), i.copy(), i.copy(), i.copy(), i.copy(), f.copy(),
         )  # fmt: skip
 
-    def step(self, state: PlantState, xi_rows: np.ndarray, tau_ext_nm, n_substeps: int) -> PlantState:
+    def step(self, state: PlantState, xi_rows: np.ndarray, tau_ext_nm, n_substeps: int, substep_s: float) -> PlantState:
         # Position/velocity/flank/torque arrays are replaced by new ones (as the reference
         # does: callers may hold the old arrays); the counters are updated in place.
         f64, i64 = np.float64, np.int64
@@ -300,7 +341,7 @@ class _FastStep:
         tau_ext = self._zero_n if tau_ext_nm is None else np.ascontiguousarray(tau_ext_nm, dtype=f64)
         t_s, status = self._integrate(
             self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated, self.line, self.body_kind,
-            self.body_params, np.ascontiguousarray(xi_rows), tau_ext, float(self.plant.substep_s), int(n_substeps),
+            self.body_params, np.ascontiguousarray(xi_rows), tau_ext, float(substep_s), int(n_substeps),
             float(state.t_s), q, qd, phi, phid, mesh, side, flank, losses, regains, reversals, out_s,
         )  # fmt: skip
         if status == self._out_of_reach:

@@ -32,6 +32,13 @@ CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
 FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c tanh(w / this)
+# A torque computed from the TPDOs sampled at SYNC k becomes effective at SYNC k + 1 and is held
+# until SYNC k + 2: on average it acts 1.5 periods after the measurement. With a pose-dependent
+# A(q) the allocation is made for that pose: the internal preload (A xi = 0) is a wrench of
+# d(A xi)/dq times the pose error, and near a folded leg of the 3-RRR on Mao's arc that
+# geometric stiffness reaches ~950 /s^2 (per unit inertia) -- more than kp; allocated at the
+# 3 ms old pose, the arc diverged in closed loop.
+COMMAND_DELAY_PERIODS = 1.5
 
 
 def _sigma_ratio(a: np.ndarray) -> float:
@@ -639,17 +646,22 @@ class Supervisor:
                     # Softer only through bidirectional meshes (backlash in the loop); a degraded
                     # machine that is still redundant keeps every mesh closed and its full gains.
                     scale = cfg.degraded_gain_scale if (self.bidirectional & self.healthy).any() else 1.0
-                    bias = self._bias
+                    m, bias = self._m, self._bias
                     if self._pose_dependent:
-                        # The rotors' Coriolis terms through A(q) grow like 1/sin^3 of a leg's
-                        # elbow angle near a stretched leg and flip sign as it passes: evaluated
-                        # at the filtered (lagging) velocity estimate they push the wrong way.
-                        # The planned motion gives them without that lag.
-                        bias = self.model.reflected_bias_nm(q_ref, qd_ref)
-                    self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=self._m, bias=bias) + planned
+                        # Model and allocation at the pose where this torque will act (see
+                        # COMMAND_DELAY_PERIODS). The rotors' Coriolis terms through A(q) grow like
+                        # 1/rho^3 near a folded leg and flip sign as it passes: at the filtered
+                        # (lagging) velocity estimate they push the wrong way, so they take the
+                        # planned velocity; at the reference *pose* they would act as a negative
+                        # stiffness (up to -1200 /s^2 against kp = 400 on the 6 s arc).
+                        q_act = self.q + COMMAND_DELAY_PERIODS * cfg.period_s * qd_ref
+                        a = self.model.structure_matrix(q_act)
+                        m = self.model.reflected_mass_matrix(q_act)
+                        bias = self.model.reflected_bias_nm(q_act, qd_ref)
+                    self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=m, bias=bias) + planned
                     if self._pose_dependent:
                         # Keep the mesh torque xi - rotor share on the preload side, not only xi.
-                        rotor = self._rotor_share_nm(q_ref, qd_ref, self.tracker.accel)
+                        rotor = self._rotor_share_nm(q_act, qd_ref, self.tracker.accel)
                         preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
                 xi = self._allocate(self.tau, a, preload)
         self._verify(xi)

@@ -68,7 +68,7 @@ class Rig:
         self.bus = bus
         mech = config.mechanism
         self.plant = Plant(mech)
-        self.substeps = max(1, round(config.period_s / self.plant.substep_s))
+        self.substeps = max(1, round(config.period_s / self.plant.substep_s))  # nominal; see _integrate_period
         self.plant.substep_s = config.period_s / self.substeps
         self.sensors = Sensors(mech, config.sensors)
         self.state = self.plant.initial_state(config.q0_rad)
@@ -197,12 +197,14 @@ class Rig:
         # its torques for every sub-step of the period (one call per drive), then the
         # plant integrates the whole period in one call (one compiled kernel call on the
         # fast path) with row s of xi_rows_nm applied during sub-step s.
-        dt_s = self.plant.substep_s
-        xi_rows_nm = np.empty((self.substeps, len(self.drives)))
+        # More sub-steps where the pose makes the mesh modes stiff (Plant.substeps_for).
+        substeps = self.plant.substeps_for(self.state.q, self.config.period_s)
+        dt_s = self.config.period_s / substeps
+        xi_rows_nm = np.empty((substeps, len(self.drives)))
         for i, d in enumerate(self.drives):
-            xi_rows_nm[:, i] = d.advance_period(dt_s, self.substeps)
+            xi_rows_nm[:, i] = d.advance_period(dt_s, substeps)
         tau_ext = None if self.config.load is None else np.asarray(self.config.load(self.t_s), float)
-        self.plant.step_period(self.state, xi_rows_nm, tau_ext)
+        self.plant.step_period(self.state, xi_rows_nm, tau_ext, dt_s)
         self.xi_applied = xi_rows_nm[-1].copy()
         self._update_encoders()
 
