@@ -56,3 +56,44 @@ def test_redundant_sign_constrained_drive_keeps_every_mesh_in_contact(name):
     assert err < 2e-3
     assert state.contact_losses.sum() == 0 and state.mesh_reversals.sum() == 0
     assert np.all(state.contact_side == mech.array("preload_sense"))
+
+
+def _preloaded_rest_at_closest_arc_pose(mech):
+    """The arc's pose where wrist 2 passes closest (14.7 mm) to base joint B2, at rest,
+    every mesh preloaded by internal torques (A xi = 0) on its default flank."""
+    ss = np.linspace(0.0, 1.0, 401)
+    tr = mech.transmission
+    gap = [np.linalg.norm(tr.wrist_points_m(pp.point("arc", s).pose)[1] - tr.base_points_m[1]) for s in ss]
+    q = pp.point("arc", ss[int(np.argmin(gap))]).pose
+    null = np.linalg.svd(mech.structure_matrix(q))[2][3:].T
+    xi = null @ np.linalg.lstsq(null, 0.1 * mech.array("preload_sense"), rcond=None)[0]
+    return q, xi, min(gap)
+
+
+@pytest.mark.parametrize("name", ["rrr3", "rpr3"])
+def test_more_substeps_where_a_short_leg_stiffens_the_mesh_modes(name):
+    """Near the folded (3-RRR) / short (3-RPR) leg on Mao's arc the mesh damping seen by
+    the 2 kg platform through A(q) ~ 1/rho is 1.3e5 /s: at the nominal 100 us step the
+    explicit Verlet scheme (stable for c h < 4) diverges from a preloaded rest by itself;
+    with Plant.substeps_for (c h <= 2, w h <= 1) it stays at rest. Elsewhere, and for a
+    constant A, the nominal count is kept."""
+    mech = mechanism.load(name)
+    q, xi, gap_m = _preloaded_rest_at_closest_arc_pose(mech)
+    assert 0.0146 < gap_m < 0.0147
+    plant = Plant(mech)
+    nominal = round(2e-3 / plant.substep_s)
+    assert plant.substeps_for(pp.point("circle", 0.3).pose, 2e-3) == nominal == 20
+    arm = mechanism.load("arm2")
+    assert Plant(arm).substeps_for(np.zeros(2), 1e-3) == 10
+    n = plant.substeps_for(q, 2e-3)
+    assert 80 <= n <= 140  # 94 (rrr3) here; up to 126 elsewhere along the arc
+    for substeps, stays in ((nominal, False), (n, True)):
+        state = plant.initial_state(q, xi_preload_nm=xi)
+        state.qd = np.array([1e-4, -1e-4, 0.0])  # a small kick
+        try:
+            for _ in range(10):  # 20 ms
+                plant.step_period(state, np.tile(xi, (substeps, 1)), None, 2e-3 / substeps)
+            held = bool(np.max(np.abs(state.q - q)) < 1e-5 and state.contact_losses.sum() == 0)
+        except mechanism.MechanismError:  # driven out of reach
+            held = False
+        assert held is stays, (substeps, state.q - q)

@@ -3,8 +3,8 @@ the "path" trajectory kind and its cutting force, the planned-load feedforward, 
 per-cycle preload of the allocator, and the sign-pattern choice after a drive failure.
 
 Measured here: sign patterns feasible on the planned closed-loop motion (see the last
-test): 3-RRR circle 18, spiral 18, circle + 100 N 9, arc (1.2 s) 0 of 64; 3-RPR circle 10,
-spiral 9, arc 0. After a failure (rrr3 on the 1 Hz circle of scenarios/rrr3_circle.toml, failure at 0.9 s,
+test): 3-RRR circle 18, spiral 18, circle + 100 N 9, arc (6 s pass) 1 of 64 (------; none
+in 1.2 s or below 5 s); 3-RPR circle 10, spiral 9, arc (6 s) 1 (+-+-++; none below 5 s). After a failure (rrr3 on the 1 Hz circle of scenarios/rrr3_circle.toml, failure at 0.9 s,
 sign patterns over the next 1 s of the plan with mesh and drive torque on the preload
 side, within 70 % of max torque):
   b1 lost: kept (-+-++), b2 lost: none feasible -> SAFE_STOP, b3 lost: ----+ (s2 flipped),
@@ -155,8 +155,9 @@ def test_sign_pattern_after_a_failure_fewest_flips_or_a_controlled_stop(choices_
 def test_sign_patterns_feasible_on_the_planned_closed_loop_motion():
     """Which of the 64 patterns hold the preload margin on drive *and* mesh torque (rotor
     shares included) within 70 % of max torque, over each shipped trajectory as planned
-    (dynamics, not the static cutting-force table of test_parallel.py). The arcs in 1.2 s
-    have none: the rotors of the leg that nearly stretches (3-RRR) or collapses (3-RPR)."""
+    (dynamics, not the static cutting-force table of test_parallel.py). The arcs, in 6 s,
+    have one each (in 1.2 s none: the rotors of leg 2, whose wrist passes within 14.7 mm
+    of its base joint)."""
     import itertools
 
     counts, chosen = {}, {}
@@ -173,7 +174,34 @@ def test_sign_patterns_feasible_on_the_planned_closed_loop_motion():
         finally:
             for b in buses:
                 b.shutdown()
-    assert counts == {"rrr3_circle": 18, "rrr3_spiral": 18, "rrr3_arc": 0, "rrr3_circle_cutting": 9,
-                      "rpr3_circle": 10, "rpr3_spiral": 9, "rpr3_arc": 0}  # fmt: skip
-    assert chosen == {"rrr3_circle": "--+-++", "rrr3_spiral": "--+-++", "rrr3_arc": None, "rrr3_circle_cutting": "--+-++",
-                      "rpr3_circle": "-+-++-", "rpr3_spiral": "-+-+--", "rpr3_arc": None}  # fmt: skip
+    assert counts == {"rrr3_circle": 18, "rrr3_spiral": 18, "rrr3_arc": 1, "rrr3_circle_cutting": 9,
+                      "rpr3_circle": 10, "rpr3_spiral": 9, "rpr3_arc": 1}  # fmt: skip
+    assert chosen == {"rrr3_circle": "--+-++", "rrr3_spiral": "--+-++", "rrr3_arc": "------", "rrr3_circle_cutting": "--+-++",
+                      "rpr3_circle": "-+-++-", "rpr3_spiral": "-+-+--", "rpr3_arc": "+-+-++"}  # fmt: skip
+
+
+def test_allocation_is_made_for_the_pose_where_the_torque_acts():
+    """A torque computed from the TPDOs of SYNC k acts from SYNC k + 1 to k + 2; with a
+    pose-dependent A(q) the supervisor allocates for q + 1.5 T qd_ref. Allocated at the
+    measured pose, the internal preload leaks a wrench d(A xi)/dq (q_act - q) (near the
+    folded leg of the 3-RRR on Mao's arc ~950 /s^2 per unit inertia, over kp) and the
+    arc diverged in closed loop (scenarios/rrr3_arc.toml)."""
+    from supervisor.supervisor import COMMAND_DELAY_PERIODS
+
+    sc = load_scenario(SCENARIO_DIR / "rrr3_arc.toml")
+    rig, master, sv, buses = build(sc)
+    try:
+        sv.boot()
+        for _ in range(int(round(0.9 / sc.period_s))):  # 0.2 s start-up + 0.7 s of motion
+            master.send_sync()
+            master.collect()
+            sv.step()
+        assert sv.mode == "REDUNDANT"
+        qd_ref = sc.trajectory.sample(sv.t_s - sv.config.startup_s)[1]
+        q_act = sv.q + COMMAND_DELAY_PERIODS * sc.period_s * qd_ref
+        assert np.allclose(sv.model.structure_matrix(q_act) @ sv.xi_cmd, sv.tau, atol=1e-8)
+        assert not np.allclose(sv.model.structure_matrix(sv.q) @ sv.xi_cmd, sv.tau, atol=1e-4)
+        assert np.all(sv.sense * sv.xi_cmd >= sc.preload_margin_nm - 1e-12)
+    finally:
+        for b in buses:
+            b.shutdown()
