@@ -280,7 +280,7 @@ class Supervisor:
     def _rotor_share_nm(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float = 1e-6) -> np.ndarray:
         """Torque each motor spends on its own rotor (inertia + friction) in the motion
         (q, qd, qdd): xi = mesh torque + this. With a pose-dependent A the rotors
-        accelerate hard where a leg nears its stretched pose (phi'' = A^T q'' + (dA/dt)^T q'),
+        accelerate hard where a leg nears its stretched or folded pose (phi'' = A^T q'' + (dA/dt)^T q'),
         and a sign kept on xi alone would let the mesh torque reverse there."""
         a = self.model.structure_matrix(q)
         a_p, a_m = self.model.structure_matrix(q + step * qd), self.model.structure_matrix(q - step * qd)
@@ -530,7 +530,7 @@ class Supervisor:
         over SDO and crosses its gap once. No feasible pattern: a controlled SAFE_STOP with
         that cause -- never a machine that keeps switching or runs with open windows. The
         event reports the worst conditioning of A_H ahead and the largest rotor torque
-        (what grows near a stretched or collapsed leg)."""
+        (what grows near a folded (3-RRR) or short (3-RPR) leg)."""
         cfg = self.config
         self._pattern_search_s = self.t_s
         plan = self.planned_motion(horizon_s)
@@ -649,11 +649,12 @@ class Supervisor:
                     m, bias = self._m, self._bias
                     if self._pose_dependent:
                         # Model and allocation at the pose where this torque will act (see
-                        # COMMAND_DELAY_PERIODS). The rotors' Coriolis terms through A(q) grow like
-                        # 1/rho^3 near a folded leg and flip sign as it passes: at the filtered
+                        # COMMAND_DELAY_PERIODS). The rotors' Coriolis terms through A(q) grow
+                        # steeply near a folded leg and flip sign as it passes: at the filtered
                         # (lagging) velocity estimate they push the wrong way, so they take the
-                        # planned velocity; at the reference *pose* they would act as a negative
-                        # stiffness (up to -1200 /s^2 against kp = 400 on the 6 s arc).
+                        # planned velocity; taken at the reference *pose* their error grows with
+                        # the tracking error (linearised: up to -1200 /s^2 against kp = 400 on
+                        # the 6 s arc; measured 6.5 instead of 1.6 mrad there).
                         q_act = self.q + COMMAND_DELAY_PERIODS * cfg.period_s * qd_ref
                         a = self.model.structure_matrix(q_act)
                         m = self.model.reflected_mass_matrix(q_act)
