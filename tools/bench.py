@@ -339,7 +339,9 @@ def bench_memory(quick: bool, long_s: float | None = None) -> dict:
     """Resident memory during one long run (the issue's 10 simulated minutes by default),
     sampled as it goes. A run that does not grow with its length has a flat second half:
     ``growth_bytes_per_simulated_s`` is measured from the half-way point to the end, so
-    the allocator's warm-up (about 1 MB over the first minute) does not count as growth.
+    the warm-up does not count as growth: about 1.5 MB over the first ~65 simulated s,
+    mostly the supervisor's fixed ring of 65536 cycle times (512 kB allocated zeroed,
+    resident page by page as it fills) and the allocator's arenas.
 
     Why RSS and not tracemalloc: tracemalloc reports ~200 B per plant-kernel call as
     growth that RSS does not show (flat over 3e5 calls; numba's runtime allocations
@@ -348,20 +350,31 @@ def bench_memory(quick: bool, long_s: float | None = None) -> dict:
     long_s = long_s or (3.0 if quick else 600.0)
     half_s = 0.5 * long_s
     sc = dataclasses.replace(_scenario("arm2_baseline"), duration_s=long_s)  # periodic sine: runs as long as asked
-    samples: list[tuple[float, int]] = []
-    run_scenario(sc, progress=lambda fraction: samples.append((fraction * long_s, _rss_bytes())))
-    samples.append((long_s, _rss_bytes()))
-    at_half = next(rss for t, rss in samples if t >= half_s)
-    at_end = samples[-1][1]
+    # Samples go into arrays allocated up front: a list growing by one tuple per
+    # progress call (every 100 cycles) would itself be ~0.3 MB of "growth" here.
+    cycles = int(round(long_s / sc.period_s))
+    t_s, rss = np.full(cycles // 100 + 2, np.inf), np.zeros(cycles // 100 + 2, np.int64)
+    count = [0]
+
+    def sample(fraction: float) -> None:
+        i = min(count[0], len(rss) - 2)
+        t_s[i], rss[i] = fraction * long_s, _rss_bytes()
+        count[0] = i + 1
+
+    run_scenario(sc, progress=sample)
+    last = count[0]
+    t_s[last], rss[last] = long_s, _rss_bytes()
+    at_half = int(rss[int(np.argmax(t_s[:last + 1] >= half_s))])
+    at_end = int(rss[last])
     per_s = (at_end - at_half) / (long_s - half_s)
     return {
         "scenario": sc.name,
         "short_run_s": half_s,
         "long_run_s": long_s,
-        "rss_at_start_bytes": samples[0][1],
+        "rss_at_start_bytes": int(rss[0]),
         "rss_at_short_bytes": at_half,
         "rss_at_long_bytes": at_end,
-        "rss_max_during_run_bytes": max(rss for _, rss in samples),
+        "rss_max_during_run_bytes": int(rss[:last + 1].max()),
         "growth_bytes_per_simulated_s": round(per_s, 1),
         "extrapolated_10_min_growth_bytes": round(per_s * 600.0),
         "max_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
