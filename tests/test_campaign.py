@@ -283,3 +283,11 @@ def test_bad_scheduler_address_is_exit_2(sweep3, tmp_path, capsys, monkeypatch):
 def test_campaign_throughput_is_runs_per_second(sweep3):
     rate = campaign_throughput(expand(sweep3)[:1], workers=1)
     assert rate > 0  # the number is for `hil bench`; no timing assertion here
+
+
+def test_runs_are_started_longest_first():
+    from tools.campaign import Variant, longest_first
+
+    runs = [Variant(run_id=str(i), name=f"r{i}", data={"timing": {"duration_s": d}}, path="", source="")
+            for i, d in enumerate([1.0, 4.0, 2.5, 4.0])]
+    assert [v.run_id for v in longest_first(runs)] == ["1", "3", "2", "0"]  # stable among equals

@@ -351,7 +351,19 @@ def _run_dask(variants: list[Variant], address: str):
         client.close()
 
 
+def longest_first(variants: list[Variant]) -> list[Variant]:
+    """The runs ordered by simulated duration, longest first (stable among equals): the
+    usual list-scheduling rule, so that the last runs to finish are short ones and no
+    worker idles long at the end while another finishes a long run."""
+    def duration_s(v: Variant) -> float:
+        d = v.data.get("timing", {}).get("duration_s", 0.0)
+        return float(d) if isinstance(d, (int, float)) else 0.0
+
+    return sorted(variants, key=duration_s, reverse=True)
+
+
 def _execute(variants: list[Variant], workers: int | None, scheduler: str | None):
+    variants = longest_first(variants)
     if scheduler:
         return _run_dask(variants, scheduler)
     return _run_local(variants, workers or os.cpu_count() or 1)
@@ -429,7 +441,7 @@ def campaign_throughput(paths_or_variants: Iterable[str | Path | Variant], worke
     with cf.ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint) as ex:
         list(ex.map(_warm_up, [variants[0]] * workers))  # every worker started and warm
         t0 = time.perf_counter()
-        entries = list(ex.map(run_variant, variants))
+        entries = list(ex.map(run_variant, longest_first(variants)))
         elapsed = time.perf_counter() - t0
     crashed = [e for e in entries if e["error"]]
     if crashed:
