@@ -364,9 +364,13 @@ def bench_memory(quick: bool, long_s: float | None = None) -> dict:
     run_scenario(sc, progress=sample)
     last = count[0]
     t_s[last], rss[last] = long_s, _rss_bytes()
-    at_half = int(rss[int(np.argmax(t_s[:last + 1] >= half_s))])
+    t_s, rss = t_s[:last + 1], rss[:last + 1]
+    second = t_s >= half_s
+    at_half = int(rss[int(np.argmax(second))])
     at_end = int(rss[last])
-    per_s = (at_end - at_half) / (long_s - half_s)
+    # The least-squares slope over the second half: RSS moves by +-1 MB as the
+    # allocator takes and returns arenas, so two end points alone are noise.
+    per_s = float(np.polyfit(t_s[second], rss[second].astype(float), 1)[0]) if second.sum() > 2 else (at_end - at_half) / (long_s - half_s)
     return {
         "scenario": sc.name,
         "short_run_s": half_s,
@@ -374,7 +378,9 @@ def bench_memory(quick: bool, long_s: float | None = None) -> dict:
         "rss_at_start_bytes": int(rss[0]),
         "rss_at_short_bytes": at_half,
         "rss_at_long_bytes": at_end,
-        "rss_max_during_run_bytes": int(rss[:last + 1].max()),
+        "rss_max_during_run_bytes": int(rss.max()),
+        "rss_max_first_half_bytes": int(rss[~second].max()),
+        "rss_max_second_half_bytes": int(rss[second].max()),
         "growth_bytes_per_simulated_s": round(per_s, 1),
         "extrapolated_10_min_growth_bytes": round(per_s * 600.0),
         "max_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
@@ -566,8 +572,8 @@ def summary_text(report: dict) -> str:
     mem = s["memory"]
     lines.append(f"6 memory ({mem['scenario']}): RSS {mem['rss_at_short_bytes'] / 1e6:.1f} MB at {mem['short_run_s']:g} s, "
                  f"{mem['rss_at_long_bytes'] / 1e6:.1f} MB at {mem['long_run_s']:g} s: "
-                 f"{mem['growth_bytes_per_simulated_s'] / 1e3:.1f} kB per simulated s "
-                 f"(10 min: {mem['extrapolated_10_min_growth_bytes'] / 1e6:.1f} MB)")
+                 f"peak {mem['rss_max_first_half_bytes'] / 1e6:.1f} MB in the first half, {mem['rss_max_second_half_bytes'] / 1e6:.1f} MB in the second; "
+                 f"second-half slope {mem['growth_bytes_per_simulated_s'] / 1e3:.1f} kB per simulated s")
     failed = [k for k, ok in report["checks"].items() if not ok]
     lines.append("checks: " + ("all passed" if not failed else "FAILED " + ", ".join(failed)))
     return "\n".join(lines)
