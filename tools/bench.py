@@ -180,7 +180,19 @@ def bench_plant(quick: bool) -> dict:
 
 
 # ---------------------------------------------------------------------------- 2 lockstep
-def _lockstep(sc) -> dict:
+LOCKSTEP_REPEATS = 3  # runs per scenario; the table takes the fastest (the least disturbed)
+
+
+def _lockstep(sc, repeats: int = LOCKSTEP_REPEATS) -> dict:
+    """The scenario ``repeats`` times: the fastest run's numbers (as timeit reports the
+    minimum: on this shared VM one run can be 2x slower than the next for no reason of
+    its own) and every run's real-time factor."""
+    runs = [_lockstep_once(sc) for _ in range(repeats)]
+    best = max(runs, key=lambda r: r["real_time_factor"] or 0.0)
+    return {**best, "real_time_factor_all_runs": [r["real_time_factor"] for r in runs]}
+
+
+def _lockstep_once(sc) -> dict:
     # CPU time of the cycle loop (from the first progress call, at cycle 0, after the
     # build and boot): less noisy than wall time on a shared machine.
     cpu0_s: list[float] = []
@@ -453,9 +465,14 @@ def bench_campaign(quick: bool) -> dict:
     # Full: each run twice; with 8 runs on 2 workers the last run's tail (one worker
     # idle) weighs half what it does with 4.
     variants = variants * (1 if quick else 2)
-    one = campaign_throughput(variants, 1)
-    two = campaign_throughput(variants, 2)
+    # 1 and 2 workers alternately, twice; each at its best (the least disturbed pass).
+    passes = {1: [], 2: []}
+    for _ in range(1 if quick else 2):
+        for workers in (1, 2):
+            passes[workers].append(campaign_throughput(variants, workers))
+    one, two = max(passes[1]), max(passes[2])
     return {"runs": len(variants), "runs_per_s_1_worker": round(one, 3), "runs_per_s_2_workers": round(two, 3),
+            "passes_runs_per_s": {str(w): [round(x, 3) for x in v] for w, v in passes.items()},
             "ratio": round(two / one, 2) if one else None, "target_ratio": 1.7, "target_met": bool(one and two / one >= 1.7)}
 
 
