@@ -307,7 +307,7 @@ class Mechanism:
     def reflected_mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """Rigid-limit inertia M(q) + A J_m A^T (rotor inertias seen at the joints)."""
         a = self.structure_matrix(q)
-        return self.mass_matrix(q) + (a * self._rotor_inertias) @ a.T
+        return self.mass_matrix(q) + (a * self.rotor_inertias_kgm2) @ a.T
 
     def reflected_bias_nm(self, q: np.ndarray, qd: np.ndarray, step: float = 1e-6) -> np.ndarray:
         """Rigid-limit bias of :meth:`reflected_mass_matrix`: body bias plus the Coriolis
@@ -321,14 +321,14 @@ class Mechanism:
             return bias
         compiled = getattr(self.transmission, "rotor_coriolis_nm", None)
         if compiled is not None:  # the same differences in one compiled call (ParallelTransmission)
-            return bias + compiled(q, qd, self._rotor_inertias, step)
+            return bias + compiled(q, qd, self.rotor_inertias_kgm2, step)
         return bias + self.rotor_coriolis_reference_nm(q, qd, step)
 
     def rotor_coriolis_reference_nm(self, q: np.ndarray, qd: np.ndarray, step: float = 1e-6) -> np.ndarray:
         """The rotor Coriolis terms of :meth:`reflected_bias_nm` in numpy (the reference)."""
         q = np.asarray(q, dtype=float)
         qd = np.asarray(qd, dtype=float)
-        jm = self._rotor_inertias
+        jm = self.rotor_inertias_kgm2
         c = np.zeros(self.n)
         for j in range(self.n):
             dq = np.zeros(self.n)
@@ -340,7 +340,7 @@ class Mechanism:
         return c
 
     @cached_property
-    def _rotor_inertias(self) -> np.ndarray:
+    def rotor_inertias_kgm2(self) -> np.ndarray:
         """J_m per line (kg m^2), built once: the reflected inertia needs it every cycle."""
         return self.array("rotor_inertia_kgm2")
 

@@ -169,7 +169,6 @@ class Supervisor:
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
         self.coulomb = model.array("coulomb_friction_nm")
-        self.rotor_inertia = model.array("rotor_inertia_kgm2")
         self.allocator = TorqueAllocator(
             n=self.n, k=self.k, sense=self.sense, preload_nm=config.preload_margin_nm, max_torque_nm=self.max_torque,
             period_s=config.period_s,
@@ -293,7 +292,7 @@ class Supervisor:
         a_p, a_m = self.model.structure_matrix(q + step * qd), self.model.structure_matrix(q - step * qd)
         phid = a.T @ qd
         phidd = a.T @ qdd + ((a_p - a_m).T @ qd) / (2.0 * step)
-        return self.rotor_inertia * phidd + self._motor_friction_nm(phid)
+        return self.model.rotor_inertias_kgm2 * phidd + self._motor_friction_nm(phid)
 
     def _deflection_estimate(self) -> np.ndarray:
         """Expected mesh deflection from the reported torque (static mesh model)."""
