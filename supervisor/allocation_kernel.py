@@ -451,6 +451,15 @@ def _free_set(state, m, free):
 
 
 @njit(cache=True)
+def _row_dot(cols, i, v, n):
+    """cols[i, :n] . v[:n], summed in index order as the reference does."""
+    acc = 0.0
+    for r in range(n):
+        acc += cols[i, r] * v[r]
+    return acc
+
+
+@njit(cache=True)
 def _lex_active_set(cols, h, zl, zu, n, m, z, state, pi, solved, spans, max_iter, tol1, tol_p, zscale, scale):
     """Primal active-set method for ``lexmin (||Ah z - h||^2, ||z||^2)`` over
     ``zl <= z <= zu`` (``allocation._lex_active_set``, same rules).  ``z``,
@@ -515,10 +524,7 @@ def _lex_active_set(cols, h, zl, zu, n, m, z, state, pi, solved, spans, max_iter
             for i in range(m):
                 st = state[i]
                 if st != 0:
-                    acc = 0.0
-                    for r in range(n):
-                        acc += cols[i, r] * pi[r]
-                    g2 = st * (acc - z[i])
+                    g2 = st * (_row_dot(cols, i, pi, n) - z[i])
                     if g2 < best:
                         best, j = g2, i
         else:
@@ -532,17 +538,11 @@ def _lex_active_set(cols, h, zl, zu, n, m, z, state, pi, solved, spans, max_iter
                 st = state[i]
                 if st == 0:
                     continue
-                acc = 0.0
-                for r in range(n):
-                    acc += cols[i, r] * e[r]
-                g1 = -st * acc
+                g1 = -st * _row_dot(cols, i, e, n)
                 if g1 < best1:
                     best1, j = g1, i
                 elif j < 0 and g1 <= tol1:
-                    acc = 0.0
-                    for r in range(n):
-                        acc += cols[i, r] * pi[r]
-                    g2 = st * (acc - z[i])
+                    g2 = st * (_row_dot(cols, i, pi, n) - z[i])
                     if g2 < best2:
                         best2, j2 = g2, i
             if j < 0:
