@@ -304,10 +304,19 @@ class Mechanism:
     def bias_nm(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         return self.body.bias_nm(np.asarray(q, dtype=float), np.asarray(qd, dtype=float))
 
-    def reflected_mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """Rigid-limit inertia M(q) + A J_m A^T (rotor inertias seen at the joints)."""
-        a = self.structure_matrix(q)
+    def reflected_mass_matrix(self, q: np.ndarray, a: np.ndarray | None = None) -> np.ndarray:
+        """Rigid-limit inertia M(q) + A J_m A^T (rotor inertias seen at the joints);
+        ``a``: A(q) when the caller has it already."""
+        if isinstance(self.transmission, LinearTransmission):
+            return self.mass_matrix(q) + self._constant_rotor_inertia_kgm2
+        a = self.structure_matrix(q) if a is None else a
         return self.mass_matrix(q) + (a * self.rotor_inertias_kgm2) @ a.T
+
+    @cached_property
+    def _constant_rotor_inertia_kgm2(self) -> np.ndarray:
+        """A J_m A^T of a linear transmission (pose independent), built once."""
+        a = self.structure_matrix()
+        return (a * self.rotor_inertias_kgm2) @ a.T
 
     def reflected_bias_nm(self, q: np.ndarray, qd: np.ndarray, step: float = 1e-6) -> np.ndarray:
         """Rigid-limit bias of :meth:`reflected_mass_matrix`: body bias plus the Coriolis

@@ -232,6 +232,9 @@ class AllocationResult:
     iterations: int
     rate_relaxed: tuple = ()
     method: str = ""
+    # (lo, hi): the merged per-drive bounds this solve kept xi in (N m), as
+    # :meth:`TorqueAllocator.box` returns them; may be shared between results: read only.
+    box_nm: tuple = ()
 
     @classmethod
     def _fast(cls, *values):
@@ -607,7 +610,7 @@ class _Cycle:
 
     __slots__ = ("t", "rows", "lo", "hi", "c", "rate_lo", "rate_hi", "relaxed",
                  "pin_side", "healthy", "sense", "cols", "key", "tau", "A",
-                 "lo_a", "hi_a", "box_a", "any_fixed", "entries")
+                 "lo_a", "hi_a", "box_a", "any_fixed", "entries", "sense_a")
 
 
 def _arrays_of(cyc):
@@ -620,6 +623,7 @@ def _arrays_of(cyc):
     cyc.box_a = np.array([cyc.lo, cyc.hi, cyc.c, [1.0] * k if h is None else [float(x) for x in h]],  # BOX_*
                          dtype=np.float64)
     cyc.lo_a, cyc.hi_a = cyc.box_a[0], cyc.box_a[1]
+    cyc.sense_a = np.array(cyc.sense, dtype=np.float64)
     # binding entries of drive i indexed by its state: entries[i][1] at the upper
     # bound, entries[i][-1] at the lower one (what _binding reports when lo < hi)
     s, rl, rh = cyc.sense, cyc.rate_lo, cyc.rate_hi
@@ -886,6 +890,28 @@ class TorqueAllocator:
             self._bounds_default = cyc
         return cyc
 
+    def _with_preload(self, base, preload_nm):
+        """The cached box ``base`` (``_bounds``: this sense and health) with the preload
+        margins raised to ``preload_nm`` (k,) for this cycle: the sign bounds of the
+        healthy unidirectional drives and their preload points move, nothing else does
+        (what ``_merge_bounds`` gives, without merging the whole box again). Compiled
+        path only (the box layout is allocation_kernel's)."""
+        p = np.minimum(np.maximum(_vector(preload_nm, self.k, "preload_nm"), self.preload), self.max_torque)
+        box = base.box_a.copy()
+        healthy = box[_ak.BOX_HEALTHY] > 0.0
+        s = base.sense_a
+        box[_ak.BOX_LO] = np.where(healthy & (s > 0), p, box[_ak.BOX_LO])
+        box[_ak.BOX_HI] = np.where(healthy & (s < 0), -p, box[_ak.BOX_HI])
+        box[_ak.BOX_C] = np.where(healthy, s * p + 0.0, 0.0)  # + 0.0: no -0.0, as _static_box
+        cyc = _Cycle()
+        for name in ("sense", "healthy", "relaxed", "pin_side", "rate_lo", "rate_hi", "cols", "entries"):
+            setattr(cyc, name, getattr(base, name))
+        cyc.box_a, cyc.lo_a, cyc.hi_a = box, box[_ak.BOX_LO], box[_ak.BOX_HI]
+        cyc.any_fixed = bool(np.any(healthy & (cyc.lo_a == cyc.hi_a)))
+        if cyc.any_fixed:  # _binding reads the lists
+            cyc.lo, cyc.hi, cyc.c = box[_ak.BOX_LO].tolist(), box[_ak.BOX_HI].tolist(), box[_ak.BOX_C].tolist()
+        return cyc
+
     # ------------------------------------------------------------------ solve
     def solve(self, tau_des, A, healthy=None, xi_prev=None, xi_ref=None, sense=None,
               method="auto", preload_nm=None):
@@ -907,9 +933,11 @@ class TorqueAllocator:
             raise ValueError(f"A: expected shape ({n}, {k}), got {A.shape}")
         if not (A.flags.c_contiguous and tau.flags.c_contiguous):
             A, tau = np.ascontiguousarray(A), np.ascontiguousarray(tau)
-        if xi_prev is None and xi_ref is None and preload_nm is None:
+        if xi_prev is None and xi_ref is None:
             b = self._bounds(sense, healthy)
-        else:  # per-cycle bounds (a per-cycle preload: the parallel machines' mesh-sign margin)
+            if preload_nm is not None:  # the parallel machines' per-cycle mesh-sign margin
+                b = self._with_preload(b, preload_nm)
+        else:  # per-cycle bounds
             b = _Cycle()
             self._merge_bounds(b, healthy, xi_prev, xi_ref, sense, preload_nm)
             _arrays_of(b)
@@ -936,7 +964,8 @@ class TorqueAllocator:
         res = _new_result(AllocationResult)
         res.__dict__.update(xi=x, feasible=feasible, unallocated=out[k:], residual_norm=res_norm,
                             binding=binding, status=status, sigma_min_ratio=ratio,
-                            iterations=iters, rate_relaxed=b.relaxed, method=_METHODS[code])
+                            iterations=iters, rate_relaxed=b.relaxed, method=_METHODS[code],
+                            box_nm=(b.lo_a, b.hi_a))
         return res
 
     def _solve_python(self, tau_des, A, healthy, xi_prev, xi_ref, sense, method, preload_nm=None):
@@ -1147,7 +1176,8 @@ class TorqueAllocator:
         if status is None:
             status = STATUS_OK if feasible else STATUS_SATURATED
         return AllocationResult._fast(xi, bool(feasible), unalloc, res_norm, binding,
-                                      status, float(ratio), int(iters), cyc.relaxed, method)
+                                      status, float(ratio), int(iters), cyc.relaxed, method,
+                                      (np.array(lo, float), np.array(hi, float)))
 
     def _binding(self, cyc, x, state, rtol):
         """(index, side, reason) for healthy drives at a bound.

@@ -148,18 +148,29 @@ class JointTracker:
         self.integral_limit = integral_limit_rad_s
         self.integral = np.zeros_like(self.kp)  # int (q_ref - q) dt, rad s
         self.accel = np.zeros_like(self.kp)
+        self._scaled: dict[float, tuple] = {}  # gain scale -> scaled gains (_gains)
 
     def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0, m=None, bias=None) -> np.ndarray:
         """``gain_scale`` s scales the loop to kp s^2, kd s, ki s^3 (same shape, s x bandwidth).
         ``m`` / ``bias``: the model's inertia and bias at (q, qd), when the caller has them."""
         e = q_ref - q
-        if self.ki.any():
+        kp, kd, ki = self._gains(gain_scale)
+        accel = qdd_ref + kp * e + kd * (qd_ref - qd)
+        if ki is not None:
             self.integral = np.clip(self.integral + e * self.period_s, -self.integral_limit, self.integral_limit)
-        accel = qdd_ref + (gain_scale**2 * self.kp) * e + (gain_scale * self.kd) * (qd_ref - qd) + (gain_scale**3 * self.ki) * self.integral
+            accel = accel + ki * self.integral
         self.accel = accel  # the commanded joint acceleration (the supervisor needs the rotors' share of it)
         m = self.model.reflected_mass_matrix(q) if m is None else m
         bias = self.model.reflected_bias_nm(q, qd) if bias is None else bias
         return m @ accel + bias
+
+    def _gains(self, gain_scale: float):
+        """(s^2 kp, s kd, s^3 ki or None when there is no integral action), built once per scale."""
+        gains = self._scaled.get(gain_scale)
+        if gains is None:
+            ki = gain_scale**3 * self.ki if self.ki.any() else None
+            gains = self._scaled[gain_scale] = (gain_scale**2 * self.kp, gain_scale * self.kd, ki)
+        return gains
 
     def damping_torque(self, q, qd) -> np.ndarray:
         """Braking torque used during a safe stop: drive the joint velocities to zero."""

@@ -61,6 +61,9 @@ class SilenceDetector:
 
     def update(self, fresh: np.ndarray, healthy: np.ndarray) -> list[int]:
         missing_now = healthy & ~fresh
+        if not missing_now.any():  # the common cycle: every healthy drive answered
+            self.missing[:] = 0
+            return []
         if missing_now.sum() >= 2:
             # Several drives silent on the same SYNC: a bus problem, not one actuator.
             self.bus_suspect_cycles += 1

@@ -25,12 +25,14 @@ from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocato
 from .control import JointTracker, Trajectory
 from .fdir import Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, isolate_by_column
 from .master import CanopenMaster
+from . import small_linalg
 
 REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
 STARTUP_S = 0.2  # hold the start pose while the preload builds up; the trajectory's t = 0 is here
 CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
+_FAULT_STATES = (cia402.State402.FAULT, cia402.State402.FAULT_REACTION_ACTIVE)
 FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c tanh(w / this)
 # A torque computed from the TPDOs sampled at SYNC k becomes effective at SYNC k + 1 and is held
 # until SYNC k + 2: on average it acts 1.5 periods after the measurement. With a pose-dependent
@@ -44,13 +46,13 @@ COMMAND_DELAY_PERIODS = 1.5
 def _sigma_ratio(a: np.ndarray) -> float:
     """sigma_min / sigma_max of a wide n x k matrix, from the eigenvalues of the n x n
     Gram matrix A A^T (a third of an SVD's cost at these sizes)."""
-    lam = np.linalg.eigvalsh(a @ a.T)
-    return float(math.sqrt(max(lam[0], 0.0) / lam[-1])) if lam[-1] > 0 else 0.0
+    lam_min, lam_max = small_linalg.gram_eigenvalue_range(np.ascontiguousarray(a))
+    return float(math.sqrt(max(lam_min, 0.0) / lam_max)) if lam_max > 0 else 0.0
 
 
 def _sigma_max(a: np.ndarray) -> float:
     """Spectral norm of a wide n x k matrix (as np.linalg.norm(a, 2))."""
-    return float(math.sqrt(max(np.linalg.eigvalsh(a @ a.T)[-1], 0.0)))
+    return float(math.sqrt(max(small_linalg.gram_eigenvalue_range(np.ascontiguousarray(a))[1], 0.0)))
 
 
 class SetpointViolation(AssertionError):
@@ -157,6 +159,7 @@ class Supervisor:
         self.nodes = list(config.node_ids)
         self.sense = model.array("preload_sense").astype(int)
         self.max_torque = model.array("max_torque_nm")
+        self._max_torque_checked = (self.max_torque * (1 + 1e-12)).tolist()  # _verify's bound, rounding allowed
         self.counts_per_rad = model.array("encoder_counts_per_rev") / (2 * math.pi)
         self.half_gap = model.array("clearance_rad") / 2
         self.stiffness = model.array("stiffness_nm_per_rad")
@@ -164,8 +167,8 @@ class Supervisor:
         self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 2
         self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
         self._pinv: dict[bytes, np.ndarray] = {}  # constant A: pseudo-inverse per line set
-        self._torque_quantum_nm: np.ndarray | None = None
-        self._hat: dict[bytes, np.ndarray] = {}  # constant A: least-squares hat matrix per line set
+        self._torque_quantum_nm: list[float] = []  # one TPDO count of 0x6077 per line, known after boot
+        self._hat: dict[bytes, tuple | None] = {}  # constant A: _hat_and_leverage per line set
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
         self.coulomb = model.array("coulomb_friction_nm")
@@ -198,6 +201,7 @@ class Supervisor:
         # Cyclic state.
         self.t_s = 0.0
         self.phi = np.zeros(self.k)
+        self.counts = np.zeros(self.k, np.int64)  # motor encoder counts of the latest TPDO per line
         self.prev_counts = np.zeros(self.k, np.int64)
         self.torque_actual = np.zeros(self.k)
         self._delta = np.zeros(self.k)
@@ -208,6 +212,7 @@ class Supervisor:
         self.qd = np.zeros(self.n)
         self.q_ref = np.zeros(self.n)
         self.tau = np.zeros(self.n)
+        self._no_load = np.zeros(self.n)  # planned load when none is configured
         self.bounds = (np.zeros(self.k), np.zeros(self.k))
         self.last_allocation = None
         self.overruns = 0
@@ -238,6 +243,7 @@ class Supervisor:
             maxima[nid] = line.max_torque_nm
             cpr[nid] = line.encoder_counts_per_rev
         self.master.boot(windows, maxima, cpr)
+        self._torque_quantum_nm = [units.permille_to_torque_nm(1, self.master.links[nid].rated_torque_nm) for nid in self.nodes]
         self._booted = True
 
     def _send_window(self, i: int) -> None:
@@ -257,21 +263,25 @@ class Supervisor:
         if (emcy.error_code >> 12) in DEVICE_ERROR_CLASSES and self.healthy[i]:
             self.device_faults[i] = f"EMCY 0x{emcy.error_code:04X}"
 
-    def _measure(self) -> np.ndarray:
+    def _measure(self) -> tuple[np.ndarray, bool]:
+        """Take this cycle's TPDOs: (which lines sent one, whether any came late)."""
         fresh = np.zeros(self.k, bool)
+        late = False
         for i, nid in enumerate(self.nodes):
             link = self.master.links[nid]
-            if not self.master.fresh(nid) or link.last_tpdo is None:
+            tp = link.last_tpdo
+            if tp is None or not self.master.fresh(nid):
                 continue
             fresh[i] = True
-            tp = link.last_tpdo
+            late = late or self.master.late_frames(nid)
             # Floor-quantized counts: the shaft is somewhere in [c, c+1); take the middle.
-            self.phi[i] = (tp.position_actual_counts + 0.5) / self.counts_per_rad[i]
+            self.counts[i] = tp.position_actual_counts
             self.torque_actual[i] = units.permille_to_torque_nm(tp.torque_actual_permille, link.rated_torque_nm)
             state = cia402.decode_statusword(tp.statusword)
-            if self.healthy[i] and state in (cia402.State402.FAULT, cia402.State402.FAULT_REACTION_ACTIVE):
+            if state in _FAULT_STATES and self.healthy[i]:
                 self.device_faults.setdefault(i, f"statusword 0x{tp.statusword:04X} ({state.value})")
-        return fresh
+        self.phi = np.where(fresh, (self.counts + 0.5) / self.counts_per_rad, self.phi)
+        return fresh, late
 
     def _motor_friction_nm(self, phid: np.ndarray) -> np.ndarray:
         """The model's motor friction at motor speeds phid (Coulomb smoothed over
@@ -283,12 +293,12 @@ class Supervisor:
         model's motor friction."""
         return np.where(self.healthy, self.torque_actual - self._motor_friction_nm(a.T @ self.qd), 0.0)
 
-    def _rotor_share_nm(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float = 1e-6) -> np.ndarray:
+    def _rotor_share_nm(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, a: np.ndarray | None = None, step: float = 1e-6) -> np.ndarray:
         """Torque each motor spends on its own rotor (inertia + friction) in the motion
         (q, qd, qdd): xi = mesh torque + this. With a pose-dependent A the rotors
         accelerate hard where a leg nears its stretched or folded pose (phi'' = A^T q'' + (dA/dt)^T q'),
         and a sign kept on xi alone would let the mesh torque reverse there."""
-        a = self.model.structure_matrix(q)
+        a = self.model.structure_matrix(q) if a is None else a  # A(q), when the caller has it
         a_p, a_m = self.model.structure_matrix(q + step * qd), self.model.structure_matrix(q - step * qd)
         phid = a.T @ qd
         phidd = a.T @ qdd + ((a_p - a_m).T @ qd) / (2.0 * step)
@@ -297,6 +307,8 @@ class Supervisor:
     def _deflection_estimate(self) -> np.ndarray:
         """Expected mesh deflection from the reported torque (static mesh model)."""
         xi = self.torque_actual
+        if not self.bidirectional.any():  # every line on its preload flank
+            return self.sense * (self.half_gap + np.abs(xi) / self.stiffness)
         # A bidirectional line crosses its gap when its torque reverses; blend the flank
         # smoothly (over +-10 mN m) so the joint estimate does not jump by b / ratio.
         push = np.where(self.bidirectional, np.tanh(xi / 0.01), self.sense)
@@ -319,8 +331,8 @@ class Supervisor:
         try:
             for _ in range(steps or self._gauss_newton_steps):
                 a, h = self.model.structure_and_phi(q)
-                a = a[:, use]  # normal equations: n x n, full rank whenever the lines span the joints
-                q += np.linalg.solve(a @ a.T, a @ (target - h[use]))
+                # normal equations: n x n, full rank whenever the lines span the joints
+                q += small_linalg.gauss_newton_increment(a[:, use], target - h[use])
         except (MechanismError, np.linalg.LinAlgError):
             return None  # out of the model's reach, or the lines lost a direction: no estimate
         return q
@@ -334,25 +346,34 @@ class Supervisor:
         lines = np.flatnonzero(live)
         target = self.phi - self._delta
         if self._pose_dependent:
-            y = target[lines] - self.model.phi(self.q)[lines]
-            hat = None
+            a, h = self.model.structure_and_phi(self.q)
+            y = target[lines] - h[lines]
+            fit = self._hat_and_leverage(a[:, lines].T)
         else:
             y = target[lines]
-            hat = self._hat.get(live.tobytes())
-        if hat is None:
-            j = self.model.structure_matrix(self.q)[:, lines].T  # d phi / d q of the live lines
-            try:
-                hat = j @ np.linalg.solve(j.T @ j, j.T)
-            except np.linalg.LinAlgError:
-                return np.full(self.k, np.nan)  # the live lines do not span the joints
-            if not self._pose_dependent:
-                self._hat[live.tobytes()] = hat
-        leverage_left = 1.0 - np.diag(hat)
-        e = y - hat @ y
+            key = live.tobytes()
+            fit = self._hat.get(key)
+            if fit is None:
+                fit = self._hat[key] = self._hat_and_leverage(self.model.structure_matrix()[:, lines].T)
         out = np.full(self.k, np.nan)
-        ok = leverage_left > 1e-9
+        if fit is None:
+            return out  # the live lines do not span the joints
+        hat, leverage_left, ok = fit
+        e = y - hat @ y
         out[lines[ok]] = self.phi[lines[ok]] - e[ok] / leverage_left[ok]
         return out
+
+    @staticmethod
+    def _hat_and_leverage(j: np.ndarray):
+        """Least-squares hat matrix of the lines with Jacobian j = d phi / d q (lines x n),
+        1 - its diagonal, and where that is not ~0 (a line the others cannot predict);
+        None: the lines do not span the joints."""
+        try:
+            hat = small_linalg.hat_matrix(np.ascontiguousarray(j))
+        except np.linalg.LinAlgError:
+            return None
+        leverage_left = 1.0 - np.diag(hat)
+        return hat, leverage_left, leverage_left > 1e-9
 
     def conditioning(self, a: np.ndarray, lines: np.ndarray) -> float:
         """sigma_min / sigma_max of the healthy columns, rows made commensurate and
@@ -377,35 +398,35 @@ class Supervisor:
         # In a measurement gap (several drives silent, or late frames caught up) the
         # samples' timing is unknown: the comparison detectors hold their counts.
         live = self.healthy & fresh & (not gap)
-        # Torque stuck: the drive's own torque actual departs from the lagged command.
-        err = np.minimum(np.abs(self.torque_actual - expected), np.abs(self.torque_actual - expected_before))
-        quantum = self._torque_quantum_nm
-        if quantum is None:  # one TPDO count (per mille of rated torque), known after boot
-            quantum = self._torque_quantum_nm = np.array([self.master.links[nid].rated_torque_nm for nid in self.nodes]) / 1000.0
-        limit = fd.torque_stuck_quanta * quantum + fd.torque_stuck_step_fraction * np.abs(self.lag.applied - expected_before)
-        self.stuck_count = np.where(live & (err > limit), self.stuck_count + 1, np.where(live, 0, self.stuck_count))
-        for i in np.flatnonzero(self.stuck_count >= fd.torque_stuck_cycles):
-            found.append(Detection(int(i), "torque_stuck", cycle, f"torque actual off the command by {err[i]:.4f} N m"))
+        # Torque stuck: the drive's own torque actual departs from the lagged command
+        # by more than a few TPDO counts plus a share of the last command step.
+        actual, applied = self.torque_actual.tolist(), self.lag.applied.tolist()
+        now, before = expected.tolist(), expected_before.tolist()
+        for i in np.flatnonzero(live).tolist():
+            err = min(abs(actual[i] - now[i]), abs(actual[i] - before[i]))
+            limit = fd.torque_stuck_quanta * self._torque_quantum_nm[i] + fd.torque_stuck_step_fraction * abs(applied[i] - before[i])
+            self.stuck_count[i] = self.stuck_count[i] + 1 if err > limit else 0
+            if self.stuck_count[i] >= fd.torque_stuck_cycles:
+                found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m"))
         # Encoder frozen: counts still while the other lines say it moved.
         if self._started and live.sum() > self.n:
-            predicted_phi = self._leave_one_out_phi(live)
-            for i in np.flatnonzero(live):
-                if np.isnan(predicted_phi[i]):
-                    continue
-                predicted = predicted_phi[i] * self.counts_per_rad[i]
-                counts = self.master.links[self.nodes[i]].last_tpdo.position_actual_counts
-                if counts == self.prev_counts[i]:
+            predicted_counts = (self._leave_one_out_phi(live) * self.counts_per_rad).tolist()
+            counts, prev = self.counts.tolist(), self.prev_counts.tolist()
+            for i in np.flatnonzero(live).tolist():
+                predicted = predicted_counts[i]
+                if math.isnan(predicted):
+                    continue  # the other lines do not span the joints
+                if counts[i] == prev[i]:
                     if self.frozen_count[i] == 0:
                         self.frozen_from[i] = predicted
                     self.frozen_count[i] += 1
                     self.frozen_motion[i] = max(self.frozen_motion[i], abs(predicted - self.frozen_from[i]))
-                else:
+                elif self.frozen_count[i]:
                     self.frozen_count[i] = 0
                     self.frozen_motion[i] = 0.0
                 if self.frozen_count[i] >= fd.frozen_cycles and self.frozen_motion[i] > fd.frozen_counts:
-                    found.append(Detection(int(i), "encoder_frozen", cycle, f"still for {self.frozen_count[i]} cycles, expected {self.frozen_motion[i]:.0f} counts"))
-        for i in np.flatnonzero(live):
-            self.prev_counts[i] = self.master.links[self.nodes[i]].last_tpdo.position_actual_counts
+                    found.append(Detection(i, "encoder_frozen", cycle, f"still for {self.frozen_count[i]} cycles, expected {self.frozen_motion[i]:.0f} counts"))
+        np.copyto(self.prev_counts, self.counts, where=live)
         return found
 
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
@@ -598,11 +619,11 @@ class Supervisor:
         t0 = time.perf_counter()
         cfg = self.config
         self.t_s = self.master.cycle * cfg.period_s
-        fresh = self._measure()
+        fresh, late = self._measure()
         self._delta = self._deflection_estimate()  # once per cycle, from this cycle's torques
         # A measurement gap: several drives silent at once, or frames that arrive late in a
         # bunch (bus delay) -- the timing of these samples cannot be trusted.
-        gap = (self.healthy & ~fresh).sum() >= 2 or any(self.master.late_frames(nid) for nid in self.nodes)
+        gap = late or (self.healthy & ~fresh).sum() >= 2
         if gap or self._gap_before:
             self.observer.reset()  # a measurement gap (bus fault): restart the momentum balance
         for det in self._detect(fresh, gap):
@@ -622,19 +643,19 @@ class Supervisor:
         self._gap_before = gap
         # The model at this cycle's estimate, once: structure matrix, inertia, bias.
         a = self._a = self.model.structure_matrix(self.q)
-        m = self._m = self.model.reflected_mass_matrix(self.q)
+        m = self._m = self.model.reflected_mass_matrix(self.q, a)
         self._bias = self.model.reflected_bias_nm(self.q, self.qd)
-        planned = np.zeros(self.n) if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
+        planned = self._no_load if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
         r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, self._bias)
         for det in self._detect_torque_loss(r):
             if self.mode != SAFE_STOP:
                 self._fail(det)
 
-        controlwords = np.where(self.healthy, CW_ENABLE, CW_QUICK_STOP)
+        controlwords = [CW_ENABLE if h else CW_QUICK_STOP for h in self.healthy.tolist()]
         if self.mode == SAFE_STOP:
             xi = self._safe_stop_torque(a)
             if self.t_s - self.safe_stop_since >= cfg.brake_s:
-                controlwords[:] = CW_QUICK_STOP
+                controlwords = [CW_QUICK_STOP] * self.k
                 xi = np.zeros(self.k)
         else:
             t_traj = self.t_s - cfg.startup_s
@@ -670,18 +691,18 @@ class Supervisor:
                         # the 6 s arc; measured 6.5 instead of 1.6 mrad there).
                         q_act = self.q + COMMAND_DELAY_PERIODS * cfg.period_s * qd_ref
                         a = self.model.structure_matrix(q_act)
-                        m = self.model.reflected_mass_matrix(q_act)
+                        m = self.model.reflected_mass_matrix(q_act, a)
                         bias = self.model.reflected_bias_nm(q_act, qd_ref)
                     self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=m, bias=bias) + planned
                     if self._pose_dependent:
                         # Keep the mesh torque xi - rotor share on the preload side, not only xi.
-                        rotor = self._rotor_share_nm(q_act, qd_ref, self.tracker.accel)
+                        rotor = self._rotor_share_nm(q_act, qd_ref, self.tracker.accel, a)
                         preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
                 xi = self._allocate(self.tau, a, preload)
         self._verify(xi)
         self.xi_cmd = xi
-        self.lag.command(np.where(self.healthy, xi, 0.0))
-        self.master.send_targets([(nid, int(controlwords[i]), float(xi[i])) for i, nid in enumerate(self.nodes)])
+        self.lag.command(xi)  # exactly 0 on failed lines (_verify)
+        self.master.send_targets(list(zip(self.nodes, controlwords, xi.tolist())))
         self.compute_times.add(time.perf_counter() - t0)
 
     def _motor_friction_feedforward(self, a: np.ndarray, qd_ref: np.ndarray) -> np.ndarray:
@@ -728,7 +749,7 @@ class Supervisor:
             sense = np.where(self.bidirectional, 0, self.sense)
             res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
         self.last_allocation = res
-        self.bounds = self.allocator.box(healthy=self.healthy, sense=sense, preload_nm=preload_nm)
+        self.bounds = res.box_nm
         if res.status == STATUS_NOT_ALLOCATABLE:
             self._enter_safe_stop(None, "not allocatable: " + f"sigma_min/sigma_max = {res.sigma_min_ratio:.2e}")
             return self._safe_stop_torque(a)
@@ -743,16 +764,17 @@ class Supervisor:
             return np.zeros(self.k)
         res = self.allocator.solve(tau, a, healthy=self.healthy, sense=np.zeros(self.k, int))
         self.last_allocation = res
-        self.bounds = self.allocator.box(healthy=self.healthy, sense=np.zeros(self.k, int))
+        self.bounds = res.box_nm
         return np.asarray(res.xi, float)
 
     def _verify(self, xi: np.ndarray) -> None:
         """Every setpoint inside its window and limits, and exactly zero on failed lines."""
-        for i in range(self.k):
-            if not np.isfinite(xi[i]) or abs(xi[i]) > self.max_torque[i] * (1 + 1e-12):
-                raise SetpointViolation(f"line {i + 1}: setpoint {xi[i]!r} N m outside +-{self.max_torque[i]} N m")
-            if not self.healthy[i] and xi[i] != 0.0:
-                raise SetpointViolation(f"line {i + 1} failed but its setpoint is {xi[i]} N m")
-            if self.healthy[i] and not self.bidirectional[i] and self.sense[i] * xi[i] < 0.0:
+        lines = zip(xi.tolist(), self.healthy.tolist(), self.bidirectional.tolist(), self.sense.tolist())
+        for i, (x, healthy, bidirectional, sense) in enumerate(lines):
+            if not abs(x) <= self._max_torque_checked[i]:  # also NaN
+                raise SetpointViolation(f"line {i + 1}: setpoint {x!r} N m outside +-{self.max_torque[i]} N m")
+            if not healthy and x != 0.0:
+                raise SetpointViolation(f"line {i + 1} failed but its setpoint is {x} N m")
+            if healthy and not bidirectional and sense * x < 0.0:
                 self.wrong_sign_setpoints += 1
-                raise SetpointViolation(f"line {i + 1}: setpoint {xi[i]} N m against its preload sense {self.sense[i]:+d}")
+                raise SetpointViolation(f"line {i + 1}: setpoint {x} N m against its preload sense {sense:+d}")

@@ -292,3 +292,18 @@ def test_per_cycle_preload_same_on_both_paths():
     # and without it the constructor's margin comes back (nothing was cached)
     lo0, _ = fast.box()
     assert np.all(np.where(sense > 0, lo0, 0.0) <= 0.02 + 1e-15)
+    # with a failed line and a bidirectional one (the supervisor after a failure), and
+    # margins up to the torque limit (the box of a line closes: lo == hi)
+    healthy = np.array([True, True, False, True, True, True])
+    cycle_sense = np.array([1, -1, 1, 0, 1, -1])
+    for _ in range(30):
+        extra = rng.uniform(0.0, 4.0, 6)
+        lo, hi = ref.box(healthy=healthy, sense=cycle_sense, preload_nm=extra)
+        for tau in demands(A, lo, hi, rng, 3):
+            rj = fast.solve(tau, A, healthy=healthy, sense=cycle_sense, preload_nm=extra)
+            rr = ref.solve(tau, A, healthy=healthy, sense=cycle_sense, preload_nm=extra)
+            assert_same(rj, rr, A=A)
+            for got, want in zip(rj.box_nm, (lo, hi)):
+                np.testing.assert_array_equal(got, want)
+            for got, want in zip(rr.box_nm, (lo, hi)):
+                np.testing.assert_array_equal(got, want)

@@ -1,0 +1,32 @@
+"""The supervisor's compiled small algebra agrees with the same code in numpy."""
+import numpy as np
+import pytest
+
+from supervisor import small_linalg
+
+
+@pytest.mark.parametrize("n,k", [(2, 3), (3, 4), (3, 6)])
+def test_compiled_equals_numpy(n, k):
+    rng = np.random.default_rng(n * 10 + k)
+    for _ in range(20):
+        a = rng.normal(size=(n, k))
+        r = rng.normal(size=k)
+        j = np.ascontiguousarray(a.T)
+        lo, hi = small_linalg.gram_eigenvalue_range(a)
+        plo, phi = small_linalg.PLAIN["gram_eigenvalue_range"](a)
+        assert lo == pytest.approx(plo, rel=1e-9, abs=1e-12) and hi == pytest.approx(phi, rel=1e-12)
+        sv = np.linalg.svd(a, compute_uv=False)
+        assert np.sqrt(hi) == pytest.approx(sv[0], rel=1e-12)
+        np.testing.assert_allclose(small_linalg.gauss_newton_increment(a, r),
+                                   small_linalg.PLAIN["gauss_newton_increment"](a, r), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(small_linalg.hat_matrix(j), small_linalg.PLAIN["hat_matrix"](j), rtol=1e-10, atol=1e-12)
+    # the compiled versions are in use (numba is a dependency of the project)
+    assert small_linalg.hat_matrix is not small_linalg.PLAIN["hat_matrix"]
+
+
+def test_singular_systems_raise_like_numpy():
+    a = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])  # rank 1
+    with pytest.raises(np.linalg.LinAlgError):
+        small_linalg.gauss_newton_increment(a, np.ones(3))
+    with pytest.raises(np.linalg.LinAlgError):
+        small_linalg.hat_matrix(np.ascontiguousarray(a.T))
