@@ -53,7 +53,10 @@ import selectors
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, asdict
+
+import can
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +133,18 @@ class _Client:
         self.closed = False
 
 
+class _LocalEndpoint:
+    """The hub's in-process member (:class:`HostedBus`): a raw-mode client without a socket.
+    Frames from the TCP clients wait in ``inbox`` (bounded, as a CAN controller's receive
+    FIFO: beyond ``capacity`` the oldest is kept and the new one dropped, counted)."""
+
+    def __init__(self, channel: str, capacity: int):
+        self.stats = ClientStats(name="local", channel=channel, mode="raw")
+        self.inbox: deque[tuple[int, bool, bytes, float]] = deque()
+        self.capacity = capacity
+        self.closed = False
+
+
 class SocketcandHub:
     """A socketcand-protocol CAN hub: one TCP listener, any number of clients.
 
@@ -166,6 +181,7 @@ class SocketcandHub:
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
         self._clients: dict[int, _Client] = {}  # fileno -> client
+        self._local: _LocalEndpoint | None = None  # open_local(): this process is on the bus too
         self._dirty: set[_Client] = set()
         self._lock = threading.Lock()  # guards _clients and counters for stats()
         self._stop_requested = False
@@ -255,17 +271,39 @@ class SocketcandHub:
         log.info("socketcand hub listening on %s:%d", *self.address)
         try:
             while not self._stop_requested:
-                for key, mask in self._sel.select(timeout=1.0):
-                    if key.data == "listener":
-                        self._accept()
-                    elif key.data == "wake":
-                        self._drain_wake()
-                    else:
-                        self._guarded(key.data, mask)
-                while self._dirty:
-                    self._guarded(self._dirty.pop(), _WRITE)
+                self.poll(1.0)
         finally:
             self._shutdown()
+
+    def poll(self, timeout: float | None) -> None:
+        """One turn of the event loop: wait up to ``timeout`` s for sockets, serve them,
+        flush what is pending. ``serve_forever`` runs it in a loop; :class:`HostedBus`
+        runs it from its ``recv`` (no thread)."""
+        for key, mask in self._sel.select(timeout=timeout):
+            if key.data == "listener":
+                self._accept()
+            elif key.data == "wake":
+                self._drain_wake()
+            else:
+                self._guarded(key.data, mask)
+        while self._dirty:
+            self._guarded(self._dirty.pop(), _WRITE)
+
+    # ------------------------------------------------------------- local endpoint
+
+    def open_local(self, channel: str = DEFAULT_CHANNEL, capacity: int = 10000) -> _LocalEndpoint:
+        """Put this process on the bus as a raw-mode member of ``channel`` (see HostedBus)."""
+        if self.channels is not None and channel not in self.channels:
+            raise ValueError(f"channel {channel!r}: this hub serves {', '.join(self.channels)}")
+        self.bind()
+        self._local = _LocalEndpoint(channel, capacity)
+        return self._local
+
+    def send_local(self, can_id: int, extended: bool, data: bytes) -> None:
+        """A frame from the local endpoint to every raw-mode TCP client, written out now."""
+        self._forward(self._local, can_id, extended, data)
+        while self._dirty:
+            self._guarded(self._dirty.pop(), _WRITE)
 
     def _guarded(self, client: _Client, mask: int) -> None:
         """Serve one client event; a bug triggered by one client drops that client, not the hub."""
@@ -476,8 +514,18 @@ class SocketcandHub:
     def _forward(self, sender: _Client, can_id: int, extended: bool, data: bytes) -> None:
         sender.stats.frames_in += 1
         self.frames_received += 1
-        line = format_frame(can_id, extended, data, time.time())
+        stamp = time.time()
+        line = format_frame(can_id, extended, data, stamp)
         now = time.monotonic()
+        local = self._local
+        if local is not None and local is not sender and local.stats.channel == sender.stats.channel:
+            if len(local.inbox) < local.capacity:
+                local.inbox.append((can_id, extended, data, stamp))
+                local.stats.frames_out += 1
+                self.frames_forwarded += 1
+            else:
+                local.stats.drops += 1
+                self.frames_dropped += 1
         for client in self._clients.values():
             if (client is sender or client.stats.mode != "raw"
                     or client.stats.channel != sender.stats.channel
@@ -513,6 +561,59 @@ class SocketcandHub:
         if wanted != client.events:
             self._sel.modify(client.sock, wanted, client)
             client.events = wanted
+
+
+# --------------------------------------------------------------------------- hosted bus
+
+class HostedBus(can.BusABC):
+    """python-can interface ``hil-host``: this process *hosts* the bus. It is a socketcand
+    hub (the same protocol and rules as ``hil bus``) with this process as one more
+    member: its frames go straight to the TCP clients, theirs come back from ``recv``.
+
+    One process and one hop fewer than ``hil bus`` + two clients: a rig started with
+    ``hil rig -i hil-host -c vcan0 --bus-kwargs port=29536`` is joined by an unchanged
+    supervisor with ``-i socketcand -c vcan0 --bus-kwargs host=127.0.0.1 port=29536``,
+    as a drive on a real bus is. No thread: the hub runs inside ``recv`` (and ``send``
+    writes out at once), so the hosting program must keep calling ``recv`` -- a rig's
+    serve loop does.
+    """
+
+    def __init__(self, channel: str = DEFAULT_CHANNEL, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 receive_capacity: int = 10000, **kwargs):
+        self.channel = channel
+        self.hub = SocketcandHub(host=host, port=port, channels=(channel,))
+        self._local = self.hub.open_local(channel, receive_capacity)
+        self.channel_info = f"hil-host {channel} on {self.hub.address[0]}:{self.hub.port}"
+        super().__init__(channel=channel, **kwargs)
+
+    @property
+    def port(self) -> int:
+        return self.hub.port
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd or msg.is_remote_frame or msg.is_error_frame or len(msg.data) > 8:
+            raise can.CanOperationError(
+                f"hil-host carries classic CAN data frames of 0..8 bytes (the socketcand text protocol), got {msg}")
+        self.hub.send_local(msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+
+    def _recv_internal(self, timeout: float | None):
+        inbox = self._local.inbox
+        if not inbox:
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while True:
+                remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+                self.hub.poll(remaining)
+                if inbox or remaining == 0.0:
+                    break
+            if not inbox:
+                return None, False
+        can_id, extended, data, stamp = inbox.popleft()
+        return can.Message(arbitration_id=can_id, is_extended_id=extended, data=data, timestamp=stamp,
+                           channel=self.channel, is_rx=True), False
+
+    def shutdown(self) -> None:
+        self.hub._shutdown()
+        super().shutdown()
 
 
 # --------------------------------------------------------------------------- latency

@@ -128,9 +128,11 @@ class CanopenMaster:
                 return
             self._dispatch(msg)
 
-    def _wait_for(self, predicate: Callable[[], bool], timeout_s: float, intercept: Callable[[can.Message], bool] | None = None) -> bool:
+    def _wait_for(self, predicate: Callable[[], bool], timeout_s: float, intercept: Callable[[can.Message], bool] | None = None,
+                  spin: bool = False) -> bool:
         """Pump and receive until ``predicate()`` holds or the wall-clock timeout passes.
-        ``intercept(msg)`` may claim a frame (e.g. an SDO answer) before normal dispatch."""
+        ``intercept(msg)`` may claim a frame (e.g. an SDO answer) before normal dispatch.
+        ``spin``: poll without blocking (a real-time loop that must not sleep)."""
         deadline = self.clock() + timeout_s
         wait_s = 0.0
         while True:
@@ -144,7 +146,7 @@ class CanopenMaster:
                 return True
             if self.clock() > deadline:
                 return False
-            wait_s = 0.0005  # nothing pending: block briefly instead of spinning
+            wait_s = 0.0 if spin else 0.0005  # nothing pending: block briefly unless told to spin
 
     # -- SDO (expedited client) ------------------------------------------------
     def _sdo(self, node_id: int, request: can.Message, index: int, subindex: int) -> cia301.SdoResponse:
@@ -267,13 +269,13 @@ class CanopenMaster:
         self.pump()
         self.drain()
 
-    def wait_for_tpdos(self, node_ids: Sequence[int], timeout_s: float, at_least: int | None = None) -> bool:
+    def wait_for_tpdos(self, node_ids: Sequence[int], timeout_s: float, at_least: int | None = None, spin: bool = False) -> bool:
         """Receive until every node in ``node_ids`` (or ``at_least`` of them) has sent its TPDO
         of the current cycle, or the wall-clock ``timeout_s`` passes (across processes: there
         is no pump). Returns True when they arrived; frames that came before are dispatched too."""
         nodes = tuple(node_ids)
         need = len(nodes) if at_least is None else at_least
-        return self._wait_for(lambda: sum(self.links[n].tpdo_cycle == self.cycle for n in nodes) >= need, timeout_s)
+        return self._wait_for(lambda: sum(self.links[n].tpdo_cycle == self.cycle for n in nodes) >= need, timeout_s, spin=spin)
 
     def fresh(self, nid: int) -> bool:
         """True when the drive's TPDO of the current cycle arrived."""

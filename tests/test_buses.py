@@ -525,3 +525,74 @@ def test_vcan_tier_socketcan_on_vcan0():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+# ----------------------------------------------------------------- hosted bus (hil-host)
+def test_hosted_bus_is_a_member_of_its_own_hub():
+    # The rig-hosted topology: the hosting process is on the bus through python-can, the
+    # others join with python-can's socketcand client; every frame reaches every other
+    # member, in order, and no member gets its own frames back.
+    import queue
+
+    from protocol.socketcand_hub import HostedBus
+
+    host = HostedBus(channel=CHANNEL, port=0)
+    got, outbox, stop = [], queue.Queue(), threading.Event()
+
+    def own_the_bus() -> None:  # the hub runs inside recv: one thread owns the bus
+        while not stop.is_set():
+            while not outbox.empty():
+                host.send(outbox.get())
+            msg = host.recv(0.01)
+            if msg is not None:
+                got.append(msg)
+
+    owner = threading.Thread(target=own_the_bus)
+    owner.start()
+    a = b = None
+    try:
+        a, b = can.Bus(interface="socketcand", host="127.0.0.1", port=host.port, channel=CHANNEL), \
+            can.Bus(interface="socketcand", host="127.0.0.1", port=host.port, channel=CHANNEL)
+        assert host.hub.wait_for_clients(2)
+        frames = sample_frames()
+        for msg in frames:
+            a.send(msg)
+        assert [key(m) for m in recv_all(b, len(frames))] == [key(m) for m in frames]
+        deadline = time.monotonic() + 2.0
+        while len(got) < len(frames) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert [key(m) for m in got] == [key(m) for m in frames]
+        assert all(m.is_rx and m.channel == CHANNEL for m in got)
+        for msg in frames:
+            outbox.put(msg)
+        for client in (a, b):
+            assert [key(m) for m in recv_all(client, len(frames))] == [key(m) for m in frames]
+        assert_silent(a, 0.05)
+        assert len(got) == len(frames)  # the host does not hear itself
+        with pytest.raises(can.CanOperationError, match="classic CAN data frames"):
+            host.send(can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=2))
+        with pytest.raises(can.CanOperationError, match="classic CAN data frames"):
+            host.send(can.Message(arbitration_id=0x123, is_fd=True, data=bytes(12)))
+    finally:
+        stop.set()
+        owner.join(5)
+        for client in (a, b):
+            if client is not None:
+                client.shutdown()
+    t0 = time.monotonic()
+    assert host.recv(0.05) is None  # nobody sends: recv times out, as any python-can bus
+    assert 0.04 <= time.monotonic() - t0 < 1.0
+    host.shutdown()
+    assert host.hub.stats()["frames_dropped"] == 0
+
+
+def test_hosted_bus_is_a_python_can_interface():
+    assert "hil-host" in can.VALID_INTERFACES
+    from tools.crossprocess import free_tcp_port
+
+    port = free_tcp_port()
+    bus = can.Bus(interface="hil-host", channel=CHANNEL, host="127.0.0.1", port=port)
+    try:
+        assert bus.port == port and "hil-host" in bus.channel_info
+    finally:
+        bus.shutdown()

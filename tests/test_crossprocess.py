@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from protocol.socketcand_hub import SocketcandHub
-from tools.crossprocess import combine, realtime_crossprocess, socketcand_args, start_rig_process
+from tools.crossprocess import combine, free_tcp_port, hosted_bus_args, realtime_crossprocess, socketcand_args, start_rig_process
 from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
 PLANT_CRITERIA = ("contact_losses_redundant", "wrong_sign_setpoints", "tracking_error_before_fault_rad")
@@ -79,6 +79,29 @@ def test_lockstep_over_the_hub_gives_the_in_process_verdict(tmp_path):
     alone = combine(load_scenario(path), sup, None)
     assert "contact_losses_redundant" not in alone.criteria and alone.metrics["contact_losses"] is None
     assert alone.metrics["modes"] == local.metrics["modes"] and alone.criteria["isolated_actuators"]["passed"]
+
+
+def test_lockstep_with_the_rig_hosting_the_bus_gives_the_in_process_verdict(tmp_path):
+    # Two processes: `hil rig -i hil-host` is the bus; the supervisor joins it with
+    # python-can's socketcand client, unchanged, as it would join a real bus.
+    path = _short_power_loss(tmp_path)
+    local = run_scenario(load_scenario(path))
+    port = free_tcp_port()
+    report = tmp_path / "rig.json"
+    rig = start_rig_process(path, hosted_bus_args(port), "lockstep", report)
+    try:
+        sv = subprocess.run([sys.executable, "-m", "tools.cli", "supervisor", str(path), *socketcand_args(port),
+                             "--timing", "lockstep", "--json", "--rig-report", str(report)],
+                            capture_output=True, text=True, timeout=120)
+        rig_out, _ = rig.communicate(timeout=30)
+    finally:
+        if rig.poll() is None:
+            rig.kill()
+    assert sv.returncode in (0, 1), sv.stderr
+    assert rig.returncode == 0 and "stopped (NMT stop)" in rig_out, rig_out
+    cross = json.loads(sv.stdout)
+    _assert_same_verdict(cross, local)
+    assert cross["metrics"]["contact_losses"] == local.metrics["contact_losses"]
 
 
 def _vcan0_or_reason() -> str | None:

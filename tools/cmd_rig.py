@@ -44,7 +44,7 @@ def run(args) -> int:
         print(f"hil rig: ready, {sc.name} ({sc.mechanism.name}, nodes {list(sc.node_ids)}) on {busargs.describe(args)}, {timing}", flush=True)
 
     try:
-        report = serve_rig(sc, bus, timing, stop=stop, idle_timeout_s=args.idle_timeout, on_ready=ready)
+        report = serve_rig(sc, bus, timing, stop=stop, idle_timeout_s=args.idle_timeout, on_ready=ready, spin=args.spin)
     finally:
         bus.shutdown()
         for s, h in old.items():

@@ -56,7 +56,7 @@ def run(args) -> int:
     timing = args.timing or sc.timing_mode
     try:
         progress = None if args.json else _progress_bar(sc)  # a bar on a terminal only
-        sup = run_supervisor(sc, bus, timing, stop=stop, tpdo_timeout_s=args.tpdo_timeout, rig_timeout_s=args.rig_timeout, progress=progress)
+        sup = run_supervisor(sc, bus, timing, stop=stop, tpdo_timeout_s=args.tpdo_timeout, rig_timeout_s=args.rig_timeout, progress=progress, spin=args.spin)
         if progress is not None:
             progress(1.0)
     except BootError as exc:

@@ -34,6 +34,7 @@ import dataclasses
 import gc
 import json
 import os
+import socket
 import subprocess
 import sys
 import tempfile
@@ -114,9 +115,10 @@ def _is_nmt_stop_all(msg: can.Message) -> bool:
 
 # ---------------------------------------------------------------------------- rig side
 def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: threading.Event | None = None,
-              idle_timeout_s: float = 2.0, on_ready: Callable[[], None] | None = None) -> dict:
+              idle_timeout_s: float = 2.0, on_ready: Callable[[], None] | None = None, spin: bool = False) -> dict:
     """Run the emulated hardware of ``sc`` on ``bus`` until NMT stop (all nodes), ``stop``,
     or no SYNC for ``idle_timeout_s`` after the first one (the supervisor is gone).
+    ``spin``: poll the bus without blocking (see ``add_common_arguments``).
     Returns the rig report: the plant truth per cycle (true q, contact losses) and totals."""
     if timing not in TIMINGS:
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
@@ -153,7 +155,7 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
         if stop is not None and stop.is_set():
             reason = "signal"
             break
-        msg = bus.recv(0.05)
+        msg = bus.recv(0.0 if spin else 0.05)
         now = time.perf_counter()
         if msg is None:
             if last_sync is not None and now - last_sync > idle_timeout_s:
@@ -191,12 +193,13 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
                    tpdo_timeout_s: float = LOCKSTEP_TPDO_TIMEOUT_S, rig_timeout_s: float = LOCKSTEP_RIG_TIMEOUT_S,
                    collect_fraction: float = REALTIME_COLLECT_FRACTION,
                    progress: Callable[[float], None] | None = None, on_event: Callable | None = None,
-                   time_scale: float = 1.0) -> dict:
+                   time_scale: float = 1.0, spin: bool = False) -> dict:
     """The supervisor side of ``sc`` on ``bus`` (no rig in this process): boot the drives, run
     ``sc.duration_s`` of cycles, quick-stop the drives and send NMT stop at the end. ``stop``
     set (Ctrl-C): controlled safe stop first. ``time_scale`` < 1 runs the real-time loop on a
     slowed wall clock (SYNC every period / time_scale), e.g. to try it on a loaded machine.
-    Returns the supervisor report."""
+    ``spin``: wait for the next SYNC time and for the TPDOs by polling, never sleeping
+    (see ``add_common_arguments``). Returns the supervisor report."""
     if timing not in TIMINGS:
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
     master, sv = build_supervisor(sc, bus)
@@ -221,7 +224,11 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         if realtime:
             now = time.perf_counter()
             if now < t_sync:
-                time.sleep(t_sync - now)
+                if spin:
+                    while time.perf_counter() < t_sync:
+                        pass
+                else:
+                    time.sleep(t_sync - now)
             elif now > t_sync + period:  # a whole period behind: restart the schedule from now
                 skipped += int((now - t_sync) / period)
                 t_sync = now
@@ -237,7 +244,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         synced = time.perf_counter()
         healthy = [nid for nid, ok in zip(sv.nodes, sv.healthy) if ok]
         if realtime:
-            all_in = master.wait_for_tpdos(healthy, t_sync + collect_fraction * period - time.perf_counter())
+            all_in = master.wait_for_tpdos(healthy, t_sync + collect_fraction * period - time.perf_counter(), spin=spin)
         else:
             master.wait_for_tpdos(sv.nodes, rig_timeout_s, at_least=1)
             all_in = master.wait_for_tpdos(healthy, tpdo_timeout_s)
@@ -385,33 +392,59 @@ def socketcand_args(port: int, channel: str = "vcan0") -> list[str]:
     return ["-i", "socketcand", "-c", channel, "--bus-kwargs", "host=127.0.0.1", f"port={port}", "tcp_tune=True"]
 
 
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port nobody listens on now (for a server started right after)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def hosted_bus_args(port: int, channel: str = "vcan0") -> list[str]:
+    """`hil rig` options to host the bus itself (python-can interface ``hil-host``)."""
+    return ["-i", "hil-host", "-c", channel, "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
+
+
+TOPOLOGIES = ("hub", "rig-hosted")
+
+
 def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = None, time_scale: float = 1.0,
-                          rt_priority: int | None = None) -> dict:
-    """The real-time closed loop across processes for ``seconds``: `hil bus` and `hil rig` as
-    subprocesses, the supervisor in this process at the scenario's period (1 kHz for the
-    shipped ones). Returns achieved rate, cycle-time p50/p99/max (SYNC time -> RPDOs sent,
-    i.e. compute + bus I/O including the drives' answer), compute time, overruns, deadline
-    misses, and whether the scenario's plant criteria held. ``rt_priority``: SCHED_FIFO for
-    the three processes (see ``set_rt_priority``). For `hil bench`."""
+                          rt_priority: int | None = None, topology: str = "hub", spin: bool = False) -> dict:
+    """The real-time closed loop across processes for ``seconds``, the supervisor in this
+    process at the scenario's period (1 kHz for the shipped ones). ``topology`` "hub": `hil bus`
+    and `hil rig` as subprocesses (three processes); "rig-hosted": `hil rig` hosting the bus
+    itself (``hil-host``, two processes and one hop fewer each way, as a drive on a real bus).
+    Returns achieved rate, cycle-time p50/p99/max (SYNC time -> RPDOs sent, i.e. compute +
+    bus I/O including the drives' answer), compute time, overruns, deadline misses, and
+    whether the scenario's plant criteria held. ``rt_priority``: SCHED_FIFO for the
+    processes (see ``set_rt_priority``). ``spin``: rig and supervisor busy-poll (``--spin``).
+    For `hil bench`."""
     from .scenario import SCENARIO_DIR
 
+    if topology not in TOPOLOGIES:
+        raise ValueError(f"topology {topology!r}: expected one of {TOPOLOGIES}")
     path = Path(scenario) if scenario else SCENARIO_DIR / "arm2_baseline.toml"
     sc = dataclasses.replace(load_scenario(path), duration_s=seconds)
-    hub, port = start_hub_process()
+    if topology == "hub":
+        hub, port = start_hub_process()
+        rig_bus = socketcand_args(port)
+    else:
+        hub, port = None, free_tcp_port()
+        rig_bus = hosted_bus_args(port)
     priority_notes = []
     own_policy = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "sched_getscheduler") else None
     try:
         with tempfile.TemporaryDirectory() as tmp:
             report = Path(tmp) / "rig.json"
-            extra = () if rt_priority is None else ("--rt-priority", str(rt_priority))
-            rig = start_rig_process(path, socketcand_args(port), "realtime", report, extra_args=extra)
+            extra = (() if rt_priority is None else ("--rt-priority", str(rt_priority))) + (("--spin",) if spin else ())
+            rig = start_rig_process(path, rig_bus, "realtime", report, extra_args=extra)
             if rt_priority is not None:
-                priority_notes = [n for n in (set_rt_priority(rt_priority, hub.pid), set_rt_priority(rt_priority)) if n]
+                pids = ([hub.pid] if hub is not None else []) + [0]  # 0: this process
+                priority_notes = [n for n in (set_rt_priority(rt_priority, pid) for pid in pids) if n]
             try:
                 quiet_python_can_socketcand_logging()
                 bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0", tcp_tune=True)
                 try:
-                    sup = run_supervisor(sc, bus, "realtime", time_scale=time_scale)
+                    sup = run_supervisor(sc, bus, "realtime", time_scale=time_scale, spin=spin)
                 finally:
                     bus.shutdown()
                 rig.wait(timeout=30)
@@ -425,12 +458,16 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
                 os.sched_setscheduler(0, *own_policy)
             except OSError:
                 pass
-        hub.terminate()
-        hub.wait(timeout=10)
+        if hub is not None:
+            hub.terminate()
+            hub.wait(timeout=10)
     result = combine(sc, sup, rig_report)
     t = sup["timing"]
     return {
         "scenario": sc.name,
+        "topology": topology,
+        "processes": 3 if hub is not None else 2,
+        "spin": spin,
         "seconds": seconds,
         "rt_priority": rt_priority,
         "rt_priority_notes": priority_notes,
@@ -464,6 +501,10 @@ def add_common_arguments(p) -> None:
     busargs.add_bus_arguments(p)
     busargs.add_log_argument(p)
     p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
+    p.add_argument("--spin", action="store_true",
+                   help="real time: busy-poll the bus and the clock instead of sleeping. A process that sleeps every "
+                        "cycle wakes up with cold caches (2x slower on a VM) and a wake-up latency; spinning costs a "
+                        "whole core, so give each spinning process its own")
 
 
 def start_command(args, prog: str):
