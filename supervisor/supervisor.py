@@ -160,6 +160,7 @@ class Supervisor:
         self.sense = model.array("preload_sense").astype(int)
         self.max_torque = model.array("max_torque_nm")
         self._max_torque_checked = (self.max_torque * (1 + 1e-12)).tolist()  # _verify's bound, rounding allowed
+        self._mean_max_torque_nm = float(np.mean(self.max_torque))
         self.counts_per_rad = model.array("encoder_counts_per_rev") / (2 * math.pi)
         self.half_gap = model.array("clearance_rad") / 2
         self.stiffness = model.array("stiffness_nm_per_rad")
@@ -436,14 +437,15 @@ class Supervisor:
         if not self._started or self.mode != REDUNDANT:
             return []
         a = self._a
-        live = [int(i) for i in np.flatnonzero(self.healthy)]
         # The floor scales with the machine: joint torque per unit drive torque times drive size.
         a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
-        floor = fd.torque_residual_floor * a_norm * float(np.mean(self.max_torque))
-        scale = max(floor, fd.torque_residual_threshold * float(np.linalg.norm(a @ self.xi_cmd)))
-        if float(np.linalg.norm(r)) < scale:
+        floor = fd.torque_residual_floor * a_norm * self._mean_max_torque_nm
+        commanded = a @ self.xi_cmd
+        scale = max(floor, fd.torque_residual_threshold * math.sqrt(commanded @ commanded))
+        if math.sqrt(r @ r) < scale:
             self.residual_count = 0
             return []
+        live = np.flatnonzero(self.healthy).tolist()
         if np.any((self.frozen_count >= 2) & (self.frozen_motion > fd.frozen_counts / 4)):
             # An encoder that stands still while the others move explains the residual
             # better than a torque loss: let the encoder detector decide.

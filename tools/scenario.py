@@ -569,7 +569,7 @@ class Evaluation:
                 self.losses_by_mode[mode] += new
                 if t_s < self.first_fault_s:
                     self.losses_before_fault += new
-            self._prev_losses = losses.copy()
+                self._prev_losses = losses.copy()
         if mode != SAFE_STOP:
             e = float(np.max(np.abs(np.asarray(q_ref) - np.asarray(q))))
             if t_s < self.first_fault_s:
