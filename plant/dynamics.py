@@ -163,6 +163,10 @@ class Plant:
         nominal = max(1, round(period_s / self.substep_s))
         if self._constant_a:
             return nominal
+        if self._fast is not None:
+            count = self._fast.substeps_for(q, period_s, nominal)
+            if count is not None:
+                return count
         mech = self.mechanism
         a = mech.transmission.structure_matrix(q)
         # The linearised system diag(M, J) x'' = -B D B^T x, B = [A; -I], has the nonzero
@@ -173,10 +177,7 @@ class Plant:
             r = np.sqrt(per_line)
             return float(np.linalg.eigvalsh(r[:, None] * g * r[None, :])[-1])
 
-        rate = largest(self._damping)
-        omega = math.sqrt(max(largest(self._stiffness), 0.0))
-        h_max = min(MAX_DAMPING_RATE_STEP / rate if rate > 0 else math.inf, MAX_MODE_FREQUENCY_STEP / omega if omega > 0 else math.inf)
-        return max(nominal, math.ceil(period_s / h_max))
+        return _substeps_from_rates(period_s, nominal, largest(self._damping), largest(self._stiffness))
 
     def step(self, state: PlantState, xi_nm, tau_ext_nm=None, n_substeps: int = 1) -> PlantState:
         """Advance ``n_substeps`` fixed steps with constant inputs (in place; returns state)."""
@@ -248,6 +249,20 @@ class Plant:
         return float(kinetic + potential)
 
 
+def _substeps_from_rates(period_s: float, nominal: int, rate: float, omega_sq: float) -> int:
+    """Sub-steps per period for the largest mesh damping rate and squared mode frequency
+    (non-decreasing in both)."""
+    omega = math.sqrt(max(omega_sq, 0.0))
+    h_max = min(MAX_DAMPING_RATE_STEP / rate if rate > 0 else math.inf, MAX_MODE_FREQUENCY_STEP / omega if omega > 0 else math.inf)
+    return max(nominal, math.ceil(period_s / h_max))
+
+
+# Relative error allowed between the compiled and the reference eigenvalues of
+# substeps_for: both are backward stable (error ~ k eps of the largest eigenvalue of a
+# PSD matrix, ~1e-15); a sub-step count that this much could change goes to the reference.
+_MODE_RATE_TOLERANCE = 1e-9
+
+
 # -- compiled fast path ----------------------------------------------------------
 def kernel_covers(mechanism: Mechanism) -> bool:
     """True when plant.kernel implements this mechanism: a constant-A transmission with a
@@ -310,6 +325,11 @@ class _FastStep:
             self.body_params = np.array(np.diag(body.mass_matrix(np.zeros(plant.n))), dtype=np.float64)
         self._out_of_reach = kernel.OUT_OF_REACH
         self._zero_n = np.zeros(plant.n)
+        # substeps_for of a pose-dependent A with a constant diagonal body, compiled
+        self._mode_rates = None
+        if self.body_kind == kernel.BODY_DIAGONAL and not plant._constant_a:
+            self._mode_rates = kernel.mesh_mode_rates
+            self._inv_mass = 1.0 / self.body_params
         self._warm_up(plant.n, plant.k)
 
     def _warm_up(self, n: int, k: int) -> None:
@@ -322,6 +342,24 @@ class _FastStep:
             self.body_params, np.zeros((1, k)), self._zero_n, float(self.plant.substep_s), 0, 0.0,
             np.zeros(n), np.zeros(n), f.copy(), f.copy(), f.copy(), i.copy(), i.copy(), i.copy(), i.copy(), i.copy(), f.copy(),
         )  # fmt: skip
+        if self._mode_rates is not None:
+            self._mode_rates(self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated, self.line, self._inv_mass, np.zeros(n))
+
+    def substeps_for(self, q: np.ndarray, period_s: float, nominal: int) -> int | None:
+        """Plant.substeps_for from the compiled eigenvalues, or None where they cannot settle
+        it exactly: no compiled path for this plant, q out of reach (the reference raises its
+        error), or a count that the rounding difference to the reference's LAPACK call could
+        change (the eigenvalues a relative _MODE_RATE_TOLERANCE either way give two counts)."""
+        if self._mode_rates is None:
+            return None
+        rate, omega_sq = self._mode_rates(self.trans_kind, self.a, self.trans_params, self.ratio6, self.actuated,
+                                          self.line, self._inv_mass, np.ascontiguousarray(q, dtype=np.float64))  # fmt: skip
+        if rate < 0.0:
+            return None
+        low, high = 1.0 - _MODE_RATE_TOLERANCE, 1.0 + _MODE_RATE_TOLERANCE
+        fewest = _substeps_from_rates(period_s, nominal, rate * low, omega_sq * low)
+        most = _substeps_from_rates(period_s, nominal, rate * high, omega_sq * high)
+        return fewest if fewest == most else None
 
     def step(self, state: PlantState, xi_rows: np.ndarray, tau_ext_nm, n_substeps: int, substep_s: float) -> PlantState:
         # Position/velocity/flank/torque arrays are replaced by new ones (as the reference

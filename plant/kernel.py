@@ -176,3 +176,40 @@ def integrate_period(trans_kind, a_const, trans_params, ratio6, actuated, line, 
             contact_side[i] = side
             mesh_torque_nm[i] = f[i]
     return t_s, OK
+
+
+@njit(cache=True)
+def _largest_scaled_eigenvalue(g, per_line):
+    """Largest eigenvalue of diag(r) g diag(r), r = sqrt(per_line) (Plant.substeps_for's ``largest``)."""
+    k = g.shape[0]
+    scaled = np.empty((k, k))
+    for i in range(k):
+        ri = math.sqrt(per_line[i])
+        for j in range(k):
+            scaled[i, j] = ri * g[i, j] * math.sqrt(per_line[j])
+    return np.linalg.eigvalsh(scaled)[-1]
+
+
+@njit(cache=True)
+def mesh_mode_rates(trans_kind, a_const, trans_params, ratio6, actuated, line, inv_mass, q):
+    """The two eigenvalue bounds of :meth:`plant.Plant.substeps_for` at pose q, for a body
+    with a constant diagonal inertia (1 / inv_mass): the largest eigenvalue of
+    D^1/2 (A^T M^-1 A + J^-1) D^1/2 for D = the mesh damping (the damping rate) and for
+    D = the mesh stiffness (the squared mode frequency). Returns (rate, omega_sq), or
+    (-1, -1) when q is out of reach."""
+    n, k = a_const.shape
+    a = np.empty((n, k))
+    h = np.empty(k)
+    theta = np.empty(6)
+    jac = np.empty((6, 3))
+    if transmission_kernel(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
+        return -1.0, -1.0
+    g = np.empty((k, k))
+    for i in range(k):
+        for j in range(k):
+            s = 0.0
+            for m in range(n):
+                s += a[m, i] * inv_mass[m] * a[m, j]
+            g[i, j] = s
+        g[i, i] += line[ROW_INV_ROTOR, i]
+    return _largest_scaled_eigenvalue(g, line[ROW_DAMPING]), _largest_scaled_eigenvalue(g, line[ROW_STIFFNESS])

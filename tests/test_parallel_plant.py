@@ -97,3 +97,22 @@ def test_more_substeps_where_a_short_leg_stiffens_the_mesh_modes(name):
         except mechanism.MechanismError:  # driven out of reach
             held = False
         assert held is stays, (substeps, state.q - q)
+
+
+@pytest.mark.parametrize("name", ["rrr3", "rpr3"])
+def test_compiled_substep_count_equals_the_reference(name):
+    """The compiled mesh-mode eigenvalues (plant.kernel.mesh_mode_rates) give the same
+    sub-step count as the numpy reference along the arc and the circle, and hand over to
+    the reference (None) out of reach."""
+    mech = mechanism.load(name)
+    fast, reference = Plant(mech), Plant(mech, kernel="reference")
+    assert fast.kernel == "numba"
+    counts = set()
+    for path in ("arc", "circle"):
+        for s in np.linspace(0.0, 1.0, 101):
+            q = pp.point(path, s).pose
+            n = fast.substeps_for(q, 2e-3)
+            assert n == reference.substeps_for(q, 2e-3), (path, s)
+            counts.add(n)
+    assert min(counts) == 20 and max(counts) > 80
+    assert fast._fast.substeps_for(np.array([5.0, 5.0, 0.0]), 2e-3, 20) is None
