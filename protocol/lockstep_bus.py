@@ -60,9 +60,14 @@ class LockstepBus(BusABC):
 
     def recv(self, timeout: Optional[float] = None) -> Optional[Message]:
         # The lockstep loop polls with a frame waiting and no filters set: hand it over
-        # without BusABC.recv's clock reads and per-frame debug-log call.
-        if self._queue and self._filters is None and self._open:
-            return self._queue.popleft()
+        # without BusABC.recv's clock reads and per-frame debug-log call; a poll of an
+        # empty queue answers None at once, as BusABC.recv would.
+        if self._open:
+            if self._queue:
+                if self._filters is None:
+                    return self._queue.popleft()
+            elif timeout is not None and timeout <= 0.0:
+                return None  # the poll that ends a drain: nothing waits, nothing to filter
         return super().recv(timeout)
 
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[Message], bool]:
