@@ -5,7 +5,8 @@ Depends only on ``protocol``.  Public API:
 - ``DriveConfig`` (frozen dataclass, units in names) — see drive/config.py.
 - ``EmulatedDrive(config, send)`` with
   ``on_message(msg, now_s)``, ``tick(now_s)``, ``advance(dt_s) -> torque_nm``,
-  ``advance_period(dt_s, n_substeps) -> ndarray``, ``set_encoder(counts)``,
+  ``advance_period(dt_s, n_substeps) -> ndarray`` (``advance_period_into(out, dt_s)``
+  writes it into an array), ``set_encoder(counts)``,
   ``inject_fault(kind, at_s=None, **params)``, ``clear_fault(kind)``,
   ``start(now_s=0.0)``, ``read_object(index, sub)``, ``write_object(index, sub, value)``,
   properties ``state`` (``State402``), ``nmt_state`` (``NmtState``),

@@ -117,7 +117,7 @@ class DriveCounters:
 class _Pdo:
     """Runtime view of one PDO channel, compiled from its OD parameters."""
     __slots__ = ("number", "is_rx", "cob_id", "valid", "trans_type", "event_timer_ms",
-                 "codec", "keys", "getters", "pending", "sync_count", "last_data",
+                 "codec", "keys", "getters", "hooks", "pending", "sync_count", "last_data",
                  "next_event_s")
 
     def __init__(self, number: int, is_rx: bool):
@@ -130,6 +130,7 @@ class _Pdo:
         self.codec: Optional[PdoCodec] = None
         self.keys: tuple = ()
         self.getters: tuple = ()
+        self.hooks: tuple = ()   # RPDO: the write hook of each mapped object, or None
         self.pending: Optional[bytes] = None
         self.sync_count = 0
         self.last_data: Optional[bytes] = None
@@ -282,10 +283,9 @@ class EmulatedDrive:
                 entry[2] = False                             # re-armed by the next heartbeat
                 self.counters.heartbeat_timeouts += 1
                 self._connection_lost(ErrorCode.HEARTBEAT_ERROR)
-        if self._nmt is NmtState.OPERATIONAL:
-            for pdo in self._tpdos:
-                if pdo.valid and pdo.trans_type >= 254 and pdo.event_timer_ms > 0 \
-                        and now_s >= pdo.next_event_s:
+        if self._event_tpdos and self._nmt is NmtState.OPERATIONAL:
+            for pdo in self._event_tpdos:
+                if now_s >= pdo.next_event_s:
                     pdo.next_event_s = now_s + pdo.event_timer_ms / 1000.0
                     self._send_tpdo(pdo)
 
@@ -317,36 +317,43 @@ class EmulatedDrive:
 
     def advance_period(self, dt_s: float, n_substeps: int):
         """``n_substeps`` calls of advance(dt_s); returns the torques as a numpy array."""
-        out = self._free_lag_period(dt_s, n_substeps)
-        if out is not None:
-            return out
         out = np.empty(n_substeps)
-        adv = self.advance
-        for i in range(n_substeps):
-            out[i] = adv(dt_s)
+        self.advance_period_into(out, dt_s)
         return out
 
-    def _free_lag_period(self, dt_s: float, n_substeps: int):
-        """The common case in closed form: enabled, no fault, and neither the slew limit nor
+    def advance_period_into(self, out: np.ndarray, dt_s: float) -> None:
+        """advance_period(dt_s, len(out)) written into ``out`` (1-D, e.g. this drive's
+        column of the rig's torque-per-sub-step matrix)."""
+        if self._free_lag_period(out, dt_s):
+            return
+        adv = self.advance
+        for i in range(out.shape[0]):
+            out[i] = adv(dt_s)
+
+    def _free_lag_period(self, out: np.ndarray, dt_s: float) -> bool:
+        """The common case in closed form, into ``out``; False (nothing written) otherwise.
+        The common case: enabled, no fault, and neither the slew limit nor
         the output clamp can act this period. The lag step shrinks geometrically and the
         torque moves monotonically from one in-window value to another, so if the first
         step is within the slew limit every step is, and no step leaves the window; then
         tau_k = cmd + (tau_0 - cmd) (1 - alpha)^k, which is what advance() computes."""
         if self._state is not S.OPERATION_ENABLED or self._faults or self._powered_off:
-            return None
+            return False
         if dt_s != self._alpha_dt:
             self._loop_step(self._torque_nm, dt_s)  # refreshes alpha and the slew step only
         cmd, tau0 = self._command_nm, self._torque_nm
         lo, hi = self._out_lo, self._out_hi
         if abs(cmd - tau0) * self._alpha > self._slew_step or not (lo <= cmd <= hi and lo <= tau0 <= hi):
-            return None
+            return False
+        n_substeps = out.shape[0]
         decay = self._decay_powers
         if decay.shape[0] != n_substeps or self._decay_dt != dt_s:
             decay = self._decay_powers = (1.0 - self._alpha) ** np.arange(1, n_substeps + 1)
             self._decay_dt = dt_s
-        out = cmd + (tau0 - cmd) * decay
+        np.multiply(decay, tau0 - cmd, out=out)  # (tau0 - cmd) (1 - alpha)^k
+        np.add(out, cmd, out=out)                # + cmd
         self._torque_nm = float(out[-1])
-        return out
+        return True
 
     def set_encoder(self, position_counts: int) -> None:
         """Quantized motor encoder reading (counts) from the plant."""
@@ -402,16 +409,19 @@ class EmulatedDrive:
 
     @property
     def statusword(self) -> int:
+        return self._statusword()
+
+    def _statusword(self) -> int:
         state = self._state
-        sw = _STATE_BITS[state] | p402.SW_REMOTE
+        sw = _STATE_BITS[state]
         if self._warning:
-            sw |= p402.SW_WARNING
+            sw |= _SW_WARNING
         if self._limit_active:
-            sw |= p402.SW_INTERNAL_LIMIT
+            sw |= _SW_INTERNAL_LIMIT
         if state is S.OPERATION_ENABLED and self._mode == 10:
-            sw |= p402.SW_FOLLOWS_COMMAND
+            sw |= _SW_FOLLOWS_COMMAND
             if abs(self._torque_nm - self._command_nm) <= 0.01 * self._rated_torque_nm:
-                sw |= p402.SW_TARGET_REACHED
+                sw |= _SW_TARGET_REACHED
         return sw
 
     # =========================================================== internals
@@ -436,6 +446,7 @@ class EmulatedDrive:
         self._state = S.NOT_READY_TO_SWITCH_ON
         self._nmt = NmtState.BOOTUP
         self._controlword = 0
+        self._idle_controlword: Optional[tuple] = None  # (controlword, state, 0x605A) that changes nothing
         self._mode = self.config.initial_mode_of_operation
         self._torque_nm = 0.0
         self._command_nm = 0.0
@@ -517,7 +528,7 @@ class EmulatedDrive:
 
     def _build_hooks(self) -> None:
         self._getters = {
-            (0x6041, 0): lambda: self.statusword,
+            (0x6041, 0): self._statusword,
             (0x6061, 0): lambda: self._mode,
             (0x6064, 0): lambda: self._position_counts,
             (0x606C, 0): lambda: self._velocity_counts_per_s,
@@ -572,6 +583,8 @@ class EmulatedDrive:
         self._tpdos = [self._compile_pdo(n, False) for n in range(4)]
         self._rpdo_by_cob = {p.cob_id: p for p in self._rpdos if p.valid}
         self._sync_tpdos = [p for p in self._tpdos if p.valid and p.trans_type <= 240]
+        self._event_tpdos = [p for p in self._tpdos if p.valid and p.trans_type >= 254 and p.event_timer_ms > 0]
+        self._sync_rpdos = [p for p in self._rpdos if p.valid and p.trans_type <= 240]  # the only ones held pending
 
     def _compile_pdo(self, n: int, is_rx: bool) -> _Pdo:
         v = self._values
@@ -592,7 +605,9 @@ class EmulatedDrive:
                                         var.data_type in (0x2, 0x3, 0x4)))
         pdo.codec = PdoCodec(entries)
         pdo.keys = tuple((e.index, e.subindex) for e in entries)
-        if not is_rx:
+        if is_rx:
+            pdo.hooks = tuple(self._hooks.get(k) for k in pdo.keys)
+        else:
             pdo.getters = tuple(self._getters.get(k) or (lambda k=k: self._values[k])
                                 for k in pdo.keys)
         if pdo.valid and pdo.codec.size == 0:
@@ -851,10 +866,8 @@ class EmulatedDrive:
 
     def _apply_rpdo(self, pdo: _Pdo, data: bytes) -> None:
         values = pdo.codec.unpack(data)
-        hooks = self._hooks
         store = self._values
-        for key, value in zip(pdo.keys, values):
-            hook = hooks.get(key)
+        for key, hook, value in zip(pdo.keys, pdo.hooks, values):
             if hook is None:
                 store[key] = value
                 continue
@@ -879,9 +892,8 @@ class EmulatedDrive:
         # (1) sample actual values, send synchronous TPDOs
         last = self._last_sync_s
         if last is not None and now_s > last:
-            v = (self._position_counts - self._last_sync_counts) / (now_s - last)
-            self._velocity_counts_per_s = units.saturate(int(round(v)), units.INT32_MIN,
-                                                         units.INT32_MAX)
+            v = int(round((self._position_counts - self._last_sync_counts) / (now_s - last)))
+            self._velocity_counts_per_s = _INT32_MIN if v < _INT32_MIN else _INT32_MAX if v > _INT32_MAX else v
         self._last_sync_s = now_s
         self._last_sync_counts = self._position_counts
         if self._nmt is not NmtState.OPERATIONAL:
@@ -898,7 +910,7 @@ class EmulatedDrive:
                     self._send_tpdo(pdo)
         # (2) make the RPDO targets received since the last SYNC effective
         applied = False
-        for pdo in self._rpdos:
+        for pdo in self._sync_rpdos:
             if pdo.pending is not None:
                 data, pdo.pending = pdo.pending, None
                 self._apply_rpdo(pdo, data)
@@ -912,7 +924,7 @@ class EmulatedDrive:
                 self._connection_lost(ErrorCode.RPDO_TIMEOUT)
 
     def _send_tpdo(self, pdo: _Pdo, only_if_changed: bool = False) -> None:
-        data = pdo.codec.pack([g() for g in pdo.getters])
+        data = pdo.codec.pack_fields(*[g() for g in pdo.getters])
         if only_if_changed:
             if data == pdo.last_data:
                 return
@@ -1006,15 +1018,19 @@ class EmulatedDrive:
 
     def _torque_actual_permille(self) -> int:
         raw = int(round(self._torque_nm * self._permille_per_nm))
-        return units.saturate(raw, units.INT16_MIN, units.INT16_MAX)
+        return _INT16_MIN if raw < _INT16_MIN else _INT16_MAX if raw > _INT16_MAX else raw
 
     # --------------------------------------------------- state machine
     def _on_controlword(self, cw: int) -> None:
         prev = self._controlword
         self._controlword = cw
         self._values[(0x6040, 0)] = cw
-        command = p402.decode_controlword(cw)
         state = self._state
+        option = self._values[(0x605A, 0)]
+        # The cyclic case: the same controlword again where it made no transition before.
+        if cw == prev and self._idle_controlword == (cw, state, option):
+            return
+        command = p402.decode_controlword(cw)
         if command is Command402.FAULT_RESET:
             if prev & p402.CW_FAULT_RESET:
                 return                                   # no rising edge
@@ -1028,9 +1044,11 @@ class EmulatedDrive:
             else:
                 self._clear_errors()                     # clears warnings, EMCY 0x0000
             return
-        result = p402.transition(state, command, self._values[(0x605A, 0)])
+        result = p402.transition(state, command, option)
         if result is None:
-            if cw != prev and command not in _HOLDING.get(state, ()):
+            if cw == prev:
+                self._idle_controlword = (cw, state, option)   # transition() is a pure function
+            elif command not in _HOLDING.get(state, ()):
                 self.counters.controlword_rejected += 1
             return
         new_state, number = result
@@ -1173,7 +1191,11 @@ class EmulatedDrive:
             self._rng = random.Random(params["seed"])
 
 
-_STATE_BITS = {state: p402.statusword_state_bits(state) for state in State402
+# Statusword bits per state, with "remote" (always set) included.
+_STATE_BITS = {state: p402.statusword_state_bits(state) | p402.SW_REMOTE for state in State402
                if state is not S.UNKNOWN}
+_SW_WARNING, _SW_INTERNAL_LIMIT = p402.SW_WARNING, p402.SW_INTERNAL_LIMIT
+_SW_FOLLOWS_COMMAND, _SW_TARGET_REACHED = p402.SW_FOLLOWS_COMMAND, p402.SW_TARGET_REACHED
+_INT16_MIN, _INT16_MAX, _INT32_MIN, _INT32_MAX = units.INT16_MIN, units.INT16_MAX, units.INT32_MIN, units.INT32_MAX
 
 

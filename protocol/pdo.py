@@ -80,7 +80,7 @@ def struct_format(entries: Iterable[MappingEntry]) -> str:
 class PdoCodec:
     """Precompiled pack/unpack for one PDO mapping."""
 
-    __slots__ = ("entries", "size", "_struct")
+    __slots__ = ("entries", "size", "_struct", "pack_fields")
 
     def __init__(self, entries: Sequence[MappingEntry]):
         self.entries = tuple(entries)
@@ -89,6 +89,7 @@ class PdoCodec:
             raise ValueError(f"PDO mapping of {bits} bits exceeds {PDO_MAX_BITS}")
         self._struct = struct.Struct(struct_format(self.entries))
         self.size = self._struct.size
+        self.pack_fields = self._struct.pack  # pack_fields(*values): pack() without the tuple
 
     def pack(self, values: Sequence[int]) -> bytes:
         return self._struct.pack(*values)

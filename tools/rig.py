@@ -79,7 +79,7 @@ class Rig:
                     torque_bandwidth_hz=config.torque_bandwidth_hz, torque_slew_nm_per_s=config.torque_slew_nm_per_s,
                     encoder_counts_per_rev=line.encoder_counts_per_rev, heartbeat_producer_ms=config.heartbeat_producer_ms,
                 ),
-                self._send,
+                self._send if config.bus_faults else self._emit,  # no bus fault: nothing to filter
             )
             for nid, line in zip(config.node_ids, mech.lines)
         ]  # fmt: skip
@@ -202,15 +202,15 @@ class Rig:
         dt_s = self.config.period_s / substeps
         xi_rows_nm = np.empty((substeps, len(self.drives)))
         for i, d in enumerate(self.drives):
-            xi_rows_nm[:, i] = d.advance_period(dt_s, substeps)
+            d.advance_period_into(xi_rows_nm[:, i], dt_s)
         tau_ext = None if self.config.load is None else np.asarray(self.config.load(self.t_s), float)
         self.plant.step_period(self.state, xi_rows_nm, tau_ext, dt_s)
         self.xi_applied = xi_rows_nm[-1].copy()
         self._update_encoders()
 
     def _update_encoders(self) -> None:
-        for d, counts in zip(self.drives, self.sensors.motor_counts(self.state)):
-            d.set_encoder(int(counts))
+        for d, counts in zip(self.drives, self.sensors.motor_counts(self.state).tolist()):
+            d.set_encoder(counts)
 
     def warm_up(self) -> None:
         """Run the plant once on a scratch copy of the state (compiles or loads a JIT kernel,
