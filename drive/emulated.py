@@ -181,6 +181,7 @@ class EmulatedDrive:
         self._sdo = SdoServer(0x600 + self.node_id, 0x580 + self.node_id, _SdoNode(self))
         self._sdo.network = _SdoNetwork(self)
         self._sdo_rx_cob = 0x600 + self.node_id
+        self.on_cob_ids_changed: Optional[Callable[[], None]] = None
         self._rated_torque_nm = config.rated_torque_nm
         self._permille_per_nm = 1000.0 / config.rated_torque_nm
         self._faults: dict[str, dict] = {}
@@ -228,7 +229,9 @@ class EmulatedDrive:
         """Handle one received frame. Never raises on bad frames."""
         if not self._started:
             self.start(now_s)
-        self._time(now_s)
+        self._now_s = now_s
+        if self._scheduled:
+            self._time(now_s)
         if self._powered_off:
             self.counters.rx_while_powered_off += 1
             return
@@ -260,6 +263,36 @@ class EmulatedDrive:
                 c.rx_garbage += 1
             return
         c.rx_not_for_me += 1
+
+    @property
+    def cob_ids_handled(self) -> frozenset:
+        """The COB-IDs of the standard data frames on_message() acts on: SYNC, this node's
+        RPDOs and SDO request, NMT, the heartbeats it consumes. It changes with the
+        communication parameters; ``on_cob_ids_changed`` (if set) is called then."""
+        return self._cob_ids_handled
+
+    def on_frame_for_others(self, now_s: float) -> None:
+        """What on_message() does with a standard (11-bit, data, classic) frame whose COB-ID
+        is not in cob_ids_handled: it counts it, nothing else. For a rig that routes frames
+        by COB-ID, so that a drive need not look at every frame meant for another node."""
+        if not self._started:
+            self.start(now_s)
+        self._now_s = now_s
+        if self._scheduled:
+            self._time(now_s)
+        c = self.counters
+        if self._powered_off:
+            c.rx_while_powered_off += 1
+            return
+        c.rx_frames += 1
+        c.rx_not_for_me += 1
+
+    def _communication_changed(self) -> None:
+        handled = {self._sync_cob, self._sdo_rx_cob, COB_NMT, *self._rpdo_by_cob}
+        handled.update(HEARTBEAT_BASE + node for node in self._hb_consumers if 0 < node <= 127)
+        self._cob_ids_handled = frozenset(handled)
+        if self.on_cob_ids_changed is not None:
+            self.on_cob_ids_changed()
 
     def tick(self, now_s: float) -> None:
         """Timers: heartbeat producer (0x1017), consumer (0x1016), event TPDOs."""
@@ -585,6 +618,7 @@ class EmulatedDrive:
         self._sync_tpdos = [p for p in self._tpdos if p.valid and p.trans_type <= 240]
         self._event_tpdos = [p for p in self._tpdos if p.valid and p.trans_type >= 254 and p.event_timer_ms > 0]
         self._sync_rpdos = [p for p in self._rpdos if p.valid and p.trans_type <= 240]  # the only ones held pending
+        self._communication_changed()
 
     def _compile_pdo(self, n: int, is_rx: bool) -> _Pdo:
         v = self._values
@@ -705,6 +739,7 @@ class EmulatedDrive:
             raise _abort(SdoAbort.VALUE_RANGE_EXCEEDED)
         self._values[(0x1005, 0)] = value
         self._sync_cob = value & 0x7FF
+        self._communication_changed()
 
     def _on_emcy_cob(self, value: int) -> None:
         if value & (1 << 29):

@@ -131,3 +131,27 @@ def test_random_sdo_requests_never_raise():
     assert h.drive.counters.sdo_requests == 3000
     h.nmt(NmtCommand.RESET_NODE)
     h.enable()
+
+
+def test_frames_outside_cob_ids_handled_only_count_as_on_frame_for_others_does():
+    """The rig routes frames by COB-ID (tools.rig): for every 11-bit identifier outside
+    cob_ids_handled, on_message answers nothing and changes nothing but the counters that
+    on_frame_for_others changes; the set follows SDO writes (a consumed heartbeat)."""
+    for consumers in ((), ((127, 100),)):
+        routed, full = (DriveHarness(node_id=NODE, heartbeat_consumer=consumers) for _ in range(2))
+        for h in (routed, full):
+            h.enable()
+        handled = full.drive.cob_ids_handled
+        assert {0x000, 0x080, 0x200 + NODE, 0x600 + NODE} <= handled
+        assert (0x700 + 127 in handled) is bool(consumers)
+        for cob in range(0x800):
+            if cob in handled:
+                continue
+            assert full.send(cia301.frame(cob, b"\x05")) == []
+            routed.drive.on_frame_for_others(full.now_s)
+        assert routed.drive.counters == full.drive.counters
+        assert full.drive.counters.rx_not_for_me >= 0x800 - len(handled)
+    changed = []
+    full.drive.on_cob_ids_changed = lambda: changed.append(True)
+    full.sdo_write(0x1016, 1, (126 << 16 | 50).to_bytes(4, "little"))
+    assert changed and 0x700 + 126 in full.drive.cob_ids_handled

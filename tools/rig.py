@@ -93,6 +93,11 @@ class Rig:
         self.lock = threading.Lock()  # for real-time serving from another thread
         self.defer_sync_output = False  # lockstep across processes (see the module docstring)
         self._deferred: list[can.Message] | None = None
+        # COB-ID -> (drives that act on it, the others: they only count it); rebuilt
+        # lazily when a drive's communication parameters change
+        self._routes: dict[int, tuple[tuple[EmulatedDrive, ...], tuple[EmulatedDrive, ...]]] = {}
+        for d in self.drives:
+            d.on_cob_ids_changed = self._routes.clear
         self._update_encoders()
         for d in self.drives:
             d.start(0.0)
@@ -146,8 +151,26 @@ class Rig:
             return
         if lost:
             return
-        for d in self.drives:
-            d.on_message(msg, self.t_s)
+        now_s = self.t_s
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            for d in self.drives:
+                d.on_message(msg, now_s)
+            return
+        cob = msg.arbitration_id
+        route = self._routes.get(cob)
+        if route is None:
+            route = self._routes[cob] = self._route(cob)
+        handlers, others = route
+        for d in handlers:
+            d.on_message(msg, now_s)
+        for d in others:
+            d.on_frame_for_others(now_s)
+
+    def _route(self, cob: int) -> tuple[tuple[EmulatedDrive, ...], tuple[EmulatedDrive, ...]]:
+        """Which drives act on a standard data frame of this COB-ID (in rig order), which
+        only count it: a drive decodes only its own frames and the broadcasts."""
+        handlers = tuple(d for d in self.drives if cob in d.cob_ids_handled)
+        return handlers, tuple(d for d in self.drives if d not in handlers)
 
     def pump(self) -> None:
         """Handle every frame waiting on the bus (lockstep: the supervisor calls this)."""
