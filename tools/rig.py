@@ -79,7 +79,7 @@ class Rig:
                     torque_bandwidth_hz=config.torque_bandwidth_hz, torque_slew_nm_per_s=config.torque_slew_nm_per_s,
                     encoder_counts_per_rev=line.encoder_counts_per_rev, heartbeat_producer_ms=config.heartbeat_producer_ms,
                 ),
-                self._send,
+                self._send if config.bus_faults else self._emit,  # no bus fault: nothing to filter
             )
             for nid, line in zip(config.node_ids, mech.lines)
         ]  # fmt: skip
@@ -93,6 +93,11 @@ class Rig:
         self.lock = threading.Lock()  # for real-time serving from another thread
         self.defer_sync_output = False  # lockstep across processes (see the module docstring)
         self._deferred: list[can.Message] | None = None
+        # COB-ID -> (drives that act on it, the others: they only count it); rebuilt
+        # lazily when a drive's communication parameters change
+        self._routes: dict[int, tuple[tuple[EmulatedDrive, ...], tuple[EmulatedDrive, ...]]] = {}
+        for d in self.drives:
+            d.on_cob_ids_changed = self._routes.clear
         self._update_encoders()
         for d in self.drives:
             d.start(0.0)
@@ -146,8 +151,26 @@ class Rig:
             return
         if lost:
             return
-        for d in self.drives:
-            d.on_message(msg, self.t_s)
+        now_s = self.t_s
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            for d in self.drives:
+                d.on_message(msg, now_s)
+            return
+        cob = msg.arbitration_id
+        route = self._routes.get(cob)
+        if route is None:
+            route = self._routes[cob] = self._route(cob)
+        handlers, others = route
+        for d in handlers:
+            d.on_message(msg, now_s)
+        for d in others:
+            d.on_frame_for_others(now_s)
+
+    def _route(self, cob: int) -> tuple[tuple[EmulatedDrive, ...], tuple[EmulatedDrive, ...]]:
+        """Which drives act on a standard data frame of this COB-ID (in rig order), which
+        only count it: a drive decodes only its own frames and the broadcasts."""
+        handlers = tuple(d for d in self.drives if cob in d.cob_ids_handled)
+        return handlers, tuple(d for d in self.drives if d not in handlers)
 
     def pump(self) -> None:
         """Handle every frame waiting on the bus (lockstep: the supervisor calls this)."""
@@ -202,15 +225,15 @@ class Rig:
         dt_s = self.config.period_s / substeps
         xi_rows_nm = np.empty((substeps, len(self.drives)))
         for i, d in enumerate(self.drives):
-            xi_rows_nm[:, i] = d.advance_period(dt_s, substeps)
+            d.advance_period_into(xi_rows_nm[:, i], dt_s)
         tau_ext = None if self.config.load is None else np.asarray(self.config.load(self.t_s), float)
         self.plant.step_period(self.state, xi_rows_nm, tau_ext, dt_s)
         self.xi_applied = xi_rows_nm[-1].copy()
         self._update_encoders()
 
     def _update_encoders(self) -> None:
-        for d, counts in zip(self.drives, self.sensors.motor_counts(self.state)):
-            d.set_encoder(int(counts))
+        for d, counts in zip(self.drives, self.sensors.motor_counts(self.state).tolist()):
+            d.set_encoder(counts)
 
     def warm_up(self) -> None:
         """Run the plant once on a scratch copy of the state (compiles or loads a JIT kernel,
