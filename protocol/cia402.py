@@ -116,11 +116,21 @@ def statusword_state_bits(state: State402) -> int:
     return _STATE_BITS[state]
 
 
-def decode_statusword(statusword: int) -> State402:
+def _decode_state_bits(statusword: int) -> State402:
     for state, (mask, value) in STATUSWORD_MASKS.items():
         if statusword & mask == value:
             return state
     return S.UNKNOWN
+
+
+# Every mask lies in bits 0..6: the state of all 128 patterns, decoded once (the
+# supervisor decodes every TPDO's statusword every cycle).
+_STATE_OF_LOW_BITS = tuple(_decode_state_bits(bits) for bits in range(0x80))
+assert all(mask < 0x80 for mask, _ in STATUSWORD_MASKS.values())
+
+
+def decode_statusword(statusword: int) -> State402:
+    return _STATE_OF_LOW_BITS[statusword & 0x7F]
 
 
 # ---------------------------------------------------------- commands/table

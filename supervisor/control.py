@@ -13,6 +13,8 @@ import numpy as np
 
 from mechanism import parallel_paths
 
+from .jit import compiled_lazily
+
 
 class Trajectory(Protocol):
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
@@ -132,6 +134,13 @@ class Piecewise:
         return current.sample(t_s)
 
 
+@compiled_lazily
+def computed_torque(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref):
+    """(M accel + bias, accel) with accel = qdd_ref + kp (q_ref - q) + kd (qd_ref - qd)."""
+    accel = qdd_ref + kp * (q_ref - q) + kd * (qd_ref - qd)
+    return m @ accel + bias, accel
+
+
 class JointTracker:
     """tau = M(q) (qdd_ref + Kp e + Kd e' + Ki int e) + bias(q, qd): computed torque with
     the supervisor's own model (which may differ from the plant's). The integral term
@@ -153,16 +162,17 @@ class JointTracker:
     def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0, m=None, bias=None) -> np.ndarray:
         """``gain_scale`` s scales the loop to kp s^2, kd s, ki s^3 (same shape, s x bandwidth).
         ``m`` / ``bias``: the model's inertia and bias at (q, qd), when the caller has them."""
-        e = q_ref - q
         kp, kd, ki = self._gains(gain_scale)
-        accel = qdd_ref + kp * e + kd * (qd_ref - qd)
-        if ki is not None:
-            self.integral = np.clip(self.integral + e * self.period_s, -self.integral_limit, self.integral_limit)
-            accel = accel + ki * self.integral
-        self.accel = accel  # the commanded joint acceleration (the supervisor needs the rotors' share of it)
         m = self.model.reflected_mass_matrix(q) if m is None else m
         bias = self.model.reflected_bias_nm(q, qd) if bias is None else bias
-        return m @ accel + bias
+        if ki is None:
+            # the commanded joint acceleration is kept: the supervisor needs the rotors' share of it
+            tau, self.accel = computed_torque(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref)
+            return tau
+        e = q_ref - q
+        self.integral = np.clip(self.integral + e * self.period_s, -self.integral_limit, self.integral_limit)
+        self.accel = qdd_ref + kp * e + kd * (qd_ref - qd) + ki * self.integral
+        return m @ self.accel + bias
 
     def _gains(self, gain_scale: float):
         """(s^2 kp, s kd, s^3 ki or None when there is no integral action), built once per scale."""

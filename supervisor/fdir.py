@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .jit import compiled_lazily
+
 
 @dataclass(frozen=True)
 class FdirConfig:
@@ -72,6 +74,49 @@ class SilenceDetector:
         return [int(i) for i in np.flatnonzero(self.missing >= self.cycles)]
 
 
+# Rows of the per-line detector state (``update_line_detectors``), one column per line.
+STUCK_CYCLES, FROZEN_CYCLES, FROZEN_FROM_COUNTS, FROZEN_MOTION_COUNTS, PREVIOUS_COUNTS = range(5)
+LINE_STATE_ROWS = 5
+
+
+@compiled_lazily
+def update_line_detectors(live, torque_nm, expected_nm, expected_before_nm, applied_nm, quantum_nm,
+                          predicted_counts, counts, state, limits):
+    """One SYNC of the ``torque_stuck`` and ``encoder_frozen`` debounce counters, for the
+    lines with ``live`` (fresh TPDO, healthy, no measurement gap); ``state`` (rows above)
+    is updated in place. Returns how many counters are at their threshold (0: nothing to
+    report).
+
+    Torque stuck: the reported torque departs from the lagged command (as expected now, or
+    one SYNC ago) by more than ``limits[0]`` TPDO quanta plus ``limits[1]`` x the last
+    command step; ``limits[2]`` cycles in a row. Encoder frozen: the counts stand still
+    while the other lines predict (``predicted_counts``, NaN: no prediction) that the
+    shaft moved, for ``limits[3]`` cycles and by more than ``limits[4]`` counts."""
+    alarms = 0
+    for i in range(live.size):
+        if not live[i]:
+            continue
+        err = min(abs(torque_nm[i] - expected_nm[i]), abs(torque_nm[i] - expected_before_nm[i]))
+        limit = limits[0] * quantum_nm[i] + limits[1] * abs(applied_nm[i] - expected_before_nm[i])
+        state[STUCK_CYCLES, i] = state[STUCK_CYCLES, i] + 1.0 if err > limit else 0.0
+        if state[STUCK_CYCLES, i] >= limits[2]:
+            alarms += 1
+        predicted = predicted_counts[i]
+        if not math.isnan(predicted):
+            if counts[i] == state[PREVIOUS_COUNTS, i]:
+                if state[FROZEN_CYCLES, i] == 0.0:
+                    state[FROZEN_FROM_COUNTS, i] = predicted
+                state[FROZEN_CYCLES, i] += 1.0
+                state[FROZEN_MOTION_COUNTS, i] = max(state[FROZEN_MOTION_COUNTS, i], abs(predicted - state[FROZEN_FROM_COUNTS, i]))
+            else:
+                state[FROZEN_CYCLES, i] = 0.0
+                state[FROZEN_MOTION_COUNTS, i] = 0.0
+            if state[FROZEN_CYCLES, i] >= limits[3] and state[FROZEN_MOTION_COUNTS, i] > limits[4]:
+                alarms += 1
+        state[PREVIOUS_COUNTS, i] = counts[i]
+    return alarms
+
+
 class TorqueLagModel:
     """The drive's torque loop as the supervisor knows it from the datasheet:
     first-order lag; the value expected in the TPDO sampled at a SYNC."""
@@ -110,17 +155,23 @@ class MomentumObserver:
         self.p0 = None
 
     def update(self, m: np.ndarray, qd: np.ndarray, tau: np.ndarray, bias: np.ndarray) -> np.ndarray:
-        p = m @ qd
         if self.p0 is None or self.m_prev is None:
-            self.p0, self.m_prev = p, m
+            self.p0, self.m_prev = m @ qd, m
             self.integral[:] = 0.0
             self.r[:] = 0.0
             return self.r
-        mdot_qd = (m - self.m_prev) @ qd / self.period
+        self.r = momentum_observer_step(m, self.m_prev, qd, tau, bias, self.r, self.integral, self.p0, self.gain, self.period)
         self.m_prev = m
-        self.integral += (tau - bias + mdot_qd + self.r) * self.period
-        self.r = self.gain * (p - self.p0 - self.integral)
         return self.r
+
+
+@compiled_lazily
+def momentum_observer_step(m, m_prev, qd, tau, bias, r, integral, p0, gain, period):
+    """One period of MomentumObserver: ``integral`` += (tau - bias + M' qd + r) T (in place),
+    returns the new r = K (M qd - p0 - integral); M' qd by the difference of M over the period."""
+    mdot_qd = (m - m_prev) @ qd / period
+    integral += (tau - bias + mdot_qd + r) * period
+    return gain * (m @ qd - p0 - integral)
 
 
 def isolate_by_column(r: np.ndarray, a: np.ndarray, candidates: list[int], xi: np.ndarray, sense: np.ndarray, tol: float):

@@ -23,7 +23,9 @@ from protocol import cia402, units
 
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
-from .fdir import Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, isolate_by_column
+from .fdir import (FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LINE_STATE_ROWS, STUCK_CYCLES, Detection, FdirConfig, MomentumObserver,
+                   SilenceDetector, TorqueLagModel, isolate_by_column, update_line_detectors)
+from .jit import compiled_lazily
 from .master import CanopenMaster
 from . import small_linalg
 
@@ -53,6 +55,14 @@ def _sigma_ratio(a: np.ndarray) -> float:
 def _sigma_max(a: np.ndarray) -> float:
     """Spectral norm of a wide n x k matrix (as np.linalg.norm(a, 2))."""
     return float(math.sqrt(max(small_linalg.gram_eigenvalue_range(np.ascontiguousarray(a))[1], 0.0)))
+
+
+@compiled_lazily
+def low_pass_step(x, x_rate, target, w, dt):
+    """One explicit step of x'' = w^2 (target - x) - 2 w x' (critically damped, corner w
+    rad/s), x and x_rate updated in place."""
+    x_rate += (w * w * (target - x) - 2.0 * w * x_rate) * dt
+    x += x_rate * dt
 
 
 class SetpointViolation(AssertionError):
@@ -168,7 +178,8 @@ class Supervisor:
         self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 2
         self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
         self._pinv: dict[bytes, np.ndarray] = {}  # constant A: pseudo-inverse per line set
-        self._torque_quantum_nm: list[float] = []  # one TPDO count of 0x6077 per line, known after boot
+        self._kinematics_key, self._kinematics = b"", None  # _structure_and_phi's last pose
+        self._torque_quantum_nm = np.zeros(self.k)  # one TPDO count of 0x6077 per line, known after boot
         self._hat: dict[bytes, tuple | None] = {}  # constant A: _hat_and_leverage per line set
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
@@ -190,10 +201,15 @@ class Supervisor:
         self.silence = SilenceDetector(self.k, fd.silent_cycles)
         self.lag = TorqueLagModel(self.k, config.drive_torque_bandwidth_hz, config.period_s)
         self.observer = MomentumObserver(self.n, fd.observer_gain_per_s, config.period_s)
-        self.stuck_count = np.zeros(self.k, int)
-        self.frozen_count = np.zeros(self.k, int)
-        self.frozen_motion = np.zeros(self.k)  # counts the prediction moved since the encoder stood still
-        self.frozen_from = np.zeros(self.k)
+        # Debounce state of the torque-stuck and encoder-frozen detectors (fdir.update_line_detectors),
+        # and named views of its rows.
+        self._line_state = np.zeros((LINE_STATE_ROWS, self.k))
+        self.stuck_count = self._line_state[STUCK_CYCLES]
+        self.frozen_count = self._line_state[FROZEN_CYCLES]
+        self.frozen_motion = self._line_state[FROZEN_MOTION_COUNTS]  # counts the prediction moved since the encoder stood still
+        self._detector_limits = np.array([fd.torque_stuck_quanta, fd.torque_stuck_step_fraction, fd.torque_stuck_cycles,
+                                          fd.frozen_cycles, fd.frozen_counts], float)
+        self._no_prediction = np.full(self.k, np.nan)
         self.residual_count = 0
         self.residual_line = -1
         self.unexplained_residual_cycles = 0  # residuals that no lost line explains (unmodelled loads)
@@ -203,7 +219,6 @@ class Supervisor:
         self.t_s = 0.0
         self.phi = np.zeros(self.k)
         self.counts = np.zeros(self.k, np.int64)  # motor encoder counts of the latest TPDO per line
-        self.prev_counts = np.zeros(self.k, np.int64)
         self.torque_actual = np.zeros(self.k)
         self._delta = np.zeros(self.k)
         self.xi_cmd = np.zeros(self.k)
@@ -244,7 +259,7 @@ class Supervisor:
             maxima[nid] = line.max_torque_nm
             cpr[nid] = line.encoder_counts_per_rev
         self.master.boot(windows, maxima, cpr)
-        self._torque_quantum_nm = [units.permille_to_torque_nm(1, self.master.links[nid].rated_torque_nm) for nid in self.nodes]
+        self._torque_quantum_nm = np.array([units.permille_to_torque_nm(1, self.master.links[nid].rated_torque_nm) for nid in self.nodes])
         self._booted = True
 
     def _send_window(self, i: int) -> None:
@@ -331,12 +346,21 @@ class Supervisor:
         q = (self.q if q_guess is None else q_guess).copy()
         try:
             for _ in range(steps or self._gauss_newton_steps):
-                a, h = self.model.structure_and_phi(q)
+                a, h = self._structure_and_phi(q)
                 # normal equations: n x n, full rank whenever the lines span the joints
                 q += small_linalg.gauss_newton_increment(a[:, use], target - h[use])
         except (MechanismError, np.linalg.LinAlgError):
             return None  # out of the model's reach, or the lines lost a direction: no estimate
         return q
+
+    def _structure_and_phi(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's (A(q), h(q)), the last pose's kept: the frozen-encoder check and the
+        joint estimate's first step both start from the last estimate. Read only."""
+        key = q.tobytes()
+        if key != self._kinematics_key:
+            self._kinematics = self.model.structure_and_phi(q)
+            self._kinematics_key = key
+        return self._kinematics
 
     def _leave_one_out_phi(self, live: np.ndarray) -> np.ndarray:
         """For each live line, the motor angle (rad) that the *other* live lines predict
@@ -347,7 +371,7 @@ class Supervisor:
         lines = np.flatnonzero(live)
         target = self.phi - self._delta
         if self._pose_dependent:
-            a, h = self.model.structure_and_phi(self.q)
+            a, h = self._structure_and_phi(self.q)
             y = target[lines] - h[lines]
             fit = self._hat_and_leverage(a[:, lines].T)
         else:
@@ -381,9 +405,7 @@ class Supervisor:
         columns normalised: how far the remaining lines are from losing a direction."""
         if lines.sum() < self.n:
             return 0.0
-        a_h = a[:, lines] * self._row_scale[:, None]
-        a_h = a_h / np.sqrt(np.einsum("ij,ij->j", a_h, a_h))
-        return _sigma_ratio(a_h)
+        return float(small_linalg.scaled_sigma_ratio(a[:, lines], self._row_scale))
 
     # -- FDIR ------------------------------------------------------------------
     def _detect(self, fresh: np.ndarray, gap: bool = False) -> list[Detection]:
@@ -399,35 +421,20 @@ class Supervisor:
         # In a measurement gap (several drives silent, or late frames caught up) the
         # samples' timing is unknown: the comparison detectors hold their counts.
         live = self.healthy & fresh & (not gap)
-        # Torque stuck: the drive's own torque actual departs from the lagged command
-        # by more than a few TPDO counts plus a share of the last command step.
-        actual, applied = self.torque_actual.tolist(), self.lag.applied.tolist()
-        now, before = expected.tolist(), expected_before.tolist()
-        for i in np.flatnonzero(live).tolist():
-            err = min(abs(actual[i] - now[i]), abs(actual[i] - before[i]))
-            limit = fd.torque_stuck_quanta * self._torque_quantum_nm[i] + fd.torque_stuck_step_fraction * abs(applied[i] - before[i])
-            self.stuck_count[i] = self.stuck_count[i] + 1 if err > limit else 0
-            if self.stuck_count[i] >= fd.torque_stuck_cycles:
-                found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m"))
+        # Torque stuck: the drive's own torque actual departs from the lagged command.
         # Encoder frozen: counts still while the other lines say it moved.
         if self._started and live.sum() > self.n:
-            predicted_counts = (self._leave_one_out_phi(live) * self.counts_per_rad).tolist()
-            counts, prev = self.counts.tolist(), self.prev_counts.tolist()
+            predicted_counts = self._leave_one_out_phi(live) * self.counts_per_rad
+        else:
+            predicted_counts = self._no_prediction
+        if update_line_detectors(live, self.torque_actual, expected, expected_before, self.lag.applied, self._torque_quantum_nm,
+                                 predicted_counts, self.counts, self._line_state, self._detector_limits):
             for i in np.flatnonzero(live).tolist():
-                predicted = predicted_counts[i]
-                if math.isnan(predicted):
-                    continue  # the other lines do not span the joints
-                if counts[i] == prev[i]:
-                    if self.frozen_count[i] == 0:
-                        self.frozen_from[i] = predicted
-                    self.frozen_count[i] += 1
-                    self.frozen_motion[i] = max(self.frozen_motion[i], abs(predicted - self.frozen_from[i]))
-                elif self.frozen_count[i]:
-                    self.frozen_count[i] = 0
-                    self.frozen_motion[i] = 0.0
-                if self.frozen_count[i] >= fd.frozen_cycles and self.frozen_motion[i] > fd.frozen_counts:
-                    found.append(Detection(i, "encoder_frozen", cycle, f"still for {self.frozen_count[i]} cycles, expected {self.frozen_motion[i]:.0f} counts"))
-        np.copyto(self.prev_counts, self.counts, where=live)
+                if self.stuck_count[i] >= fd.torque_stuck_cycles:
+                    err = min(abs(self.torque_actual[i] - expected[i]), abs(self.torque_actual[i] - expected_before[i]))
+                    found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m"))
+                if self.frozen_count[i] >= fd.frozen_cycles and self.frozen_motion[i] > fd.frozen_counts and not math.isnan(predicted_counts[i]):
+                    found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, expected {self.frozen_motion[i]:.0f} counts"))
         return found
 
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
@@ -724,10 +731,7 @@ class Supervisor:
         excite and the encoders see is cut by (f_c / f)^2 before the derivative term.
         Run every cycle, so it is warm when a failure makes it the tracking input."""
         w = 2 * math.pi * self.config.non_redundant_filter_hz
-        dt = self.config.period_s
-        acc = w * w * ((self.q - q_ref) - self.deviation_filtered) - 2 * w * self.deviation_rate_filtered
-        self.deviation_rate_filtered = self.deviation_rate_filtered + acc * dt
-        self.deviation_filtered = self.deviation_filtered + self.deviation_rate_filtered * dt
+        low_pass_step(self.deviation_filtered, self.deviation_rate_filtered, self.q - q_ref, w, self.config.period_s)
         self.q_filtered = q_ref + self.deviation_filtered
         self.qd_filtered = qd_ref + self.deviation_rate_filtered
 

@@ -185,3 +185,14 @@ def test_hil_export_dbc_command(tmp_path, capsys):
 def test_cli_registers_export():
     import tools.cli as cli
     assert "tools.cmd_export" in cli.COMMAND_MODULES
+
+
+def test_statusword_table_decodes_as_the_masks_do():
+    # decode_statusword looks the state up by bits 0..6; every statusword must decode
+    # as the CiA 402 masks say (first matching state, else UNKNOWN).
+    from protocol import cia402
+
+    for sw in range(0x10000):
+        want = next((state for state, (mask, value) in cia402.STATUSWORD_MASKS.items() if sw & mask == value),
+                    cia402.State402.UNKNOWN)
+        assert cia402.decode_statusword(sw) is want, hex(sw)

@@ -13,15 +13,15 @@ def test_compiled_equals_numpy(n, k):
         r = rng.normal(size=k)
         j = np.ascontiguousarray(a.T)
         lo, hi = small_linalg.gram_eigenvalue_range(a)
-        plo, phi = small_linalg.PLAIN["gram_eigenvalue_range"](a)
+        plo, phi = small_linalg.gram_eigenvalue_range.py_func(a)
         assert lo == pytest.approx(plo, rel=1e-9, abs=1e-12) and hi == pytest.approx(phi, rel=1e-12)
         sv = np.linalg.svd(a, compute_uv=False)
         assert np.sqrt(hi) == pytest.approx(sv[0], rel=1e-12)
         np.testing.assert_allclose(small_linalg.gauss_newton_increment(a, r),
-                                   small_linalg.PLAIN["gauss_newton_increment"](a, r), rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(small_linalg.hat_matrix(j), small_linalg.PLAIN["hat_matrix"](j), rtol=1e-10, atol=1e-12)
+                                   small_linalg.gauss_newton_increment.py_func(a, r), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(small_linalg.hat_matrix(j), small_linalg.hat_matrix.py_func(j), rtol=1e-10, atol=1e-12)
     # the compiled versions are in use (numba is a dependency of the project)
-    assert small_linalg.hat_matrix is not small_linalg.PLAIN["hat_matrix"]
+    assert small_linalg.hat_matrix is not small_linalg.hat_matrix.py_func
 
 
 def test_singular_systems_raise_like_numpy():
@@ -30,3 +30,16 @@ def test_singular_systems_raise_like_numpy():
         small_linalg.gauss_newton_increment(a, np.ones(3))
     with pytest.raises(np.linalg.LinAlgError):
         small_linalg.hat_matrix(np.ascontiguousarray(a.T))
+
+
+def test_scaled_sigma_ratio_is_the_conditioning_of_the_scaled_normalised_columns():
+    rng = np.random.default_rng(3)
+    for k in (3, 4, 6):
+        a = rng.normal(size=(3, k))
+        row_scale = np.array([1.0, 1.0, 1 / 0.07])
+        b = a * row_scale[:, None]
+        b = b / np.linalg.norm(b, axis=0)
+        sv = np.linalg.svd(b, compute_uv=False)
+        assert small_linalg.scaled_sigma_ratio(a, row_scale) == pytest.approx(sv[-1] / sv[0], rel=1e-9)
+        assert small_linalg.scaled_sigma_ratio.py_func(a, row_scale) == pytest.approx(sv[-1] / sv[0], rel=1e-9)
+    assert small_linalg.scaled_sigma_ratio(np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]]), np.ones(2)) == pytest.approx(0.0, abs=1e-7)
