@@ -37,6 +37,11 @@ def test_report_names_date_machine_and_every_section(report):
     idle = rt["supervisor_step_idle_gap"]
     assert idle["back_to_back"]["p50_us"] > 0 and idle["after_idle_gap"]["p50_us"] > 0 and idle["p50_ratio"] > 0
     assert 0.0 <= rt["miss_fraction"] <= 1.0 and isinstance(rt["target_p99_met"], bool)
+    assert rt["topology"] == "hub" and rt["processes"] == 3 and rt["spin"] is False
+    hosted = rt["rig_hosted_spinning"]  # the same loop with the rig hosting the bus, both sides spinning
+    assert hosted["topology"] == "rig-hosted" and hosted["processes"] == 2 and hosted["spin"] is True
+    assert hosted["achieved_rate_hz"] > 0 and 0 < hosted["compute_io_time_us"]["p50_us"] <= hosted["cycle_time_us"]["p50_us"]
+    assert 0.0 <= hosted["miss_fraction"] <= 1.0 and isinstance(hosted["target_misses_met"], bool)
     camp = report["sections"]["campaign_throughput"]
     assert camp["runs"] == 4 and camp["runs_per_s_1_worker"] > 0 and camp["runs_per_s_2_workers"] > 0
     assert report["checks"] and all(report["checks"].values()), [k for k, ok in report["checks"].items() if not ok]

@@ -429,27 +429,40 @@ def step_time_with_idle_gap(cycles: int, gap_s: float = 0.0005) -> dict:
     return out
 
 
-def bench_realtime(quick: bool) -> dict:
-    """Item 3: the real-time closed loop across processes (tools.crossprocess), and the
-    supervisor step with and without an idle gap before it (in process)."""
-    from .crossprocess import realtime_crossprocess
-
-    idle = step_time_with_idle_gap(300 if quick else 3000)
-    r = realtime_crossprocess(REALTIME_SECONDS[quick])
-    # The issue's "p99 cycle time <= 300 us of compute + I/O": the supervisor's own work in
-    # a cycle (SYNC out, step, RPDOs out), not the drives' answer time it waits through;
-    # the full SYNC -> RPDO cycle is reported beside it (cycle_time_us) and bounded by the
-    # deadline-miss count.
+def _realtime_targets(r: dict) -> dict:
+    """The issue's targets on one real-time run. "p99 cycle time <= 300 us of compute + I/O":
+    the supervisor's own work in a cycle (SYNC out, step, RPDOs out), not the drives' answer
+    time it waits through; the full SYNC -> RPDO cycle is reported beside it (cycle_time_us)
+    and bounded by the deadline-miss count."""
     busy = r["compute_io_time_us"]
     miss_fraction = r["deadline_miss_fraction"]
     return {
-        **r,
         "target_p99_cycle_us": 300.0,
         "target_p99_met": busy["p99_us"] is not None and busy["p99_us"] <= 300.0,
         "target_miss_fraction": 0.005,
         "miss_fraction": round(miss_fraction, 5),
         "target_misses_met": miss_fraction < 0.005,
+    }
+
+
+def bench_realtime(quick: bool) -> dict:
+    """Item 3: the real-time closed loop across processes (tools.crossprocess) as the issue
+    names it -- hub, rig and supervisor, three processes that sleep between cycles -- and as
+    a bench without SocketCAN runs it best: the rig hosting the bus (two processes, one hop
+    fewer each way), both busy-polling (``--spin``; each takes a core). Plus the supervisor
+    step with and without an idle gap before it (in process)."""
+    from .crossprocess import realtime_crossprocess
+
+    idle = step_time_with_idle_gap(300 if quick else 3000)
+    r = realtime_crossprocess(REALTIME_SECONDS[quick])
+    hosted = realtime_crossprocess(REALTIME_SECONDS[quick], topology="rig-hosted", spin=True)
+    keys = ("topology", "processes", "spin", "achieved_rate_hz", "cycle_time_us", "compute_time_us", "compute_io_time_us",
+            "tpdo_wait_us", "overruns", "skipped_slots", "deadline_misses", "late_tpdo_cycles", "rig_work_per_sync_us", "modes")
+    return {
+        **r,
+        **_realtime_targets(r),
         "supervisor_step_idle_gap": idle,
+        "rig_hosted_spinning": {**{k: hosted[k] for k in keys}, **_realtime_targets(hosted)},
     }
 
 
@@ -573,6 +586,11 @@ def summary_text(report: dict) -> str:
                  f"{rt['cycle_time_us']['p99_us']} / {rt['cycle_time_us']['max_us']} us, compute + I/O p50 / p99 "
                  f"{rt['compute_io_time_us']['p50_us']} / {rt['compute_io_time_us']['p99_us']} us, misses {100 * rt['miss_fraction']:.2f} % "
                  f"(targets p99 <= 300 us: {'met' if rt['target_p99_met'] else 'NOT met'}, < 0.5 %: {'met' if rt['target_misses_met'] else 'NOT met'})")
+    h = rt["rig_hosted_spinning"]
+    lines.append(f"  rig hosting the bus, 2 processes spinning: {h['achieved_rate_hz']} Hz, cycle p50 / p99 {h['cycle_time_us']['p50_us']} / "
+                 f"{h['cycle_time_us']['p99_us']} us, compute + I/O p50 / p99 {h['compute_io_time_us']['p50_us']} / {h['compute_io_time_us']['p99_us']} us, "
+                 f"misses {100 * h['miss_fraction']:.2f} % (p99 <= 300 us: {'met' if h['target_p99_met'] else 'NOT met'}, "
+                 f"< 0.5 %: {'met' if h['target_misses_met'] else 'NOT met'})")
     idle = rt["supervisor_step_idle_gap"]
     lines.append(f"  supervisor step in process, p50 / p99: back to back {idle['back_to_back']['p50_us']} / {idle['back_to_back']['p99_us']} us, "
                  f"after {idle['gap_s'] * 1e3:g} ms asleep {idle['after_idle_gap']['p50_us']} / {idle['after_idle_gap']['p99_us']} us ({idle['p50_ratio']}x)")
