@@ -40,22 +40,30 @@ class Sine:
     phase_rad: tuple[float, ...] | None = None
     ramp_s: float = 0.5
 
+    def __post_init__(self) -> None:
+        sizes = {len(self.offset_rad), len(self.amplitude_rad), len(self.frequency_hz)} | (
+            set() if self.phase_rad is None else {len(self.phase_rad)})
+        if len(sizes) != 1:
+            raise ValueError(f"Sine: offset_rad, amplitude_rad, frequency_hz (and phase_rad) need one value per joint, got lengths {sorted(sizes)}")
+
     @cached_property
-    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """offset, amplitude, angular frequency (rad/s), phase: built once, not per cycle."""
-        off = np.array(self.offset_rad, float)
-        ph = np.zeros_like(off) if self.phase_rad is None else np.array(self.phase_rad, float)
-        return off, np.array(self.amplitude_rad, float), 2 * math.pi * np.array(self.frequency_hz, float), ph
+    def _joints(self) -> tuple[tuple[float, float, float, float], ...]:
+        """(offset, amplitude, angular frequency rad/s, phase) per joint, built once."""
+        phase = self.phase_rad or (0.0,) * len(self.offset_rad)
+        return tuple((float(o), float(a), 2 * math.pi * float(f), float(p))
+                     for o, a, f, p in zip(self.offset_rad, self.amplitude_rad, self.frequency_hz, phase))
 
     def sample(self, t_s: float):
-        off, amp, w, ph = self._arrays
-        # Smooth amplitude envelope e(t) (quintic step), and its derivatives.
+        # Smooth amplitude envelope e(t) (quintic step), and its derivatives. Per joint on
+        # floats: a cycle's sample costs a few µs instead of twenty small numpy operations.
         e, de, dde = _quintic_step(t_s, 0.0, self.ramp_s)
-        s, c = np.sin(w * t_s + ph), np.cos(w * t_s + ph)
-        q = off + amp * e * s
-        qd = amp * (de * s + e * w * c)
-        qdd = amp * (dde * s + 2 * de * w * c - e * w * w * s)
-        return q, qd, qdd
+        q, qd, qdd = [], [], []
+        for off, amp, w, ph in self._joints:
+            s, c = math.sin(w * t_s + ph), math.cos(w * t_s + ph)
+            q.append(off + amp * e * s)
+            qd.append(amp * (de * s + e * w * c))
+            qdd.append(amp * (dde * s + 2 * de * w * c - e * w * w * s))
+        return np.array(q), np.array(qd), np.array(qdd)
 
 
 def _quintic_step(t: float, t0: float, duration: float) -> tuple[float, float, float]:
