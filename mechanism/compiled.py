@@ -28,6 +28,7 @@ N_TRANS_PARAMS = 20
 # Return status (callers raise the reference's MechanismError).
 OK = 0
 OUT_OF_REACH = 1  # a 3-RRR pose with |cos q2| > 1, or a 3-RPR leg outside its stroke
+SINGULAR = 2  # gauss_newton_kernel: the lines used do not span the joints
 
 
 @njit(cache=True)
@@ -157,3 +158,88 @@ def pack(tr, n: int):
     kind = TRANS_RRR if tr.kind == "RRR" else TRANS_RPR
     a_shape = np.zeros((n, tr.k))  # only its shape is used: A(q) is computed in the kernel
     return kind, a_shape, p, np.array(tr._ratio6, dtype=np.float64), np.array(tr.actuated, dtype=np.int64)
+
+
+@njit(cache=True)
+def motor_rates_kernel(trans_kind, a_const, tp, ratio6, actuated, q, qd, qdd, step, phid, phidd):
+    """Motor speeds and accelerations of a joint motion (q, qd, qdd) into phid, phidd (k):
+    phid = A^T qd, phidd = A^T qdd + (dA/dt)^T qd, dA/dt by a central difference of A(q)
+    along qd -- the formula of Mechanism.motor_rates_reference. Returns OK or OUT_OF_REACH."""
+    n, k = a_const.shape
+    a, a_p, a_m = np.empty((n, k)), np.empty((n, k)), np.empty((n, k))
+    h, theta, jac = np.empty(k), np.empty(6), np.empty((6, 3))
+    qq = np.empty(n)
+    if transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, q, a, h, theta, jac) != OK:
+        return OUT_OF_REACH
+    for i in range(n):
+        qq[i] = q[i] + step * qd[i]
+    if transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, qq, a_p, h, theta, jac) != OK:
+        return OUT_OF_REACH
+    for i in range(n):
+        qq[i] = q[i] - step * qd[i]
+    if transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, qq, a_m, h, theta, jac) != OK:
+        return OUT_OF_REACH
+    for c in range(k):
+        v, acc, da = 0.0, 0.0, 0.0
+        for i in range(n):
+            v += a[i, c] * qd[i]
+            acc += a[i, c] * qdd[i]
+            da += (a_p[i, c] - a_m[i, c]) * qd[i]
+        phid[c] = v
+        phidd[c] = acc + da / (2.0 * step)
+    return OK
+
+
+@njit(cache=True)
+def gauss_newton_kernel(trans_kind, a_const, tp, ratio6, actuated, q, target, use, steps, out):
+    """``steps`` Gauss-Newton steps from q toward h_use(q) = target_use (least squares over
+    the lines with ``use``), on the normal equations (A_use A_use^T) dq = A_use r, into out
+    (n) -- Mechanism.pose_from_motor_angles_reference's iteration. Returns OK, OUT_OF_REACH,
+    or SINGULAR (the lines used do not span the joints)."""
+    n, k = a_const.shape
+    a, h = np.empty((n, k)), np.empty(k)
+    theta, jac = np.empty(6), np.empty((6, 3))
+    m, rhs = np.empty((n, n)), np.empty(n)
+    for i in range(n):
+        out[i] = q[i]
+    for _ in range(steps):
+        if transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, out, a, h, theta, jac) != OK:
+            return OUT_OF_REACH
+        for i in range(n):
+            rhs[i] = 0.0
+            for j in range(n):
+                m[i, j] = 0.0
+            for c in range(k):
+                if use[c]:
+                    rhs[i] += a[i, c] * (target[c] - h[c])
+                    for j in range(n):
+                        m[i, j] += a[i, c] * a[j, c]
+        # Cholesky of the symmetric normal matrix; a pivot <= rank_cut: the lines lost a direction.
+        scale = 0.0
+        for i in range(n):
+            scale = max(scale, m[i, i])
+        for j in range(n):
+            d = m[j, j]
+            for p in range(j):
+                d -= m[j, p] * m[j, p]
+            if not d > 1e-14 * scale:
+                return SINGULAR
+            m[j, j] = math.sqrt(d)
+            for i in range(j + 1, n):
+                v = m[i, j]
+                for p in range(j):
+                    v -= m[i, p] * m[j, p]
+                m[i, j] = v / m[j, j]
+        for i in range(n):  # forward: L y = rhs
+            v = rhs[i]
+            for p in range(i):
+                v -= m[i, p] * rhs[p]
+            rhs[i] = v / m[i, i]
+        for i in range(n - 1, -1, -1):  # back: L^T dq = y
+            v = rhs[i]
+            for p in range(i + 1, n):
+                v -= m[p, i] * rhs[p]
+            rhs[i] = v / m[i, i]
+        for i in range(n):
+            out[i] += rhs[i]
+    return OK

@@ -348,6 +348,48 @@ class Mechanism:
             c[j] -= 0.5 * qd @ d_mr @ qd
         return c
 
+    def motor_rates(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+        """(phid, phidd): motor speeds and accelerations of the joint motion (q, qd, qdd),
+        phid = A^T qd and phidd = A^T qdd + (dA/dt)^T qd (the second term by a central
+        difference along qd; zero for a linear transmission). One compiled call for a
+        parallel machine; ``motor_rates_reference`` is the numpy version."""
+        if isinstance(self.transmission, LinearTransmission):
+            a = self.transmission.structure_matrix()
+            return a.T @ np.asarray(qd, float), a.T @ np.asarray(qdd, float)
+        compiled = getattr(self.transmission, "motor_rates", None)
+        if compiled is not None:
+            return compiled(q, qd, qdd, step)
+        return self.motor_rates_reference(q, qd, qdd, step)
+
+    def motor_rates_reference(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`motor_rates` in numpy (the reference)."""
+        q, qd, qdd = (np.asarray(v, dtype=float) for v in (q, qd, qdd))
+        a = self.structure_matrix(q)
+        a_p, a_m = self.structure_matrix(q + step * qd), self.structure_matrix(q - step * qd)
+        return a.T @ qd, a.T @ qdd + ((a_p - a_m).T @ qd) / (2.0 * step)
+
+    def pose_from_motor_angles(self, target: np.ndarray, use: np.ndarray, q_guess: np.ndarray, steps: int) -> np.ndarray:
+        """The joint pose whose motor angles h(q) of the lines with ``use`` fit ``target``
+        (rad, per line) in least squares: ``steps`` Gauss-Newton steps from ``q_guess`` on the
+        normal equations (one step is exact for a linear transmission). Raises MechanismError
+        out of the model's reach, numpy.linalg.LinAlgError when the lines do not span the
+        joints. One compiled call for a parallel machine; the numpy version is
+        ``pose_from_motor_angles_reference``."""
+        compiled = getattr(self.transmission, "pose_from_motor_angles", None)
+        if compiled is not None:
+            return compiled(target, use, q_guess, steps)
+        return self.pose_from_motor_angles_reference(target, use, q_guess, steps)
+
+    def pose_from_motor_angles_reference(self, target: np.ndarray, use: np.ndarray, q_guess: np.ndarray, steps: int) -> np.ndarray:
+        """:meth:`pose_from_motor_angles` in numpy (the reference)."""
+        q = np.array(q_guess, dtype=float)
+        target = np.asarray(target, dtype=float)[use]
+        for _ in range(steps):
+            a, h = self.structure_and_phi(q)
+            a = a[:, use]
+            q += np.linalg.solve(a @ a.T, a @ (target - h[use]))
+        return q
+
     @cached_property
     def rotor_inertias_kgm2(self) -> np.ndarray:
         """J_m per line (kg m^2), built once: the reflected inertia needs it every cycle."""

@@ -159,6 +159,28 @@ class ParallelTransmission:
             self._out_of_reach(q)
         return out
 
+    def motor_rates(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+        """Mechanism.motor_rates in one compiled call."""
+        compiled, args = self._compiled()
+        q = np.array(q, dtype=np.float64)
+        phid, phidd = np.empty(self.k), np.empty(self.k)
+        if compiled.motor_rates_kernel(*args, q, np.array(qd, dtype=np.float64), np.array(qdd, dtype=np.float64), float(step), phid, phidd) != compiled.OK:
+            self._out_of_reach(q)
+        return phid, phidd
+
+    def pose_from_motor_angles(self, target: np.ndarray, use: np.ndarray, q_guess: np.ndarray, steps: int) -> np.ndarray:
+        """Mechanism.pose_from_motor_angles in one compiled call."""
+        compiled, args = self._compiled()
+        q0 = np.array(q_guess, dtype=np.float64)
+        out = np.empty(self.n)
+        status = compiled.gauss_newton_kernel(*args, q0, np.ascontiguousarray(target, dtype=np.float64),
+                                              np.ascontiguousarray(use, dtype=np.bool_), int(steps), out)
+        if status == compiled.OUT_OF_REACH:
+            self._out_of_reach(out)
+        if status == compiled.SINGULAR:
+            raise np.linalg.LinAlgError("the lines used do not span the joints")
+        return out
+
     def _compiled(self):
         """(mechanism.compiled, the kernel's packed arguments for this transmission), built once."""
         packed = self.__dict__.get("_kernel_args")

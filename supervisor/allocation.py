@@ -896,18 +896,18 @@ class TorqueAllocator:
         healthy unidirectional drives and their preload points move, nothing else does
         (what ``_merge_bounds`` gives, without merging the whole box again). Compiled
         path only (the box layout is allocation_kernel's)."""
-        p = np.minimum(np.maximum(_vector(preload_nm, self.k, "preload_nm"), self.preload), self.max_torque)
-        box = base.box_a.copy()
-        healthy = box[_ak.BOX_HEALTHY] > 0.0
-        s = base.sense_a
-        box[_ak.BOX_LO] = np.where(healthy & (s > 0), p, box[_ak.BOX_LO])
-        box[_ak.BOX_HI] = np.where(healthy & (s < 0), -p, box[_ak.BOX_HI])
-        box[_ak.BOX_C] = np.where(healthy, s * p + 0.0, 0.0)  # + 0.0: no -0.0, as _static_box
+        p = np.asarray(preload_nm, dtype=np.float64)
+        if p.shape != (self.k,):
+            p = _vector(preload_nm, self.k, "preload_nm")  # a scalar for every drive, or a clear error
+        box = np.empty_like(base.box_a)
+        closed = _ak.raise_preload(base.box_a, base.sense_a, p, self.preload, self.max_torque, box)
+        if closed < 0:
+            raise ValueError(f"preload_nm: values must be finite, got {p}")
         cyc = _Cycle()
         for name in ("sense", "healthy", "relaxed", "pin_side", "rate_lo", "rate_hi", "cols", "entries"):
             setattr(cyc, name, getattr(base, name))
         cyc.box_a, cyc.lo_a, cyc.hi_a = box, box[_ak.BOX_LO], box[_ak.BOX_HI]
-        cyc.any_fixed = bool(np.any(healthy & (cyc.lo_a == cyc.hi_a)))
+        cyc.any_fixed = bool(closed)
         if cyc.any_fixed:  # _binding reads the lists
             cyc.lo, cyc.hi, cyc.c = box[_ak.BOX_LO].tolist(), box[_ak.BOX_HI].tolist(), box[_ak.BOX_C].tolist()
         return cyc

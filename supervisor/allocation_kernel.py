@@ -798,3 +798,31 @@ def solve(A, tau, box, params, iw, out, auto):
         if state[i] != 0:
             n_bound += 1
     return code, iters, feasible, bad, n_bound, ratio, norm, viol
+
+
+@njit(cache=True)
+def raise_preload(box, sense, preload, base_preload, max_torque, out):
+    """``out`` (the box layout) = ``box`` with the preload margin of every healthy
+    unidirectional drive raised to ``preload`` (clamped to [base_preload, max_torque]):
+    its sign bound and its preload point (the target c) move, nothing else does -- what
+    TorqueAllocator._merge_bounds gives for that preload. Returns -1 when ``preload`` is
+    not finite, else 1 when a healthy drive's box closed (lo == hi), else 0."""
+    k = box.shape[1]
+    for i in range(k):
+        if not math.isfinite(preload[i]):
+            return -1
+    closed = 0
+    for i in range(k):
+        for r in range(4):
+            out[r, i] = box[r, i]
+        if box[BOX_HEALTHY, i] > 0.0:
+            p = min(max(preload[i], base_preload[i]), max_torque[i])
+            s = sense[i]
+            if s > 0:
+                out[BOX_LO, i] = p
+            elif s < 0:
+                out[BOX_HI, i] = -p
+            out[BOX_C, i] = s * p + 0.0  # + 0.0: no -0.0, as _static_box
+            if out[BOX_LO, i] == out[BOX_HI, i]:
+                closed = 1
+    return closed

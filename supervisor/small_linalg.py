@@ -2,7 +2,7 @@
 
 At these sizes numpy's ``linalg`` costs ~8 µs a call, nearly all of it the Python wrapper
 around LAPACK; the same LAPACK routines called from numba cost ~1-2 µs, and a
-pose-dependent machine (3-RRR) makes five such calls a cycle (see supervisor.jit).
+pose-dependent machine (3-RRR) makes three such calls a cycle (see supervisor.jit).
 Results agree with numpy to rounding (the tests compare them); a singular system raises
 ``numpy.linalg.LinAlgError`` either way.
 """
@@ -18,12 +18,6 @@ def gram_eigenvalue_range(a):
     """(smallest, largest) eigenvalue of A A^T: sigma_min^2 and sigma_max^2 of a wide A."""
     lam = np.linalg.eigvalsh(a @ a.T)
     return lam[0], lam[-1]
-
-
-@compiled_lazily
-def gauss_newton_increment(a, residual):
-    """dq from the normal equations (A A^T) dq = A r, A = (d phi / d q)^T of the lines used."""
-    return np.linalg.solve(a @ a.T, a @ residual)
 
 
 @compiled_lazily

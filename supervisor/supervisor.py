@@ -178,7 +178,6 @@ class Supervisor:
         self._gauss_newton_steps = 1 if isinstance(model.transmission, LinearTransmission) else 2
         self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
         self._pinv: dict[bytes, np.ndarray] = {}  # constant A: pseudo-inverse per line set
-        self._kinematics_key, self._kinematics = b"", None  # _structure_and_phi's last pose
         self._torque_quantum_nm = np.zeros(self.k)  # one TPDO count of 0x6077 per line, known after boot
         self._hat: dict[bytes, tuple | None] = {}  # constant A: _hat_and_leverage per line set
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
@@ -309,15 +308,12 @@ class Supervisor:
         model's motor friction."""
         return np.where(self.healthy, self.torque_actual - self._motor_friction_nm(a.T @ self.qd), 0.0)
 
-    def _rotor_share_nm(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, a: np.ndarray | None = None, step: float = 1e-6) -> np.ndarray:
+    def _rotor_share_nm(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """Torque each motor spends on its own rotor (inertia + friction) in the motion
         (q, qd, qdd): xi = mesh torque + this. With a pose-dependent A the rotors
         accelerate hard where a leg nears its stretched or folded pose (phi'' = A^T q'' + (dA/dt)^T q'),
         and a sign kept on xi alone would let the mesh torque reverse there."""
-        a = self.model.structure_matrix(q) if a is None else a  # A(q), when the caller has it
-        a_p, a_m = self.model.structure_matrix(q + step * qd), self.model.structure_matrix(q - step * qd)
-        phid = a.T @ qd
-        phidd = a.T @ qdd + ((a_p - a_m).T @ qd) / (2.0 * step)
+        phid, phidd = self.model.motor_rates(q, qd, qdd)
         return self.model.rotor_inertias_kgm2 * phidd + self._motor_friction_nm(phid)
 
     def _deflection_estimate(self) -> np.ndarray:
@@ -335,32 +331,19 @@ class Supervisor:
         of h_use(q) = phi - delta (Gauss-Newton; one step is exact for a linear h)."""
         if use.sum() < self.n:
             return None
-        target = (self.phi - self._delta)[use]
+        target = self.phi - self._delta
         if not self._pose_dependent:
             # Constant A: the least-squares solve is one cached pseudo-inverse per line set.
             key = use.tobytes()
             pinv = self._pinv.get(key)
             if pinv is None:
                 pinv = self._pinv[key] = np.linalg.pinv(self.model.structure_matrix()[:, use].T)
-            return pinv @ target
-        q = (self.q if q_guess is None else q_guess).copy()
+            return pinv @ target[use]
         try:
-            for _ in range(steps or self._gauss_newton_steps):
-                a, h = self._structure_and_phi(q)
-                # normal equations: n x n, full rank whenever the lines span the joints
-                q += small_linalg.gauss_newton_increment(a[:, use], target - h[use])
+            return self.model.pose_from_motor_angles(target, use, self.q if q_guess is None else q_guess,
+                                                     steps or self._gauss_newton_steps)
         except (MechanismError, np.linalg.LinAlgError):
             return None  # out of the model's reach, or the lines lost a direction: no estimate
-        return q
-
-    def _structure_and_phi(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The model's (A(q), h(q)), the last pose's kept: the frozen-encoder check and the
-        joint estimate's first step both start from the last estimate. Read only."""
-        key = q.tobytes()
-        if key != self._kinematics_key:
-            self._kinematics = self.model.structure_and_phi(q)
-            self._kinematics_key = key
-        return self._kinematics
 
     def _leave_one_out_phi(self, live: np.ndarray) -> np.ndarray:
         """For each live line, the motor angle (rad) that the *other* live lines predict
@@ -371,7 +354,7 @@ class Supervisor:
         lines = np.flatnonzero(live)
         target = self.phi - self._delta
         if self._pose_dependent:
-            a, h = self._structure_and_phi(self.q)
+            a, h = self.model.structure_and_phi(self.q)
             y = target[lines] - h[lines]
             fit = self._hat_and_leverage(a[:, lines].T)
         else:
@@ -705,7 +688,7 @@ class Supervisor:
                     self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=m, bias=bias) + planned
                     if self._pose_dependent:
                         # Keep the mesh torque xi - rotor share on the preload side, not only xi.
-                        rotor = self._rotor_share_nm(q_act, qd_ref, self.tracker.accel, a)
+                        rotor = self._rotor_share_nm(q_act, qd_ref, self.tracker.accel)
                         preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
                 xi = self._allocate(self.tau, a, preload)
         self._verify(xi)

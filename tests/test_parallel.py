@@ -148,6 +148,42 @@ def test_compiled_rotor_coriolis_equals_the_numpy_reference(name):
         np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref)))
 
 
+@pytest.mark.parametrize("name", ["rrr3", "rpr3"])
+def test_compiled_motor_rates_equal_the_numpy_reference(name):
+    mech = mechanism.load(name)
+    rng = np.random.default_rng(6)
+    for q in PATHS["circle"].poses[::25]:
+        qd, qdd = rng.normal(scale=[0.3, 0.3, 1.0]), rng.normal(scale=[3.0, 3.0, 10.0])
+        phid, phidd = mech.motor_rates(q, qd, qdd)
+        ref_d, ref_dd = mech.motor_rates_reference(q, qd, qdd)
+        np.testing.assert_allclose(phid, mech.structure_matrix(q).T @ qd, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(phid, ref_d, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(phidd, ref_dd, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref_dd)))
+        assert np.max(np.abs(phidd - mech.structure_matrix(q).T @ qdd)) > 1e-6  # the (dA/dt)^T qd term is there
+    with pytest.raises(MechanismError):
+        mech.motor_rates(np.array([5.0, 5.0, 0.0]), np.zeros(3), np.zeros(3))
+
+
+@pytest.mark.parametrize("name", ["rrr3", "rpr3"])
+def test_compiled_pose_from_motor_angles_equals_the_numpy_reference(name):
+    mech = mechanism.load(name)
+    rng = np.random.default_rng(7)
+    k = mech.k
+    for q in PATHS["circle"].poses[::25]:
+        target = mech.phi(q) + rng.normal(scale=2e-4, size=k)  # encoder angles with a little noise
+        guess = q + rng.normal(scale=[1e-3, 1e-3, 3e-3])
+        for use in (np.ones(k, bool), np.arange(k) != 2, np.arange(k) < 3):
+            for steps in (1, 2):
+                fast = mech.pose_from_motor_angles(target, use, guess, steps)
+                ref = mech.pose_from_motor_angles_reference(target, use, guess, steps)
+                np.testing.assert_allclose(fast, ref, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(mech.pose_from_motor_angles(mech.phi(q), np.ones(k, bool), guess, 3), q, atol=1e-10)
+    with pytest.raises(np.linalg.LinAlgError):
+        mech.pose_from_motor_angles(mech.phi(q), np.arange(k) < 2, q, 1)  # two lines for three joints
+    with pytest.raises(MechanismError):
+        mech.pose_from_motor_angles(mech.phi(q), np.ones(k, bool), np.array([5.0, 5.0, 0.0]), 1)
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_structure_matrix_is_the_scaled_ars_matrix(kind):
     """Mao eq. (2-4): column j of A is G_j S'_j / (S'_j . S_j) -- screw theory and the

@@ -10,15 +10,12 @@ def test_compiled_equals_numpy(n, k):
     rng = np.random.default_rng(n * 10 + k)
     for _ in range(20):
         a = rng.normal(size=(n, k))
-        r = rng.normal(size=k)
         j = np.ascontiguousarray(a.T)
         lo, hi = small_linalg.gram_eigenvalue_range(a)
         plo, phi = small_linalg.gram_eigenvalue_range.py_func(a)
         assert lo == pytest.approx(plo, rel=1e-9, abs=1e-12) and hi == pytest.approx(phi, rel=1e-12)
         sv = np.linalg.svd(a, compute_uv=False)
         assert np.sqrt(hi) == pytest.approx(sv[0], rel=1e-12)
-        np.testing.assert_allclose(small_linalg.gauss_newton_increment(a, r),
-                                   small_linalg.gauss_newton_increment.py_func(a, r), rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(small_linalg.hat_matrix(j), small_linalg.hat_matrix.py_func(j), rtol=1e-10, atol=1e-12)
     # the compiled versions are in use (numba is a dependency of the project)
     assert small_linalg.hat_matrix is not small_linalg.hat_matrix.py_func
@@ -26,8 +23,6 @@ def test_compiled_equals_numpy(n, k):
 
 def test_singular_systems_raise_like_numpy():
     a = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])  # rank 1
-    with pytest.raises(np.linalg.LinAlgError):
-        small_linalg.gauss_newton_increment(a, np.ones(3))
     with pytest.raises(np.linalg.LinAlgError):
         small_linalg.hat_matrix(np.ascontiguousarray(a.T))
 

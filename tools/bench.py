@@ -180,14 +180,17 @@ def bench_plant(quick: bool) -> dict:
 
 
 # ---------------------------------------------------------------------------- 2 lockstep
-LOCKSTEP_REPEATS = 3  # runs per scenario; the table takes the fastest (the least disturbed)
+LOCKSTEP_REPEATS = 5  # runs per scenario; the table takes the fastest (the least disturbed)
 
 
 def _lockstep(sc, repeats: int = LOCKSTEP_REPEATS) -> dict:
     """The scenario ``repeats`` times: the fastest run's numbers (as timeit reports the
     minimum: on this shared VM one run can be 2x slower than the next for no reason of
     its own) and every run's real-time factor."""
-    runs = [_lockstep_once(sc) for _ in range(repeats)]
+    return _fastest([_lockstep_once(sc) for _ in range(repeats)])
+
+
+def _fastest(runs: list[dict]) -> dict:
     best = max(runs, key=lambda r: r["real_time_factor"] or 0.0)
     return {**best, "real_time_factor_all_runs": [r["real_time_factor"] for r in runs]}
 
@@ -270,12 +273,19 @@ def lockstep_breakdown(sc) -> dict:
 def bench_lockstep(quick: bool) -> dict:
     shipped = {p.stem for p in shipped_scenarios()}
     out = {}
+    scenarios = {name: _scenario(name, 0.5 if quick else None) for name in LOCKSTEP_SCENARIOS if name in shipped}
+    # Round robin (demo, arm2, rrr3, demo, ...): the machine's slow phases last seconds,
+    # so the repetitions of one scenario should not all fall into the same one.
+    runs = {name: [] for name in scenarios}
+    for _ in range(LOCKSTEP_REPEATS):
+        for name, sc in scenarios.items():
+            runs[name].append(_lockstep_once(sc))
     for name in LOCKSTEP_SCENARIOS:
         if name not in shipped:
             out[name] = {"not_measured": f"scenario {name!r} is not shipped yet"}
             continue
-        sc = _scenario(name, 0.5 if quick else None)
-        out[name] = {"kernel": _lockstep(sc)}
+        sc = scenarios[name]
+        out[name] = {"kernel": _fastest(runs[name])}
         if name == DEMO_SCENARIO:
             out[name]["breakdown_per_cycle"] = lockstep_breakdown(sc)
             if not quick:
