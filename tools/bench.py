@@ -488,9 +488,10 @@ def bench_campaign(quick: bool) -> dict:
     # Full: each run twice; with 8 runs on 2 workers the last run's tail (one worker
     # idle) weighs half what it does with 4.
     variants = variants * (1 if quick else 2)
-    # 1 and 2 workers alternately, twice; each at its best (the least disturbed pass).
+    # 1 and 2 workers alternately, three times; each at its best (the least disturbed pass:
+    # this VM has slow phases of several seconds, about one pass long).
     passes = {1: [], 2: []}
-    for _ in range(1 if quick else 2):
+    for _ in range(1 if quick else 3):
         for workers in (1, 2):
             passes[workers].append(campaign_throughput(variants, workers))
     one, two = max(passes[1]), max(passes[2])
