@@ -2,7 +2,7 @@
 
 At these sizes numpy's ``linalg`` costs ~8 µs a call, nearly all of it the Python wrapper
 around LAPACK; the same LAPACK routines called from numba cost ~1-2 µs, and a
-pose-dependent machine (3-RRR) makes three such calls a cycle (see supervisor.jit).
+pose-dependent machine (3-RRR) makes several such calls a cycle (see supervisor.jit).
 Results agree with numpy to rounding (the tests compare them); a singular system raises
 ``numpy.linalg.LinAlgError`` either way.
 """
@@ -21,9 +21,18 @@ def gram_eigenvalue_range(a):
 
 
 @compiled_lazily
-def hat_matrix(j):
-    """Least-squares hat matrix J (J^T J)^-1 J^T of a tall Jacobian J."""
-    return j @ np.linalg.solve(j.T @ j, j.T)
+def press_residuals(j, y):
+    """Leave-one-out (PRESS) residuals of the least-squares fit of y by a tall Jacobian J:
+    e_i / (1 - h_ii), with e = y - H y and H = J (J^T J)^-1 J^T -- what y_i misses from the
+    fit of the *other* rows, without refitting per row. NaN where 1 - h_ii <= 1e-9 (a row
+    the others cannot predict)."""
+    hat = j @ np.linalg.solve(j.T @ j, j.T)
+    e = y - hat @ y
+    out = np.empty(y.size)
+    for i in range(y.size):
+        left = 1.0 - hat[i, i]
+        out[i] = e[i] / left if left > 1e-9 else np.nan
+    return out
 
 
 @compiled_lazily

@@ -179,7 +179,6 @@ class Supervisor:
         self._pose_dependent = not isinstance(model.transmission, LinearTransmission)
         self._pinv: dict[bytes, np.ndarray] = {}  # constant A: pseudo-inverse per line set
         self._torque_quantum_nm = np.zeros(self.k)  # one TPDO count of 0x6077 per line, known after boot
-        self._hat: dict[bytes, tuple | None] = {}  # constant A: _hat_and_leverage per line set
         self._a_norm = float(np.linalg.norm(model.structure_matrix(), 2))
         self.viscous = model.array("viscous_friction_nms_per_rad")
         self.coulomb = model.array("coulomb_friction_nm")
@@ -356,32 +355,14 @@ class Supervisor:
         if self._pose_dependent:
             a, h = self.model.structure_and_phi(self.q)
             y = target[lines] - h[lines]
-            fit = self._hat_and_leverage(a[:, lines].T)
         else:
-            y = target[lines]
-            key = live.tobytes()
-            fit = self._hat.get(key)
-            if fit is None:
-                fit = self._hat[key] = self._hat_and_leverage(self.model.structure_matrix()[:, lines].T)
+            a, y = self.model.structure_matrix(), target[lines]
         out = np.full(self.k, np.nan)
-        if fit is None:
-            return out  # the live lines do not span the joints
-        hat, leverage_left, ok = fit
-        e = y - hat @ y
-        out[lines[ok]] = self.phi[lines[ok]] - e[ok] / leverage_left[ok]
-        return out
-
-    @staticmethod
-    def _hat_and_leverage(j: np.ndarray):
-        """Least-squares hat matrix of the lines with Jacobian j = d phi / d q (lines x n),
-        1 - its diagonal, and where that is not ~0 (a line the others cannot predict);
-        None: the lines do not span the joints."""
         try:
-            hat = small_linalg.hat_matrix(np.ascontiguousarray(j))
+            out[lines] = self.phi[lines] - small_linalg.press_residuals(np.ascontiguousarray(a[:, lines].T), y)
         except np.linalg.LinAlgError:
-            return None
-        leverage_left = 1.0 - np.diag(hat)
-        return hat, leverage_left, leverage_left > 1e-9
+            pass  # the live lines do not span the joints
+        return out
 
     def conditioning(self, a: np.ndarray, lines: np.ndarray) -> float:
         """sigma_min / sigma_max of the healthy columns, rows made commensurate and

@@ -7,6 +7,7 @@ from supervisor import small_linalg
 
 @pytest.mark.parametrize("n,k", [(2, 3), (3, 4), (3, 6)])
 def test_compiled_equals_numpy(n, k):
+    # numba compiles the very functions numpy runs (supervisor.jit): same results
     rng = np.random.default_rng(n * 10 + k)
     for _ in range(20):
         a = rng.normal(size=(n, k))
@@ -16,15 +17,20 @@ def test_compiled_equals_numpy(n, k):
         assert lo == pytest.approx(plo, rel=1e-9, abs=1e-12) and hi == pytest.approx(phi, rel=1e-12)
         sv = np.linalg.svd(a, compute_uv=False)
         assert np.sqrt(hi) == pytest.approx(sv[0], rel=1e-12)
-        np.testing.assert_allclose(small_linalg.hat_matrix(j), small_linalg.hat_matrix.py_func(j), rtol=1e-10, atol=1e-12)
-    # the compiled versions are in use (numba is a dependency of the project)
-    assert small_linalg.hat_matrix is not small_linalg.hat_matrix.py_func
+        y = rng.normal(size=k)
+        press = small_linalg.press_residuals(j, y)
+        np.testing.assert_allclose(press, small_linalg.press_residuals.py_func(j, y), rtol=1e-9, atol=1e-12)
+        if k > n + 1:  # every row predictable from the others: the identity equals refitting without it
+            for i in range(k):
+                others = np.arange(k) != i
+                fit = np.linalg.lstsq(j[others], y[others], rcond=None)[0]
+                assert press[i] == pytest.approx(y[i] - j[i] @ fit, rel=1e-8, abs=1e-10)
 
 
 def test_singular_systems_raise_like_numpy():
     a = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])  # rank 1
     with pytest.raises(np.linalg.LinAlgError):
-        small_linalg.hat_matrix(np.ascontiguousarray(a.T))
+        small_linalg.press_residuals(np.ascontiguousarray(a.T), np.ones(3))
 
 
 def test_scaled_sigma_ratio_is_the_conditioning_of_the_scaled_normalised_columns():
