@@ -143,43 +143,44 @@ class ParallelTransmission:
         """(A(q), h(q)) in one compiled call (mechanism.compiled, shared with the plant
         kernel); the same equations as :meth:`joint_coordinates` / :meth:`joint_jacobian`,
         which stay the reference. Raises MechanismError out of reach, as they do."""
-        compiled, args = self._compiled()
         q = np.array(q, dtype=np.float64)  # a fresh writable array: one numba specialization
-        a, h = np.empty((self.n, self.k)), np.empty(self.k)
-        if compiled.transmission_kernel(*args, q, a, h, np.empty(6), np.empty((6, 3))) != compiled.OK:
-            self._out_of_reach(q)
+        a, h, _, _ = self._kernel("transmission_kernel", q, (), ((self.n, self.k), self.k, 6, (6, 3)))
         return a, h
 
     def rotor_coriolis_nm(self, q: np.ndarray, qd: np.ndarray, rotor_inertia_kgm2: np.ndarray, step: float) -> np.ndarray:
         """The rotor Coriolis terms of Mechanism.reflected_bias_nm in one compiled call."""
-        compiled, args = self._compiled()
         q = np.array(q, dtype=np.float64)
-        out = np.empty(self.n)
-        if compiled.rotor_coriolis_kernel(*args, q, np.array(qd, dtype=np.float64), rotor_inertia_kgm2, float(step), out) != compiled.OK:
-            self._out_of_reach(q)
+        (out,) = self._kernel("rotor_coriolis_kernel", q, (np.array(qd, dtype=np.float64), rotor_inertia_kgm2, float(step)), (self.n,))
         return out
 
     def motor_rates(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
         """Mechanism.motor_rates in one compiled call."""
-        compiled, args = self._compiled()
         q = np.array(q, dtype=np.float64)
-        phid, phidd = np.empty(self.k), np.empty(self.k)
-        if compiled.motor_rates_kernel(*args, q, np.array(qd, dtype=np.float64), np.array(qdd, dtype=np.float64), float(step), phid, phidd) != compiled.OK:
-            self._out_of_reach(q)
+        phid, phidd = self._kernel("motor_rates_kernel", q, (np.array(qd, dtype=np.float64), np.array(qdd, dtype=np.float64), float(step)),
+                                   (self.k, self.k))
         return phid, phidd
 
     def pose_from_motor_angles(self, target: np.ndarray, use: np.ndarray, q_guess: np.ndarray, steps: int) -> np.ndarray:
-        """Mechanism.pose_from_motor_angles in one compiled call."""
-        compiled, args = self._compiled()
-        q0 = np.array(q_guess, dtype=np.float64)
-        out = np.empty(self.n)
-        status = compiled.gauss_newton_kernel(*args, q0, np.ascontiguousarray(target, dtype=np.float64),
-                                              np.ascontiguousarray(use, dtype=np.bool_), int(steps), out)
+        """Mechanism.pose_from_motor_angles in one compiled call (out of reach: the error
+        names the pose the iteration had reached)."""
+        (out,) = self._kernel("gauss_newton_kernel", np.array(q_guess, dtype=np.float64),
+                              (np.ascontiguousarray(target, dtype=np.float64), np.ascontiguousarray(use, dtype=np.bool_), int(steps)),
+                              (self.n,), where=lambda outs: outs[0])
+        return out
+
+    def _kernel(self, name: str, q: np.ndarray, inputs: tuple, out_shapes: tuple, where=None) -> list[np.ndarray]:
+        """mechanism.compiled.<name>(this transmission's packed arguments, q, *inputs,
+        *outputs) with fresh float64 outputs of ``out_shapes``; returns the outputs.
+        Raises the reference's MechanismError out of reach (at q, or at ``where(outputs)``)
+        and numpy.linalg.LinAlgError when the kernel finds the lines singular."""
+        compiled, packed = self._compiled()
+        outs = [np.empty(shape) for shape in out_shapes]
+        status = getattr(compiled, name)(*packed, q, *inputs, *outs)
         if status == compiled.OUT_OF_REACH:
-            self._out_of_reach(out)
+            self._out_of_reach(q if where is None else where(outs))
         if status == compiled.SINGULAR:
             raise np.linalg.LinAlgError("the lines used do not span the joints")
-        return out
+        return outs
 
     def _compiled(self):
         """(mechanism.compiled, the kernel's packed arguments for this transmission), built once."""
