@@ -288,12 +288,12 @@ class Supervisor:
                 continue
             fresh[i] = True
             late = late or self.master.late_frames(nid)
-            # Floor-quantized counts: the shaft is somewhere in [c, c+1); take the middle.
             self.counts[i] = tp.position_actual_counts
             self.torque_actual[i] = units.permille_to_torque_nm(tp.torque_actual_permille, link.rated_torque_nm)
             state = cia402.decode_statusword(tp.statusword)
             if state in _FAULT_STATES and self.healthy[i]:
                 self.device_faults.setdefault(i, f"statusword 0x{tp.statusword:04X} ({state.value})")
+        # Floor-quantized counts: the shaft is somewhere in [c, c+1); take the middle.
         self.phi = np.where(fresh, (self.counts + 0.5) / self.counts_per_rad, self.phi)
         return fresh, late
 
