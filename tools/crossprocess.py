@@ -198,8 +198,8 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
     ``sc.duration_s`` of cycles, quick-stop the drives and send NMT stop at the end. ``stop``
     set (Ctrl-C): controlled safe stop first. ``time_scale`` < 1 runs the real-time loop on a
     slowed wall clock (SYNC every period / time_scale), e.g. to try it on a loaded machine.
-    ``spin``: wait for the next SYNC time and for the TPDOs by polling, never sleeping
-    (see ``add_common_arguments``). Returns the supervisor report."""
+    ``spin``: wait for the TPDOs (and in real time for the next SYNC time) by polling,
+    never sleeping (see ``add_common_arguments``). Returns the supervisor report."""
     if timing not in TIMINGS:
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
     master, sv = build_supervisor(sc, bus)
@@ -246,8 +246,8 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         if realtime:
             all_in = master.wait_for_tpdos(healthy, t_sync + collect_fraction * period - time.perf_counter(), spin=spin)
         else:
-            master.wait_for_tpdos(sv.nodes, rig_timeout_s, at_least=1)
-            all_in = master.wait_for_tpdos(healthy, tpdo_timeout_s)
+            master.wait_for_tpdos(sv.nodes, rig_timeout_s, at_least=1, spin=spin)
+            all_in = master.wait_for_tpdos(healthy, tpdo_timeout_s, spin=spin)
         if not all_in:
             late_tpdos += 1
         collected = time.perf_counter()
@@ -502,9 +502,9 @@ def add_common_arguments(p) -> None:
     busargs.add_log_argument(p)
     p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
     p.add_argument("--spin", action="store_true",
-                   help="real time: busy-poll the bus and the clock instead of sleeping. A process that sleeps every "
-                        "cycle wakes up with cold caches (2x slower on a VM) and a wake-up latency; spinning costs a "
-                        "whole core, so give each spinning process its own")
+                   help="busy-poll the bus (and in real time the clock) instead of sleeping. A process that sleeps "
+                        "every cycle wakes up with cold caches (2x slower on a VM) and a wake-up latency; spinning costs "
+                        "a whole core, so give each spinning process its own")
 
 
 def start_command(args, prog: str):
