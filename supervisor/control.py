@@ -173,14 +173,14 @@ class JointTracker:
         kp, kd, ki = self._gains(gain_scale)
         m = self.model.reflected_mass_matrix(q) if m is None else m
         bias = self.model.reflected_bias_nm(q, qd) if bias is None else bias
-        if ki is None:
-            # the commanded joint acceleration is kept: the supervisor needs the rotors' share of it
-            tau, self.accel = computed_torque(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref)
-            return tau
-        e = q_ref - q
-        self.integral = np.clip(self.integral + e * self.period_s, -self.integral_limit, self.integral_limit)
-        self.accel = qdd_ref + kp * e + kd * (qd_ref - qd) + ki * self.integral
-        return m @ self.accel + bias
+        tau, accel = computed_torque(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref)
+        if ki is not None:
+            self.integral = np.clip(self.integral + (q_ref - q) * self.period_s, -self.integral_limit, self.integral_limit)
+            integral_accel = ki * self.integral
+            accel = accel + integral_accel
+            tau = tau + m @ integral_accel
+        self.accel = accel  # the commanded joint acceleration: the supervisor needs the rotors' share of it
+        return tau
 
     def _gains(self, gain_scale: float):
         """(s^2 kp, s kd, s^3 ki or None when there is no integral action), built once per scale."""
