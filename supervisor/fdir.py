@@ -9,7 +9,8 @@ Detectors (each debounced, each names the actuator it isolates):
                     statusword fault bit, or a heartbeat/NMT state that is not
                     operational.
 * ``torque_stuck``  reported torque actual (0x6077) departs from the commanded
-                    torque passed through the drive's known torque-loop lag.
+                    torque passed through the drive's known torque-loop lag, at
+                    the TPDO age the other lines agree on (see ``update_line_detectors``).
 * ``encoder_frozen`` a motor encoder does not move for ``frozen_cycles`` while the
                     other lines (redundant: they alone determine q) say it should
                     have moved by more than ``frozen_counts``.
@@ -30,10 +31,25 @@ from .jit import compiled_lazily
 
 @dataclass(frozen=True)
 class FdirConfig:
-    silent_cycles: int = 3
+    silent_cycles: int = 3  # SYNCs without any TPDO of the drive, late ones included
     torque_stuck_quanta: float = 3.0  # threshold in units of 0x6077's resolution (1 per mille of rated torque) ...
     torque_stuck_step_fraction: float = 0.05  # ... plus this share of the last command step (slew-limited loops)
     torque_stuck_cycles: int = 2
+    # TPDO age (see update_line_detectors), a latency common to the drives (a slow adapter, a
+    # loaded host, a rig running behind): the oldest TPDOs the loop is closed on (older: a
+    # controlled stop), and the oldest that the supervisor can recognise; after a measurement
+    # gap, by how much (summed squared misfit, in units of the stuck threshold) one age must
+    # fit better than every other before it is taken, and after how many cycles the best one
+    # is taken anyway.
+    max_tpdo_age_syncs: int = 4
+    tpdo_age_range_syncs: int = 16
+    tpdo_age_margin: float = 4.0
+    tpdo_age_max_acquire_cycles: int = 50
+    # After a measurement gap, cycles of steady timing (TPDO age taken, no gap) before the
+    # comparison detectors (torque stuck, encoder frozen, torque loss) resume: the transient
+    # of a stall is not a fault. Paused longer than max_unmonitored_s: a controlled stop.
+    settle_cycles: int = 20
+    max_unmonitored_s: float = 1.0
     frozen_cycles: int = 6
     frozen_counts: float = 30.0
     observer_gain_per_s: float = 100.0
@@ -61,8 +77,9 @@ class SilenceDetector:
         self.cycles = cycles
         self.bus_suspect_cycles = 0
 
-    def update(self, fresh: np.ndarray, healthy: np.ndarray) -> list[int]:
-        missing_now = healthy & ~fresh
+    def update(self, alive: np.ndarray, healthy: np.ndarray) -> list[int]:
+        """``alive``: the lines that sent a TPDO since the last SYNC (late ones count)."""
+        missing_now = healthy & ~alive
         if not missing_now.any():  # the common cycle: every healthy drive answered
             self.missing[:] = 0
             return []
@@ -77,28 +94,92 @@ class SilenceDetector:
 # Rows of the per-line detector state (``update_line_detectors``), one column per line.
 STUCK_CYCLES, FROZEN_CYCLES, FROZEN_FROM_COUNTS, FROZEN_MOTION_COUNTS, PREVIOUS_COUNTS = range(5)
 LINE_STATE_ROWS = 5
+# The TPDO-age state: the age taken (-1: being acquired), cycles spent acquiring, and the
+# provisional age meanwhile (the best fit so far).
+AGE_TAKEN, AGE_ACQUIRING_CYCLES, AGE_PROVISIONAL = range(3)
+MISFIT_CAP = 2.0  # one line adds at most this squared to an age's misfit score (a stuck line)
 
 
 @compiled_lazily
-def update_line_detectors(live, torque_nm, expected_nm, expected_before_nm, applied_nm, quantum_nm,
-                          predicted_counts, counts, state, limits):
+def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quantum_nm,
+                          predicted_counts, counts, state, limits, age, age_score, monitor):
     """One SYNC of the ``torque_stuck`` and ``encoder_frozen`` debounce counters, for the
     lines with ``live`` (fresh TPDO, healthy, no measurement gap); ``state`` (rows above)
     is updated in place. Returns how many counters are at their threshold (0: nothing to
     report).
 
-    Torque stuck: the reported torque departs from the lagged command (as expected now, or
-    one SYNC ago) by more than ``limits[0]`` TPDO quanta plus ``limits[1]`` x the last
-    command step; ``limits[2]`` cycles in a row. Encoder frozen: the counts stand still
-    while the other lines predict (``predicted_counts``, NaN: no prediction) that the
-    shaft moved, for ``limits[3]`` cycles and by more than ``limits[4]`` counts."""
+    TPDO age: a TPDO is taken for the SYNC in whose window it arrived, but a latency that
+    all drives share (a USB adapter, a loaded host, a rig that runs behind) makes each one
+    some SYNCs older than that, with no other sign on the bus. That age only changes
+    across a measurement gap (TPDOs missing from several drives while it grows, bunched
+    while it shrinks); the caller then sets ``age`` to acquiring (``AGE_TAKEN`` = -1, the
+    rest and ``age_score`` 0). While acquiring, each age d adds the lines' squared misfit
+    |torque - expected_by_age_nm[d]| / threshold (capped at ``MISFIT_CAP``) to
+    ``age_score[d]``; the best age is taken once it leads every other by ``limits[5]``,
+    or after ``limits[6]`` cycles, and the stuck counters hold until then. They also hold,
+    as do the frozen counters, while not ``monitor`` (the caller lets a gap's transient pass).
+
+    Torque stuck: the reported torque is off the lagged command at the taken age (and at
+    one SYNC either side: the lag model is not exact to the sample) by more than the
+    threshold, ``limits[0]`` TPDO quanta plus ``limits[1]`` x the last command step, for
+    ``limits[2]`` cycles in a row. Two or more lines off at once are not one actuator
+    failure: the age is acquired anew and the counters hold. Encoder frozen: the counts
+    stand still while the other lines predict (``predicted_counts``, NaN: no prediction)
+    that the shaft moved, for ``limits[3]`` cycles and by more than ``limits[4]`` counts."""
+    k = live.size
+    rows = expected_by_age_nm.shape[0]
+    ages = rows - 1  # the last row only widens the oldest age's window
+    misfit = np.zeros((rows, k))
+    live_lines = 0
+    for i in range(k):
+        if live[i]:
+            live_lines += 1
+            threshold = limits[0] * quantum_nm[i] + limits[1] * abs(applied_nm[i] - expected_by_age_nm[1, i])
+            for e in range(rows):
+                misfit[e, i] = abs(torque_nm[i] - expected_by_age_nm[e, i]) / threshold
+    if live_lines > 0 and age[AGE_TAKEN] < 0:
+        for d in range(ages):
+            for i in range(k):
+                if live[i]:
+                    age_score[d] += min(misfit[d, i], MISFIT_CAP) ** 2
+        age[AGE_ACQUIRING_CYCLES] += 1
+        best = 0
+        for d in range(ages):
+            if age_score[d] < age_score[best]:
+                best = d
+        lead = np.inf
+        for d in range(ages):
+            if d != best:
+                lead = min(lead, age_score[d] - age_score[best])
+        age[AGE_PROVISIONAL] = best
+        if lead >= limits[5] or age[AGE_ACQUIRING_CYCLES] >= limits[6]:
+            age[AGE_TAKEN] = best
+    taken = age[AGE_TAKEN]
+    off = np.zeros(k, np.bool_)
+    off_lines = 0
+    if taken >= 0 and monitor:
+        for i in range(k):
+            if live[i]:
+                best_fit = np.inf
+                for e in range(max(taken - 1, 0), taken + 2):
+                    best_fit = min(best_fit, misfit[e, i])
+                off[i] = best_fit > 1.0
+                if off[i]:
+                    off_lines += 1
+        if off_lines >= 2:
+            age[AGE_TAKEN] = -1
+            age[AGE_ACQUIRING_CYCLES] = 0
+            age_score[:] = 0.0
+            taken = -1
     alarms = 0
-    for i in range(live.size):
+    for i in range(k):
         if not live[i]:
             continue
-        err = min(abs(torque_nm[i] - expected_nm[i]), abs(torque_nm[i] - expected_before_nm[i]))
-        limit = limits[0] * quantum_nm[i] + limits[1] * abs(applied_nm[i] - expected_before_nm[i])
-        state[STUCK_CYCLES, i] = state[STUCK_CYCLES, i] + 1.0 if err > limit else 0.0
+        if not monitor:
+            state[PREVIOUS_COUNTS, i] = counts[i]
+            continue
+        if taken >= 0:
+            state[STUCK_CYCLES, i] = state[STUCK_CYCLES, i] + 1.0 if off[i] else 0.0
         if state[STUCK_CYCLES, i] >= limits[2]:
             alarms += 1
         predicted = predicted_counts[i]
@@ -119,21 +200,22 @@ def update_line_detectors(live, torque_nm, expected_nm, expected_before_nm, appl
 
 class TorqueLagModel:
     """The drive's torque loop as the supervisor knows it from the datasheet:
-    first-order lag; the value expected in the TPDO sampled at a SYNC."""
+    first-order lag; the value expected in the TPDO sampled at a SYNC, and in those
+    sampled up to ``max_age_syncs`` + 1 SYNCs before."""
 
-    def __init__(self, k: int, bandwidth_hz: float, period_s: float):
+    def __init__(self, k: int, bandwidth_hz: float, period_s: float, max_age_syncs: int = 1):
         self.alpha = 1.0 - math.exp(-2.0 * math.pi * bandwidth_hz * period_s)
-        self.expected = np.zeros(k)
         self.applied = np.zeros(k)  # command made effective at the last SYNC
-        self.history = [np.zeros(k), np.zeros(k)]  # TPDO values expected now and one SYNC ago
+        self.upcoming = np.zeros(k)  # the loop output that the next SYNC's TPDO samples
+        self.by_age = np.zeros((max_age_syncs + 2, k))  # row d: expected in the TPDO of d SYNCs ago
 
-    def sync(self) -> tuple[np.ndarray, np.ndarray]:
-        """Advance to a new SYNC: the torque expected in this SYNC's TPDO and in the
-        previous one (a TPDO that arrives one period late must not look stuck)."""
-        previous = self.expected.copy()
-        self.expected = self.expected + self.alpha * (self.applied - self.expected)
-        self.history = [previous, self.history[0]]
-        return self.history[0], self.history[1]
+    def sync(self) -> np.ndarray:
+        """Advance to a new SYNC; returns the expectations by TPDO age (row 0: this SYNC's)."""
+        h = self.by_age
+        h[1:] = h[:-1]
+        h[0] = self.upcoming
+        self.upcoming = self.upcoming + self.alpha * (self.applied - self.upcoming)
+        return h
 
     def command(self, xi_nm: np.ndarray) -> None:
         self.applied = xi_nm.copy()

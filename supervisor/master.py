@@ -51,7 +51,7 @@ class DriveLink:
     booted: bool = False
     last_tpdo: pdo.Tpdo1 | None = None
     tpdo_cycle: int = -1  # cycle in which the last TPDO arrived
-    tpdos_this_cycle: int = 0  # > 1: late frames caught up (the bus delayed them)
+    tpdos_received: int = 0  # all TPDOs so far, late ones included (the drive is alive)
     heartbeat_time_s: float | None = None
     nmt_state: int | None = None
     emcy: list[cia301.Emcy] = field(default_factory=list)
@@ -94,8 +94,8 @@ class CanopenMaster:
             link = self.links[nid]
             try:
                 link.last_tpdo = pdo.decode_tpdo1(msg.data)
-                link.tpdos_this_cycle = link.tpdos_this_cycle + 1 if link.tpdo_cycle == self.cycle else 1
                 link.tpdo_cycle = self.cycle
+                link.tpdos_received += 1
             except cia301.FrameError:
                 link.bad_frames += 1
             return
@@ -280,11 +280,6 @@ class CanopenMaster:
     def fresh(self, nid: int) -> bool:
         """True when the drive's TPDO of the current cycle arrived."""
         return self.links[nid].tpdo_cycle == self.cycle
-
-    def late_frames(self, nid: int) -> bool:
-        """True when more than one TPDO of the drive arrived in this cycle (some were late)."""
-        link = self.links[nid]
-        return link.tpdo_cycle == self.cycle and link.tpdos_this_cycle > 1
 
     def send_targets(self, targets: Sequence[tuple[int, int, float]]) -> None:
         """RPDO1 per drive: (node_id, controlword, target torque in N m)."""

@@ -10,6 +10,7 @@ event with time, cause and actuator.
 """
 from __future__ import annotations
 
+import collections
 import itertools
 import math
 import time
@@ -23,7 +24,7 @@ from protocol import cia402, units
 
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
-from .fdir import (FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LINE_STATE_ROWS, STUCK_CYCLES, Detection, FdirConfig, MomentumObserver,
+from .fdir import (AGE_PROVISIONAL, AGE_TAKEN, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LINE_STATE_ROWS, STUCK_CYCLES, Detection, FdirConfig, MomentumObserver,
                    SilenceDetector, TorqueLagModel, isolate_by_column, update_line_detectors)
 from .jit import compiled_lazily
 from .master import CanopenMaster
@@ -197,7 +198,14 @@ class Supervisor:
         self.on_event: Callable[[ModeEvent], None] | None = None
         fd = config.fdir
         self.silence = SilenceDetector(self.k, fd.silent_cycles)
-        self.lag = TorqueLagModel(self.k, config.drive_torque_bandwidth_hz, config.period_s)
+        self.lag = TorqueLagModel(self.k, config.drive_torque_bandwidth_hz, config.period_s, fd.tpdo_age_range_syncs)
+        # How many SYNCs old the TPDOs are (a latency all drives share), see fdir.update_line_detectors.
+        self._tpdo_age = np.zeros(3, np.int64)
+        self._tpdo_age_score = np.zeros(fd.tpdo_age_range_syncs + 1)
+        self._steady_cycles = fd.settle_cycles  # cycles since the last gap with the TPDO age taken
+        self._unmonitored = (None, 0)  # (since when the comparison detectors wait, gaps since then)
+        self.tpdo_ages_seen: collections.Counter = collections.Counter()  # cycles per age taken (-1: acquiring)
+        self._tpdos_received = [0] * self.k  # per line, at the last cycle (or boot)
         self.observer = MomentumObserver(self.n, fd.observer_gain_per_s, config.period_s)
         # Debounce state of the torque-stuck and encoder-frozen detectors (fdir.update_line_detectors),
         # and named views of its rows.
@@ -206,7 +214,7 @@ class Supervisor:
         self.frozen_count = self._line_state[FROZEN_CYCLES]
         self.frozen_motion = self._line_state[FROZEN_MOTION_COUNTS]  # counts the prediction moved since the encoder stood still
         self._detector_limits = np.array([fd.torque_stuck_quanta, fd.torque_stuck_step_fraction, fd.torque_stuck_cycles,
-                                          fd.frozen_cycles, fd.frozen_counts], float)
+                                          fd.frozen_cycles, fd.frozen_counts, fd.tpdo_age_margin, fd.tpdo_age_max_acquire_cycles], float)
         self._no_prediction = np.full(self.k, np.nan)
         self.residual_count = 0
         self.residual_line = -1
@@ -236,7 +244,6 @@ class Supervisor:
         self._started = False
         self._q_measured = np.zeros(self.n)
         self._q_measured_s: float | None = None
-        self._gap_before = False
         self.q_filtered = self.q.copy()  # the low-passed joint estimate and its rate
         self.qd_filtered = np.zeros(self.n)
         self.deviation_filtered = np.zeros(self.n)  # low-passed q - q_ref and its rate
@@ -258,6 +265,7 @@ class Supervisor:
             cpr[nid] = line.encoder_counts_per_rev
         self.master.boot(windows, maxima, cpr)
         self._torque_quantum_nm = np.array([units.permille_to_torque_nm(1, self.master.links[nid].rated_torque_nm) for nid in self.nodes])
+        self._tpdos_received = [self.master.links[nid].tpdos_received for nid in self.nodes]
         self._booted = True
 
     def _send_window(self, i: int) -> None:
@@ -277,17 +285,23 @@ class Supervisor:
         if (emcy.error_code >> 12) in DEVICE_ERROR_CLASSES and self.healthy[i]:
             self.device_faults[i] = f"EMCY 0x{emcy.error_code:04X}"
 
-    def _measure(self) -> tuple[np.ndarray, bool]:
-        """Take this cycle's TPDOs: (which lines sent one, whether any came late)."""
+    def _measure(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Take this cycle's TPDOs: (which lines sent one in this cycle's window; which sent
+        any since the last cycle, since a late TPDO too shows the drive alive; whether some
+        came bunched, several from one drive since the last cycle: their timing is off)."""
         fresh = np.zeros(self.k, bool)
+        alive = np.zeros(self.k, bool)
         late = False
         for i, nid in enumerate(self.nodes):
             link = self.master.links[nid]
+            new = link.tpdos_received - self._tpdos_received[i]
+            self._tpdos_received[i] = link.tpdos_received
+            alive[i] = new > 0
+            late = late or new > 1
             tp = link.last_tpdo
             if tp is None or not self.master.fresh(nid):
                 continue
             fresh[i] = True
-            late = late or self.master.late_frames(nid)
             self.counts[i] = tp.position_actual_counts
             self.torque_actual[i] = units.permille_to_torque_nm(tp.torque_actual_permille, link.rated_torque_nm)
             state = cia402.decode_statusword(tp.statusword)
@@ -295,7 +309,7 @@ class Supervisor:
                 self.device_faults.setdefault(i, f"statusword 0x{tp.statusword:04X} ({state.value})")
         # Floor-quantized counts: the shaft is somewhere in [c, c+1); take the middle.
         self.phi = np.where(fresh, (self.counts + 0.5) / self.counts_per_rad, self.phi)
-        return fresh, late
+        return fresh, alive, late
 
     def _motor_friction_nm(self, phid: np.ndarray) -> np.ndarray:
         """The model's motor friction at motor speeds phid (Coulomb smoothed over
@@ -371,41 +385,83 @@ class Supervisor:
             return 0.0
         return float(small_linalg.scaled_sigma_ratio(a[:, lines], self._row_scale))
 
+    @property
+    def tpdo_age_syncs(self) -> int:
+        """How many SYNCs old this cycle's TPDOs are taken to be (while it is being acquired
+        after a measurement gap: the best fit so far)."""
+        taken = int(self._tpdo_age[AGE_TAKEN])
+        return taken if taken >= 0 else int(self._tpdo_age[AGE_PROVISIONAL])
+
     # -- FDIR ------------------------------------------------------------------
-    def _detect(self, fresh: np.ndarray, gap: bool = False) -> list[Detection]:
+    def _detect(self, fresh: np.ndarray, alive: np.ndarray, gap: bool = False) -> list[Detection]:
         cycle = self.master.cycle
         found: list[Detection] = []
-        for i in self.silence.update(fresh, self.healthy):
+        for i in self.silence.update(alive, self.healthy):
             found.append(Detection(i, "silent", cycle, f"no TPDO for {self.config.fdir.silent_cycles} SYNCs"))
         for i, why in list(self.device_faults.items()):
             if self.healthy[i]:
                 found.append(Detection(i, "drive_fault", cycle, why))
         fd = self.config.fdir
-        expected, expected_before = self.lag.sync()
+        expected = self.lag.sync()
         # In a measurement gap (several drives silent, or late frames caught up) the
         # samples' timing is unknown: the comparison detectors hold their counts.
         live = self.healthy & fresh & (not gap)
-        # Torque stuck: the drive's own torque actual departs from the lagged command.
-        # Encoder frozen: counts still while the other lines say it moved.
+        if gap:  # the TPDOs' age may have changed: acquire it anew from the next ones
+            self._tpdo_age[:] = (-1, 0, self.tpdo_age_syncs)
+            self._tpdo_age_score[:] = 0.0
+        # Torque stuck: the drive's own torque actual departs from the lagged command, at
+        # the TPDO age the lines agree on. Encoder frozen: counts still while the other
+        # lines say it moved.
         if self._started and live.sum() > self.n:
             predicted_counts = self._leave_one_out_phi(live) * self.counts_per_rad
         else:
             predicted_counts = self._no_prediction
-        if update_line_detectors(live, self.torque_actual, expected, expected_before, self.lag.applied, self._torque_quantum_nm,
-                                 predicted_counts, self.counts, self._line_state, self._detector_limits):
+        alarms = update_line_detectors(live, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
+                                       predicted_counts, self.counts, self._line_state, self._detector_limits,
+                                       self._tpdo_age, self._tpdo_age_score, self.monitored)
+        steady = not gap and self._tpdo_age[AGE_TAKEN] >= 0
+        self._steady_cycles = self._steady_cycles + 1 if steady else 0
+        if live.any():
+            self.tpdo_ages_seen[int(self._tpdo_age[AGE_TAKEN])] += 1
+        if alarms:
+            age = self.tpdo_age_syncs
             for i in np.flatnonzero(live).tolist():
                 if self.stuck_count[i] >= fd.torque_stuck_cycles:
-                    err = min(abs(self.torque_actual[i] - expected[i]), abs(self.torque_actual[i] - expected_before[i]))
-                    found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m"))
+                    err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
+                    found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m "
+                                                                     f"(TPDOs {age} SYNCs old)"))
                 if self.frozen_count[i] >= fd.frozen_cycles and self.frozen_motion[i] > fd.frozen_counts and not math.isnan(predicted_counts[i]):
                     found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, expected {self.frozen_motion[i]:.0f} counts"))
         return found
+
+    @property
+    def monitored(self) -> bool:
+        """Whether the comparison detectors (torque stuck, encoder frozen, torque loss) run:
+        not until ``settle_cycles`` of steady TPDO timing have passed since a gap."""
+        return self._steady_cycles >= self.config.fdir.settle_cycles
+
+    def _watch_monitoring(self, gap: bool) -> None:
+        """A controlled stop when the comparison detectors have waited for steady TPDO
+        timing longer than ``max_unmonitored_s``: no machine runs blind to a torque loss."""
+        since, gaps = self._unmonitored
+        if self.monitored:
+            self._unmonitored = (None, 0)
+            return
+        since = self.t_s if since is None else since
+        self._unmonitored = (since, gaps + gap)
+        waited = self.t_s - since
+        if waited > self.config.fdir.max_unmonitored_s and self.mode != SAFE_STOP:
+            self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {waited:.3f} s for steady TPDO timing "
+                                  f"({gaps + gap} measurement gaps since): the bus, the drives or this host miss the cycle")
 
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
         fd = self.config.fdir
         # Needs redundancy: with n bidirectional drives every torque reversal crosses a
         # gap, during which the mesh carries nothing -- indistinguishable from a loss.
         if not self._started or self.mode != REDUNDANT:
+            return []
+        if not self.monitored:
+            self.residual_count = 0
             return []
         a = self._a
         # The floor scales with the machine: joint torque per unit drive torque times drive size.
@@ -592,28 +648,40 @@ class Supervisor:
         t0 = time.perf_counter()
         cfg = self.config
         self.t_s = self.master.cycle * cfg.period_s
-        fresh, late = self._measure()
+        fresh, alive, late = self._measure()
         self._delta = self._deflection_estimate()  # once per cycle, from this cycle's torques
         # A measurement gap: several drives silent at once, or frames that arrive late in a
         # bunch (bus delay) -- the timing of these samples cannot be trusted.
         gap = late or (self.healthy & ~fresh).sum() >= 2
-        if gap or self._gap_before:
-            self.observer.reset()  # a measurement gap (bus fault): restart the momentum balance
-        for det in self._detect(fresh, gap):
+        age_before = self.tpdo_age_syncs
+        for det in self._detect(fresh, alive, gap):  # a gap restarts the TPDO-age acquisition
             if self.mode != SAFE_STOP:
                 self._fail(det)
+        self._watch_monitoring(gap)
+        timed = self._tpdo_age[AGE_TAKEN] >= 0
+        age = self.tpdo_age_syncs
+        if not timed or age != age_before:
+            # A measurement gap, or TPDOs whose age is not known yet or just changed: restart
+            # the momentum balance, and the velocity from two samples of known timing (it is
+            # held meanwhile: a stalled rig or bus catching up can bring samples closer than
+            # a period apart, and their torques may not tell).
+            self.observer.reset()
+            self._q_measured_s = None
+        if self._tpdo_age[AGE_TAKEN] > cfg.fdir.max_tpdo_age_syncs and self.mode != SAFE_STOP:
+            self._enter_safe_stop(None, "TPDO latency", f"the drives' TPDOs are {age} SYNCs old ({age * cfg.period_s * 1e3:g} ms), "
+                                  f"more than max_tpdo_age_syncs = {cfg.fdir.max_tpdo_age_syncs}: no loop is closed on data that old")
         q_new = self._estimate_q(self.healthy & fresh)
         if q_new is not None:
-            if self._q_measured_s is not None and not self._gap_before:
-                # Differentiate against the last *measured* q, not an extrapolation; skip the
-                # first sample after a gap (a late frame is older than its arrival time).
-                qd_raw = (q_new - self._q_measured) / (self.t_s - self._q_measured_s)
+            sampled_s = self.t_s - age * cfg.period_s  # when the drives sampled these TPDOs
+            if self._q_measured_s is not None and sampled_s > self._q_measured_s:
+                # Differentiate against the last *measured* q, not an extrapolation.
+                qd_raw = (q_new - self._q_measured) / (sampled_s - self._q_measured_s)
                 self.qd = 0.7 * self.qd + 0.3 * qd_raw
-            self._q_measured, self._q_measured_s = q_new, self.t_s
-            self.q = q_new
+            if timed:
+                self._q_measured, self._q_measured_s = q_new, sampled_s
+            self.q = q_new + self.qd * (age * cfg.period_s) if age else q_new  # brought forward to this SYNC
         else:
             self.q = self.q + self.qd * cfg.period_s
-        self._gap_before = gap
         # The model at this cycle's estimate, once: structure matrix, inertia, bias.
         a = self._a = self.model.structure_matrix(self.q)
         m = self._m = self.model.reflected_mass_matrix(self.q, a)

@@ -174,6 +174,8 @@ def test_realtime_smoke_1khz_across_processes(tmp_path):
     assert "overruns" in out["criteria"]  # counted, and judged against max_overruns
     assert out["criteria"]["wrong_sign_setpoints"]["passed"]  # whatever the timing
     assert out["contact_losses"] is not None  # the rig's truth made it into the evaluation
+    # Whatever the timing, it is never taken for an actuator fault (late TPDOs are timing).
+    assert out["detections"] == [], out["detections"]
     failed = {k: c for k, c in out["criteria"].items() if k in PLANT_CRITERIA and not c["passed"]}
     if out["deadline_misses"] or out["late_tpdo_cycles"]:
         # A starved loop (a loaded machine) acts on late, mixed-cycle TPDOs: the plant criteria

@@ -83,6 +83,10 @@ def summary_text(result: RunResult, sc: Scenario) -> str:
         lines.append("contact losses per line:")
         for mode, per_line in m["contact_losses"].items():
             lines.append(f"  {mode:<10} " + "  ".join(f"{name}={v}" for name, v in per_line.items()))
+    ages = {age: n for age, n in m["tpdo_age_cycles"].items() if age != "0"}
+    if ages or m["bus_suspect_cycles"]:
+        shown = ", ".join(f"{n} cycles {'being acquired' if age == '-1' else f'{age} SYNCs old'}" for age, n in ages.items())
+        lines.append(f"TPDO timing: {m['bus_suspect_cycles']} cycles with several drives silent" + (f"; TPDOs {shown}" if shown else ""))
     t = m.get("timing")
     if t is not None:
         ct = t["cycle_time"]

@@ -586,6 +586,8 @@ def supervisor_summary(sv: Supervisor) -> dict:
         "detections": [{"line": int(d.line), "kind": d.kind, "cycle": int(d.cycle), "detail": d.detail} for d in sv.detections],
         "wrong_sign_setpoints": int(sv.wrong_sign_setpoints),
         "bus_suspect_cycles": int(sv.silence.bus_suspect_cycles),
+        # cycles per TPDO age in SYNCs (a latency all drives share; "-1": being acquired after a gap)
+        "tpdo_age_cycles": {str(age): n for age, n in sorted(sv.tpdo_ages_seen.items())},
         "compute_p50_us": round(float(np.median(sv.compute_times.samples())) * 1e6, 1) if sv.compute_times.count else None,
         "overruns": int(sv.overruns),
     }
@@ -678,6 +680,7 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
         "detection_latency_s": latencies,
         "detections": [{"line": line_names[d["line"]], "kind": d["kind"], "t_s": d["cycle"] * sc.period_s, "detail": d["detail"]} for d in detections],
         "bus_suspect_cycles": sup["bus_suspect_cycles"],
+        "tpdo_age_cycles": sup["tpdo_age_cycles"],
         "rig_dropped_frames": plant["dropped_frames"] if plant else None,
         "compute_p50_us": sup["compute_p50_us"],
         "overruns": sup["overruns"],
