@@ -614,6 +614,15 @@ class EmulatedDrive:
                 self._hb_consumers[node] = [ms / 1000.0, 0.0, False]
         self._rpdos = [self._compile_pdo(n, True) for n in range(4)]
         self._tpdos = [self._compile_pdo(n, False) for n in range(4)]
+        self._index_pdos()
+
+    def _apply_pdo(self, n: int, is_rx: bool) -> None:
+        """PDO n (0-based) changed over SDO: only it is compiled again (boot writes ~20
+        parameters per drive)."""
+        (self._rpdos if is_rx else self._tpdos)[n] = self._compile_pdo(n, is_rx)
+        self._index_pdos()
+
+    def _index_pdos(self) -> None:
         self._rpdo_by_cob = {p.cob_id: p for p in self._rpdos if p.valid}
         self._sync_tpdos = [p for p in self._tpdos if p.valid and p.trans_type <= 240]
         self._event_tpdos = [p for p in self._tpdos if p.valid and p.trans_type >= 254 and p.event_timer_ms > 0]
@@ -766,7 +775,7 @@ class EmulatedDrive:
                 if not (value <= 240 or value in (254, 255)):
                     raise _abort(SdoAbort.VALUE_RANGE_EXCEEDED)
             self._values[key] = value
-            self._apply_communication()
+            self._apply_pdo(index - (_RPDO_COMM if is_rx else _TPDO_COMM), is_rx)
         return hook
 
     def _make_pdo_map_hook(self, index: int, sub: int, is_rx: bool):
@@ -784,7 +793,7 @@ class EmulatedDrive:
                 if value:
                     self._check_entry(value, is_rx)
             self._values[(index, sub)] = value
-            self._apply_communication()
+            self._apply_pdo(index - (_RPDO_MAP if is_rx else _TPDO_MAP), is_rx)
         return hook
 
     def _check_entry(self, raw: int, is_rx: bool) -> int:
