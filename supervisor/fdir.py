@@ -21,6 +21,7 @@ Detectors (each debounced, each names the actuator it isolates):
 """
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 
@@ -196,6 +197,59 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
                 alarms += 1
         state[PREVIOUS_COUNTS, i] = counts[i]
     return alarms
+
+
+class TpdoTiming:
+    """How many SYNCs old the TPDOs are (a latency all drives share, acquired after every
+    measurement gap by ``update_line_detectors``), and whether the timing has been steady
+    long enough for the comparison detectors (``settle_cycles``)."""
+
+    def __init__(self, fd: FdirConfig):
+        self.state = np.zeros(3, np.int64)  # AGE_TAKEN, AGE_ACQUIRING_CYCLES, AGE_PROVISIONAL (kernel in/out)
+        self.score = np.zeros(fd.tpdo_age_range_syncs + 1)  # per age, while acquiring (kernel in/out)
+        self.max_age_syncs = fd.max_tpdo_age_syncs
+        self.settle_cycles = fd.settle_cycles
+        self.steady_cycles = fd.settle_cycles  # cycles since the last gap with the age taken
+        self.cycles_by_age: collections.Counter = collections.Counter()  # live cycles per age taken (-1: acquiring)
+        self.unmonitored_since_s: float | None = None
+        self.gaps_unmonitored = 0
+
+    @property
+    def taken(self) -> bool:
+        return bool(self.state[AGE_TAKEN] >= 0)
+
+    @property
+    def age_syncs(self) -> int:
+        """The age taken, or while it is being acquired the best fit so far."""
+        return int(self.state[AGE_TAKEN] if self.state[AGE_TAKEN] >= 0 else self.state[AGE_PROVISIONAL])
+
+    @property
+    def too_old(self) -> bool:
+        """TPDOs older than ``max_tpdo_age_syncs``: no loop is closed on them."""
+        return bool(self.state[AGE_TAKEN] > self.max_age_syncs)
+
+    @property
+    def monitored(self) -> bool:
+        """Whether the comparison detectors (torque stuck, encoder frozen, torque loss) run."""
+        return self.steady_cycles >= self.settle_cycles
+
+    def restart(self) -> None:
+        """A measurement gap: the age may have changed, it is acquired anew."""
+        self.state[:] = (-1, 0, self.age_syncs)
+        self.score[:] = 0.0
+
+    def end_cycle(self, gap: bool, live: bool, t_s: float) -> float:
+        """Book this cycle; returns how long (s) the comparison detectors have been waiting."""
+        self.steady_cycles = self.steady_cycles + 1 if not gap and self.taken else 0
+        if live:
+            self.cycles_by_age[int(self.state[AGE_TAKEN])] += 1
+        if self.monitored:
+            self.unmonitored_since_s, self.gaps_unmonitored = None, 0
+            return 0.0
+        if self.unmonitored_since_s is None:
+            self.unmonitored_since_s = t_s
+        self.gaps_unmonitored += gap
+        return t_s - self.unmonitored_since_s
 
 
 class TorqueLagModel:

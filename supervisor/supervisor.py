@@ -10,7 +10,6 @@ event with time, cause and actuator.
 """
 from __future__ import annotations
 
-import collections
 import itertools
 import math
 import time
@@ -24,8 +23,8 @@ from protocol import cia402, units
 
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
-from .fdir import (AGE_PROVISIONAL, AGE_TAKEN, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LINE_STATE_ROWS, STUCK_CYCLES, Detection, FdirConfig, MomentumObserver,
-                   SilenceDetector, TorqueLagModel, isolate_by_column, update_line_detectors)
+from .fdir import (FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LINE_STATE_ROWS, STUCK_CYCLES, Detection, FdirConfig, MomentumObserver,
+                   SilenceDetector, TorqueLagModel, TpdoTiming, isolate_by_column, update_line_detectors)
 from .jit import compiled_lazily
 from .master import CanopenMaster
 from . import small_linalg
@@ -199,12 +198,7 @@ class Supervisor:
         fd = config.fdir
         self.silence = SilenceDetector(self.k, fd.silent_cycles)
         self.lag = TorqueLagModel(self.k, config.drive_torque_bandwidth_hz, config.period_s, fd.tpdo_age_range_syncs)
-        # How many SYNCs old the TPDOs are (a latency all drives share), see fdir.update_line_detectors.
-        self._tpdo_age = np.zeros(3, np.int64)
-        self._tpdo_age_score = np.zeros(fd.tpdo_age_range_syncs + 1)
-        self._steady_cycles = fd.settle_cycles  # cycles since the last gap with the TPDO age taken
-        self._unmonitored = (None, 0)  # (since when the comparison detectors wait, gaps since then)
-        self.tpdo_ages_seen: collections.Counter = collections.Counter()  # cycles per age taken (-1: acquiring)
+        self.timing = TpdoTiming(fd)
         self._tpdos_received = [0] * self.k  # per line, at the last cycle (or boot)
         self.observer = MomentumObserver(self.n, fd.observer_gain_per_s, config.period_s)
         # Debounce state of the torque-stuck and encoder-frozen detectors (fdir.update_line_detectors),
@@ -385,13 +379,6 @@ class Supervisor:
             return 0.0
         return float(small_linalg.scaled_sigma_ratio(a[:, lines], self._row_scale))
 
-    @property
-    def tpdo_age_syncs(self) -> int:
-        """How many SYNCs old this cycle's TPDOs are taken to be (while it is being acquired
-        after a measurement gap: the best fit so far)."""
-        taken = int(self._tpdo_age[AGE_TAKEN])
-        return taken if taken >= 0 else int(self._tpdo_age[AGE_PROVISIONAL])
-
     # -- FDIR ------------------------------------------------------------------
     def _detect(self, fresh: np.ndarray, alive: np.ndarray, gap: bool = False) -> list[Detection]:
         cycle = self.master.cycle
@@ -406,9 +393,8 @@ class Supervisor:
         # In a measurement gap (several drives silent, or late frames caught up) the
         # samples' timing is unknown: the comparison detectors hold their counts.
         live = self.healthy & fresh & (not gap)
-        if gap:  # the TPDOs' age may have changed: acquire it anew from the next ones
-            self._tpdo_age[:] = (-1, 0, self.tpdo_age_syncs)
-            self._tpdo_age_score[:] = 0.0
+        if gap:
+            self.timing.restart()
         # Torque stuck: the drive's own torque actual departs from the lagged command, at
         # the TPDO age the lines agree on. Encoder frozen: counts still while the other
         # lines say it moved.
@@ -418,13 +404,14 @@ class Supervisor:
             predicted_counts = self._no_prediction
         alarms = update_line_detectors(live, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
                                        predicted_counts, self.counts, self._line_state, self._detector_limits,
-                                       self._tpdo_age, self._tpdo_age_score, self.monitored)
-        steady = not gap and self._tpdo_age[AGE_TAKEN] >= 0
-        self._steady_cycles = self._steady_cycles + 1 if steady else 0
-        if live.any():
-            self.tpdo_ages_seen[int(self._tpdo_age[AGE_TAKEN])] += 1
+                                       self.timing.state, self.timing.score, self.timing.monitored)
+        waited_s = self.timing.end_cycle(gap, bool(live.any()), self.t_s)
+        if waited_s > fd.max_unmonitored_s and self.mode != SAFE_STOP:
+            # No machine runs blind to a torque loss.
+            self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {waited_s:.3f} s for steady TPDO timing "
+                                  f"({self.timing.gaps_unmonitored} measurement gaps since): the bus, the drives or this host miss the cycle")
         if alarms:
-            age = self.tpdo_age_syncs
+            age = self.timing.age_syncs
             for i in np.flatnonzero(live).tolist():
                 if self.stuck_count[i] >= fd.torque_stuck_cycles:
                     err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
@@ -434,33 +421,13 @@ class Supervisor:
                     found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, expected {self.frozen_motion[i]:.0f} counts"))
         return found
 
-    @property
-    def monitored(self) -> bool:
-        """Whether the comparison detectors (torque stuck, encoder frozen, torque loss) run:
-        not until ``settle_cycles`` of steady TPDO timing have passed since a gap."""
-        return self._steady_cycles >= self.config.fdir.settle_cycles
-
-    def _watch_monitoring(self, gap: bool) -> None:
-        """A controlled stop when the comparison detectors have waited for steady TPDO
-        timing longer than ``max_unmonitored_s``: no machine runs blind to a torque loss."""
-        since, gaps = self._unmonitored
-        if self.monitored:
-            self._unmonitored = (None, 0)
-            return
-        since = self.t_s if since is None else since
-        self._unmonitored = (since, gaps + gap)
-        waited = self.t_s - since
-        if waited > self.config.fdir.max_unmonitored_s and self.mode != SAFE_STOP:
-            self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {waited:.3f} s for steady TPDO timing "
-                                  f"({gaps + gap} measurement gaps since): the bus, the drives or this host miss the cycle")
-
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
         fd = self.config.fdir
         # Needs redundancy: with n bidirectional drives every torque reversal crosses a
         # gap, during which the mesh carries nothing -- indistinguishable from a loss.
         if not self._started or self.mode != REDUNDANT:
             return []
-        if not self.monitored:
+        if not self.timing.monitored:  # a stall's transient is not a loss
             self.residual_count = 0
             return []
         a = self._a
@@ -653,13 +620,12 @@ class Supervisor:
         # A measurement gap: several drives silent at once, or frames that arrive late in a
         # bunch (bus delay) -- the timing of these samples cannot be trusted.
         gap = late or (self.healthy & ~fresh).sum() >= 2
-        age_before = self.tpdo_age_syncs
+        age_before = self.timing.age_syncs
         for det in self._detect(fresh, alive, gap):  # a gap restarts the TPDO-age acquisition
             if self.mode != SAFE_STOP:
                 self._fail(det)
-        self._watch_monitoring(gap)
-        timed = self._tpdo_age[AGE_TAKEN] >= 0
-        age = self.tpdo_age_syncs
+        timed = self.timing.taken
+        age = self.timing.age_syncs
         if not timed or age != age_before:
             # A measurement gap, or TPDOs whose age is not known yet or just changed: restart
             # the momentum balance, and the velocity from two samples of known timing (it is
@@ -667,7 +633,7 @@ class Supervisor:
             # a period apart, and their torques may not tell).
             self.observer.reset()
             self._q_measured_s = None
-        if self._tpdo_age[AGE_TAKEN] > cfg.fdir.max_tpdo_age_syncs and self.mode != SAFE_STOP:
+        if self.timing.too_old and self.mode != SAFE_STOP:
             self._enter_safe_stop(None, "TPDO latency", f"the drives' TPDOs are {age} SYNCs old ({age * cfg.period_s * 1e3:g} ms), "
                                   f"more than max_tpdo_age_syncs = {cfg.fdir.max_tpdo_age_syncs}: no loop is closed on data that old")
         q_new = self._estimate_q(self.healthy & fresh)

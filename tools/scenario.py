@@ -587,7 +587,7 @@ def supervisor_summary(sv: Supervisor) -> dict:
         "wrong_sign_setpoints": int(sv.wrong_sign_setpoints),
         "bus_suspect_cycles": int(sv.silence.bus_suspect_cycles),
         # cycles per TPDO age in SYNCs (a latency all drives share; "-1": being acquired after a gap)
-        "tpdo_age_cycles": {str(age): n for age, n in sorted(sv.tpdo_ages_seen.items())},
+        "tpdo_age_cycles": {str(age): n for age, n in sorted(sv.timing.cycles_by_age.items())},
         "compute_p50_us": round(float(np.median(sv.compute_times.samples())) * 1e6, 1) if sv.compute_times.count else None,
         "overruns": int(sv.overruns),
     }
