@@ -467,7 +467,8 @@ def bench_realtime(quick: bool) -> dict:
     r = realtime_crossprocess(REALTIME_SECONDS[quick])
     hosted = realtime_crossprocess(REALTIME_SECONDS[quick], topology="rig-hosted", spin=True)
     keys = ("topology", "processes", "spin", "achieved_rate_hz", "cycle_time_us", "compute_time_us", "compute_io_time_us",
-            "tpdo_wait_us", "overruns", "skipped_slots", "deadline_misses", "late_tpdo_cycles", "rig_work_per_sync_us", "modes")
+            "tpdo_wait_us", "overruns", "skipped_slots", "deadline_misses", "late_tpdo_cycles", "rig_work_per_sync_us", "modes",
+            "mode_changes", "detections", "tpdo_age_cycles", "tracking_error_rad", "contact_losses", "passed")
     return {
         **r,
         **_realtime_targets(r),
@@ -556,6 +557,13 @@ def checks(report: dict) -> dict:
     return out
 
 
+def _realtime_verdict(r: dict) -> str:
+    """What the real-time run did to the machine: modes with their causes, detections."""
+    changes = "; ".join(f"{c['mode']} at {c['t_s']:.3f} s ({c['cause']})" for c in r["mode_changes"]) or "no mode change"
+    found = ", ".join(f"{d['kind']} {d['line']}" for d in r["detections"]) or "none"
+    return f"{changes}; detections: {found}; tracking error {r['tracking_error_rad'] * 1e3:.1f} mrad"
+
+
 def summary_text(report: dict) -> str:
     m, s = report["machine"], report["sections"]
     lines = [f"hil bench {'--quick ' if report['quick'] else ''}{m['date_utc']}  nproc {m['nproc']}  python {m['python']}  "
@@ -597,11 +605,13 @@ def summary_text(report: dict) -> str:
                  f"{rt['cycle_time_us']['p99_us']} / {rt['cycle_time_us']['max_us']} us, compute + I/O p50 / p99 "
                  f"{rt['compute_io_time_us']['p50_us']} / {rt['compute_io_time_us']['p99_us']} us, misses {100 * rt['miss_fraction']:.2f} % "
                  f"(targets p99 <= 300 us: {'met' if rt['target_p99_met'] else 'NOT met'}, < 0.5 %: {'met' if rt['target_misses_met'] else 'NOT met'})")
+    lines.append(f"  verdict: {_realtime_verdict(rt)}")
     h = rt["rig_hosted_spinning"]
     lines.append(f"  rig hosting the bus, 2 processes spinning: {h['achieved_rate_hz']} Hz, cycle p50 / p99 {h['cycle_time_us']['p50_us']} / "
                  f"{h['cycle_time_us']['p99_us']} us, compute + I/O p50 / p99 {h['compute_io_time_us']['p50_us']} / {h['compute_io_time_us']['p99_us']} us, "
                  f"misses {100 * h['miss_fraction']:.2f} % (p99 <= 300 us: {'met' if h['target_p99_met'] else 'NOT met'}, "
                  f"< 0.5 %: {'met' if h['target_misses_met'] else 'NOT met'})")
+    lines.append(f"  verdict: {_realtime_verdict(h)}")
     idle = rt["supervisor_step_idle_gap"]
     lines.append(f"  supervisor step in process, p50 / p99: back to back {idle['back_to_back']['p50_us']} / {idle['back_to_back']['p99_us']} us, "
                  f"after {idle['gap_s'] * 1e3:g} ms asleep {idle['after_idle_gap']['p50_us']} / {idle['after_idle_gap']['p99_us']} us ({idle['p50_ratio']}x)")

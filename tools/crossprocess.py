@@ -486,6 +486,8 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
         "rig_work_per_sync_us": rig_report["rig_work_per_sync"],
         "modes": result.metrics["modes"],
         "detections": result.metrics["detections"],
+        "mode_changes": [{"t_s": e["t_s"], "mode": e["mode"], "cause": e["cause"]} for e in result.events[1:]],
+        "tpdo_age_cycles": result.metrics["tpdo_age_cycles"],
         "tracking_error_rad": result.metrics["tracking_error_before_fault_rad"],
         "contact_losses": result.metrics["contact_losses"],
         "criteria": result.criteria,
