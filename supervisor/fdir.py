@@ -202,7 +202,8 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
 class TpdoTiming:
     """How many SYNCs old the TPDOs are (a latency all drives share, acquired after every
     measurement gap by ``update_line_detectors``), and whether the timing has been steady
-    long enough for the comparison detectors (``settle_cycles``)."""
+    long enough for the comparison detectors (``settle_cycles``). The plain attributes
+    are this cycle's, set by ``restart`` and ``end_cycle``."""
 
     def __init__(self, fd: FdirConfig):
         self.state = np.zeros(3, np.int64)  # AGE_TAKEN, AGE_ACQUIRING_CYCLES, AGE_PROVISIONAL (kernel in/out)
@@ -213,25 +214,10 @@ class TpdoTiming:
         self.cycles_by_age: collections.Counter = collections.Counter()  # live cycles per age taken (-1: acquiring)
         self.unmonitored_since_s: float | None = None
         self.gaps_unmonitored = 0
-
-    @property
-    def taken(self) -> bool:
-        return bool(self.state[AGE_TAKEN] >= 0)
-
-    @property
-    def age_syncs(self) -> int:
-        """The age taken, or while it is being acquired the best fit so far."""
-        return int(self.state[AGE_TAKEN] if self.state[AGE_TAKEN] >= 0 else self.state[AGE_PROVISIONAL])
-
-    @property
-    def too_old(self) -> bool:
-        """TPDOs older than ``max_tpdo_age_syncs``: no loop is closed on them."""
-        return bool(self.state[AGE_TAKEN] > self.max_age_syncs)
-
-    @property
-    def monitored(self) -> bool:
-        """Whether the comparison detectors (torque stuck, encoder frozen, torque loss) run."""
-        return self.steady_cycles >= self.settle_cycles
+        self.taken = True  # the age is known (not being acquired)
+        self.age_syncs = 0  # the age taken, or while it is acquired the best fit so far
+        self.too_old = False  # taken and older than max_tpdo_age_syncs: no loop is closed on it
+        self.monitored = True  # the comparison detectors (stuck, frozen, torque loss) run
 
     def restart(self) -> None:
         """A measurement gap: the age may have changed, it is acquired anew."""
@@ -239,10 +225,16 @@ class TpdoTiming:
         self.score[:] = 0.0
 
     def end_cycle(self, gap: bool, live: bool, t_s: float) -> float:
-        """Book this cycle; returns how long (s) the comparison detectors have been waiting."""
+        """Book this cycle (after ``update_line_detectors``); returns how long (s) the
+        comparison detectors have been waiting for steady timing."""
+        taken = int(self.state[AGE_TAKEN])
+        self.taken = taken >= 0
+        self.age_syncs = taken if self.taken else int(self.state[AGE_PROVISIONAL])
+        self.too_old = taken > self.max_age_syncs
         self.steady_cycles = self.steady_cycles + 1 if not gap and self.taken else 0
+        self.monitored = self.steady_cycles >= self.settle_cycles
         if live:
-            self.cycles_by_age[int(self.state[AGE_TAKEN])] += 1
+            self.cycles_by_age[taken] += 1
         if self.monitored:
             self.unmonitored_since_s, self.gaps_unmonitored = None, 0
             return 0.0

@@ -398,14 +398,15 @@ class Supervisor:
         # Torque stuck: the drive's own torque actual departs from the lagged command, at
         # the TPDO age the lines agree on. Encoder frozen: counts still while the other
         # lines say it moved.
-        if self._started and live.sum() > self.n:
+        n_live = int(live.sum())
+        if self._started and n_live > self.n:
             predicted_counts = self._leave_one_out_phi(live) * self.counts_per_rad
         else:
             predicted_counts = self._no_prediction
         alarms = update_line_detectors(live, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
                                        predicted_counts, self.counts, self._line_state, self._detector_limits,
                                        self.timing.state, self.timing.score, self.timing.monitored)
-        waited_s = self.timing.end_cycle(gap, bool(live.any()), self.t_s)
+        waited_s = self.timing.end_cycle(gap, n_live > 0, self.t_s)
         if waited_s > fd.max_unmonitored_s and self.mode != SAFE_STOP:
             # No machine runs blind to a torque loss.
             self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {waited_s:.3f} s for steady TPDO timing "
