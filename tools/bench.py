@@ -468,7 +468,7 @@ def bench_realtime(quick: bool) -> dict:
     hosted = realtime_crossprocess(REALTIME_SECONDS[quick], topology="rig-hosted", spin=True)
     keys = ("topology", "processes", "spin", "achieved_rate_hz", "cycle_time_us", "compute_time_us", "compute_io_time_us",
             "tpdo_wait_us", "overruns", "skipped_slots", "deadline_misses", "late_tpdo_cycles", "rig_work_per_sync_us", "modes",
-            "mode_changes", "detections", "tpdo_age_cycles", "tracking_error_rad", "contact_losses", "passed")
+            "mode_changes", "detections", "tpdo_age_cycles", "tracking_error_rad", "contact_losses", "criteria", "passed")
     return {
         **r,
         **_realtime_targets(r),
