@@ -50,7 +50,7 @@ class FdirConfig:
     # comparison detectors (torque stuck, encoder frozen, torque loss) resume: the transient
     # of a stall is not a fault. Paused longer than max_unmonitored_s: a controlled stop.
     settle_cycles: int = 20
-    max_unmonitored_s: float = 1.0
+    max_unmonitored_s: float = 0.25
     frozen_cycles: int = 6
     frozen_counts: float = 30.0
     observer_gain_per_s: float = 100.0

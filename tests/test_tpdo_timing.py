@@ -101,3 +101,18 @@ def test_one_line_alone_cannot_make_the_tpdos_look_older():
     state[:] = 0.0
     fdir.update_line_detectors(*args)
     assert age[fdir.AGE_TAKEN] == -1 and not state[fdir.STUCK_CYCLES].any()
+
+
+def test_a_bus_that_keeps_dropping_frames_stops_the_machine_on_no_drive(tmp_path):
+    """Loss bursts every 20 ms: fault detection never gets 20 steady cycles, so after
+    max_unmonitored_s the supervisor stops the machine itself ("TPDO timing")."""
+    bursts = "".join(f"\n[[faults]]\nat_s = {1.0 + 0.02 * i:.2f}\ntarget = \"bus\"\nkind = \"loss_burst\"\nduration_s = 0.003\n"
+                     for i in range(25))
+    text = (SCENARIO_DIR / "arm2_bus_loss_burst.toml").read_text().split("[[faults]]")[0] + bursts + "\n[criteria]\n"
+    path = tmp_path / "arm2_bursts.toml"
+    path.write_text(text)
+    result = run_scenario(load_scenario(path))
+    assert result.metrics["detections"] == []
+    stop = result.events[-1]
+    assert stop["mode"] == "SAFE_STOP" and stop["cause"] == "TPDO timing" and stop["actuator"] is None
+    assert 1.25 <= stop["t_s"] <= 1.3  # 0.25 s after the first burst
