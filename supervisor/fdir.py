@@ -247,13 +247,14 @@ class TpdoTiming:
 class TorqueLagModel:
     """The drive's torque loop as the supervisor knows it from the datasheet:
     first-order lag; the value expected in the TPDO sampled at a SYNC, and in those
-    sampled up to ``max_age_syncs`` + 1 SYNCs before."""
+    sampled up to ``ages_syncs`` + 1 SYNCs before (the TPDO ages it can recognise, and
+    one more to widen the oldest one's window)."""
 
-    def __init__(self, k: int, bandwidth_hz: float, period_s: float, max_age_syncs: int = 1):
+    def __init__(self, k: int, bandwidth_hz: float, period_s: float, ages_syncs: int = 1):
         self.alpha = 1.0 - math.exp(-2.0 * math.pi * bandwidth_hz * period_s)
         self.applied = np.zeros(k)  # command made effective at the last SYNC
         self.upcoming = np.zeros(k)  # the loop output that the next SYNC's TPDO samples
-        self.by_age = np.zeros((max_age_syncs + 2, k))  # row d: expected in the TPDO of d SYNCs ago
+        self.by_age = np.zeros((ages_syncs + 2, k))  # row d: expected in the TPDO of d SYNCs ago
 
     def sync(self) -> np.ndarray:
         """Advance to a new SYNC; returns the expectations by TPDO age (row 0: this SYNC's)."""
