@@ -218,15 +218,15 @@ class TpdoTiming:
         self.age_syncs = 0  # the age taken, or while it is acquired the best fit so far
         self.too_old = False  # taken and older than max_tpdo_age_syncs: no loop is closed on it
         self.monitored = True  # the comparison detectors (stuck, frozen, torque loss) run
+        self.unmonitored_s = 0.0  # how long they have been waiting for steady timing
 
     def restart(self) -> None:
         """A measurement gap: the age may have changed, it is acquired anew."""
         self.state[:] = (-1, 0, self.age_syncs)
         self.score[:] = 0.0
 
-    def end_cycle(self, gap: bool, live: bool, t_s: float) -> float:
-        """Book this cycle (after ``update_line_detectors``); returns how long (s) the
-        comparison detectors have been waiting for steady timing."""
+    def end_cycle(self, gap: bool, live: bool, t_s: float) -> None:
+        """Book this cycle (after ``update_line_detectors``)."""
         taken = int(self.state[AGE_TAKEN])
         self.taken = taken >= 0
         self.age_syncs = taken if self.taken else int(self.state[AGE_PROVISIONAL])
@@ -236,12 +236,12 @@ class TpdoTiming:
         if live:
             self.cycles_by_age[taken] += 1
         if self.monitored:
-            self.unmonitored_since_s, self.gaps_unmonitored = None, 0
-            return 0.0
+            self.unmonitored_since_s, self.gaps_unmonitored, self.unmonitored_s = None, 0, 0.0
+            return
         if self.unmonitored_since_s is None:
             self.unmonitored_since_s = t_s
         self.gaps_unmonitored += gap
-        return t_s - self.unmonitored_since_s
+        self.unmonitored_s = t_s - self.unmonitored_since_s
 
 
 class TorqueLagModel:

@@ -406,11 +406,7 @@ class Supervisor:
         alarms = update_line_detectors(live, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
                                        predicted_counts, self.counts, self._line_state, self._detector_limits,
                                        self.timing.state, self.timing.score, self.timing.monitored)
-        waited_s = self.timing.end_cycle(gap, n_live > 0, self.t_s)
-        if waited_s > fd.max_unmonitored_s and self.mode != SAFE_STOP:
-            # No machine runs blind to a torque loss.
-            self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {waited_s:.3f} s for steady TPDO timing "
-                                  f"({self.timing.gaps_unmonitored} measurement gaps since): the bus, the drives or this host miss the cycle")
+        self.timing.end_cycle(gap, n_live > 0, self.t_s)
         if alarms:
             age = self.timing.age_syncs
             for i in np.flatnonzero(live).tolist():
@@ -421,6 +417,21 @@ class Supervisor:
                 if self.frozen_count[i] >= fd.frozen_cycles and self.frozen_motion[i] > fd.frozen_counts and not math.isnan(predicted_counts[i]):
                     found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, expected {self.frozen_motion[i]:.0f} counts"))
         return found
+
+    def _stop_on_untrusted_timing(self) -> None:
+        """A controlled stop, on no drive, when the TPDO timing cannot be trusted: TPDOs
+        older than ``max_tpdo_age_syncs``, or fault detection waiting for steady timing
+        longer than ``max_unmonitored_s`` (no machine runs blind to a torque loss)."""
+        if self.mode == SAFE_STOP:
+            return
+        fd, t = self.config.fdir, self.timing
+        if t.too_old:
+            self._enter_safe_stop(None, "TPDO latency", f"the drives' TPDOs are {t.age_syncs} SYNCs old "
+                                  f"({t.age_syncs * self.config.period_s * 1e3:g} ms), more than max_tpdo_age_syncs = "
+                                  f"{fd.max_tpdo_age_syncs}: no loop is closed on data that old")
+        elif t.unmonitored_s > fd.max_unmonitored_s:
+            self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {t.unmonitored_s:.3f} s for steady TPDO timing "
+                                  f"({t.gaps_unmonitored} measurement gaps since): the bus, the drives or this host miss the cycle")
 
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
         fd = self.config.fdir
@@ -622,7 +633,9 @@ class Supervisor:
         # bunch (bus delay) -- the timing of these samples cannot be trusted.
         gap = late or (self.healthy & ~fresh).sum() >= 2
         age_before = self.timing.age_syncs
-        for det in self._detect(fresh, alive, gap):  # a gap restarts the TPDO-age acquisition
+        found = self._detect(fresh, alive, gap)  # a gap restarts the TPDO-age acquisition
+        self._stop_on_untrusted_timing()
+        for det in found:
             if self.mode != SAFE_STOP:
                 self._fail(det)
         timed = self.timing.taken
@@ -634,9 +647,6 @@ class Supervisor:
             # a period apart, and their torques may not tell).
             self.observer.reset()
             self._q_measured_s = None
-        if self.timing.too_old and self.mode != SAFE_STOP:
-            self._enter_safe_stop(None, "TPDO latency", f"the drives' TPDOs are {age} SYNCs old ({age * cfg.period_s * 1e3:g} ms), "
-                                  f"more than max_tpdo_age_syncs = {cfg.fdir.max_tpdo_age_syncs}: no loop is closed on data that old")
         q_new = self._estimate_q(self.healthy & fresh)
         if q_new is not None:
             sampled_s = self.t_s - age * cfg.period_s  # when the drives sampled these TPDOs
