@@ -42,6 +42,10 @@ def test_report_names_date_machine_and_every_section(report):
     assert hosted["topology"] == "rig-hosted" and hosted["processes"] == 2 and hosted["spin"] is True
     assert hosted["achieved_rate_hz"] > 0 and 0 < hosted["compute_io_time_us"]["p50_us"] <= hosted["cycle_time_us"]["p50_us"]
     assert 0.0 <= hosted["miss_fraction"] <= 1.0 and isinstance(hosted["target_misses_met"], bool)
+    for mode, w in rt["host_wake_lateness"].items():  # the host's own timing, no work done
+        assert w["spin"] is (mode == "spinning") and w["seconds"] > 0
+        assert 0 <= w["p50_us"] <= w["p99_us"] <= w["p99_9_us"] <= w["max_us"]
+        assert 0.0 <= w["late_for_budget_fraction"] <= 1.0
     camp = report["sections"]["campaign_throughput"]
     assert camp["runs"] == 4 and camp["runs_per_s_1_worker"] > 0 and camp["runs_per_s_2_workers"] > 0
     assert report["checks"] and all(report["checks"].values()), [k for k, ok in report["checks"].items() if not ok]
@@ -79,6 +83,15 @@ def test_lockstep_runs_are_sane(report):
     breakdown = lock["demo"]["breakdown_per_cycle"]
     assert {"supervisor_step_us", "rig_integrate_period_us", "bus_send_us", "supervisor_allocation_us"} <= set(breakdown)
     assert 0 < breakdown["rig_integrate_period_us"] <= breakdown["rig_handle_all_frames_us"]  # nested in handle
+    for name in ("demo", "rrr3_circle"):  # the floor: the cycle's frames, allocation and plant, replayed alone
+        floor = lock[name]["floor_per_cycle"]
+        assert min(floor["frames_us"], floor["allocation_us"], floor["plant_us"]) > 0
+        assert floor["total_us"] == pytest.approx(floor["frames_us"] + floor["allocation_us"] + floor["plant_us"], abs=0.2)
+        run = lock[name]["kernel"]  # period = real-time factor x wall time per cycle
+        assert floor["ceiling_real_time_factor"] == pytest.approx(run["real_time_factor"] * run["wall_us_per_cycle"] / floor["total_us"], rel=0.02)
+        assert floor["logic_us"] == pytest.approx(lock[name]["kernel"]["wall_us_per_cycle"] - floor["total_us"], abs=0.2)
+    # the replay carries the run's own traffic: SYNC + 3 RPDOs + 3 TPDOs per cycle, plus heartbeats
+    assert 7.0 < lock["demo"]["floor_per_cycle"]["frames_per_cycle"] < 7.6
 
 
 def test_bus_load_per_scenario(report):

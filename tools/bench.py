@@ -3,8 +3,10 @@
 Sections (numbered as in the issue):
   1 allocation   fast path vs plain cvxpy (supervisor.allocation.benchmark_allocation)
   -  plant       us per sub-step, numba kernel vs numpy reference (+ their agreement)
-  2 lockstep     simulated seconds per wall second of whole scenarios (supervisor + rig)
-  3 realtime     1 kHz across processes: `hil bus` + `hil rig` subprocesses, supervisor here
+  2 lockstep     simulated seconds per wall second of whole scenarios (supervisor + rig),
+                 and the floor: the cycle's frames, allocation and plant replayed alone
+  3 realtime     1 kHz across processes: `hil bus` + `hil rig` subprocesses, supervisor here,
+                 and how late this host wakes an idle process for a 1 ms deadline
   4 bus_load     frames of a lockstep run on a passive node, bit-accurate worst-case length
   5 campaign     runs per wall second with 1 and 2 local workers, same runs
   6 memory       resident memory of a long run at the short run's length and at its end
@@ -15,6 +17,7 @@ checks that must hold on any machine (no constraint violation, agreement, ...).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import datetime
 import math
@@ -270,6 +273,58 @@ def lockstep_breakdown(sc) -> dict:
     return out
 
 
+def lockstep_floor(sc, repeats: int = 3) -> dict:
+    """What a lockstep cycle of ``sc`` costs at the least, however the Python around it is
+    written (us per cycle): its CAN frames as python-can messages through the lockstep bus
+    (built, sent, received), the allocation of its torque demand (TorqueAllocator.solve)
+    and one period of the plant (Plant.step_period at its sub-steps). The cycles of one
+    run are recorded, then replayed piece by piece without the supervisor's estimation,
+    FDIR and control law, or the drives' CiA 402 / PDO logic and torque loops. The
+    real-time factor that this cost allows is the ceiling of any rewrite of that logic;
+    each piece is its fastest of ``repeats`` replays."""
+    import can
+
+    cycles = int(round(sc.duration_s / sc.period_s))
+    frames, demands, states = [], [], []
+    with _sniffed_lockstep(sc) as (rig, master, sv, sniffer, _):
+        for _ in range(cycles):
+            master.send_sync()
+            master.collect()
+            sv.step()
+            frames.append([(m.arbitration_id, bytes(m.data)) for m in _drain(sniffer)])
+            # the cycle's demand, as the supervisor allocated it (preload sides, failed lines)
+            demands.append((sv.tau.copy(), np.array(sv._a), sv.healthy.copy(), np.where(sv.bidirectional, 0, sv.sense)))
+            states.append(copy.deepcopy(rig.state))
+        xi_nm, plant, allocator = rig.xi_applied.copy(), rig.plant, sv.allocator
+    channel = f"floor-{os.getpid()}-{time.perf_counter_ns()}"
+    sender, receiver = open_lockstep_bus(channel), open_lockstep_bus(channel)
+    best = {"frames_us": math.inf, "allocation_us": math.inf, "plant_us": math.inf}
+    try:
+        for _ in range(repeats):
+            scratch = copy.deepcopy(states)  # each replay integrates from the recorded states
+            t0 = time.perf_counter()
+            for cycle in frames:
+                for cob, data in cycle:
+                    sender.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+                    receiver.recv(0.0)
+            t1 = time.perf_counter()
+            for tau, a, healthy, sense in demands:
+                allocator.solve(tau, a, healthy=healthy, sense=sense)
+            t2 = time.perf_counter()
+            for state in scratch:
+                substeps = plant.substeps_for(state.q, sc.period_s)
+                plant.step_period(state, np.tile(xi_nm, (substeps, 1)), None, sc.period_s / substeps)
+            t3 = time.perf_counter()
+            for key, dt in (("frames_us", t1 - t0), ("allocation_us", t2 - t1), ("plant_us", t3 - t2)):
+                best[key] = min(best[key], dt / cycles * 1e6)
+    finally:
+        sender.shutdown()
+        receiver.shutdown()
+    total = sum(best.values())
+    return {**{k: _r(v, 1) for k, v in best.items()}, "frames_per_cycle": _r(sum(map(len, frames)) / cycles, 2),
+            "total_us": _r(total, 1), "ceiling_real_time_factor": _r(sc.period_s * 1e6 / total, 1)}
+
+
 def bench_lockstep(quick: bool) -> dict:
     shipped = {p.stem for p in shipped_scenarios()}
     out = {}
@@ -296,40 +351,53 @@ def bench_lockstep(quick: bool) -> dict:
         if target is not None:
             out[name]["target_real_time_factor"] = target
             out[name]["target_met"] = rtf is not None and rtf >= target
+            floor = out[name]["floor_per_cycle"] = lockstep_floor(sc)
+            # what the rest of the cycle (the Python logic) costs now, and may cost at the target
+            floor["logic_us"] = _r(out[name]["kernel"]["wall_us_per_cycle"] - floor["total_us"], 1)
+            floor["logic_budget_at_target_us"] = _r(sc.period_s * 1e6 / target - floor["total_us"], 1)
     return out
 
 
 # ---------------------------------------------------------------------------- 4 bus load
+@contextmanager
+def _sniffed_lockstep(sc):
+    """``sc`` built for lockstep and booted, with a passive node on its virtual bus:
+    yields (rig, master, supervisor, sniffer, frames of the boot); closes every bus."""
+    rig, master, sv, buses = build(sc)
+    sniffer = open_lockstep_bus(buses[0].channel_id)
+    try:
+        sv.boot()
+        yield rig, master, sv, sniffer, len(_drain(sniffer))
+    finally:
+        for b in (*buses, sniffer):
+            b.shutdown()
+
+
+def _drain(bus) -> list:
+    """Every frame waiting on ``bus``."""
+    frames = []
+    msg = bus.recv(0.0)
+    while msg is not None:
+        frames.append(msg)
+        msg = bus.recv(0.0)
+    return frames
+
+
 def measure_bus_load(sc, window_s: float = 0.01) -> dict:
     """Run ``sc`` in lockstep with a passive node on its virtual bus and measure the load.
 
     Frames of the boot (NMT, SDO configuration) happen before simulated time starts
     and are counted apart; every other frame is stamped with the rig's time."""
-    rig, master, sv, buses = build(sc)
-    sniffer = open_lockstep_bus(buses[0].channel_id)
     meter = busload.BusLoadMeter(bitrate_bps=int(sc.bus["bitrate"]), window_s=window_s)
-
-    def drain(t_s: float) -> None:
-        msg = sniffer.recv(0.0)
-        while msg is not None:
-            meter.add(msg, t_s)
-            msg = sniffer.recv(0.0)
-
-    try:
-        sv.boot()
-        boot_frames = 0
-        while sniffer.recv(0.0) is not None:
-            boot_frames += 1
-        rig.on_cycle = lambda: drain(rig.t_s)
-        cycles = int(round(sc.duration_s / sc.period_s))
+    cycles = int(round(sc.duration_s / sc.period_s))
+    with _sniffed_lockstep(sc) as (rig, master, sv, sniffer, boot_frames):
+        rig.on_cycle = lambda: [meter.add(msg, rig.t_s) for msg in _drain(sniffer)]
         for _ in range(cycles):
             master.send_sync()
             master.collect()
             sv.step()
-        drain(rig.t_s)
-    finally:
-        for b in (*buses, sniffer):
-            b.shutdown()
+        for msg in _drain(sniffer):
+            meter.add(msg, rig.t_s)
     out = meter.summary(sc.duration_s)
     out["boot_frames"] = boot_frames
     out["frames_per_cycle"] = _r(meter.frames / cycles, 2)
@@ -439,6 +507,35 @@ def step_time_with_idle_gap(cycles: int, gap_s: float = 0.0005) -> dict:
     return out
 
 
+REALTIME_BUDGET_US = 300.0  # the issue's p99 compute + I/O per 1 ms cycle
+
+
+def wake_lateness(seconds: float, period_s: float = 1e-3, spin: bool = False) -> dict:
+    """How late this host wakes a process for a periodic deadline, with no work to do
+    (what cyclictest measures, in Python, as the supervisor's loop waits): sleeping to
+    each deadline or, with ``spin``, polling the clock. ``late_for_budget_fraction``: the
+    periods woken so late that the target's compute + I/O budget no longer fits -- the
+    miss rate this host imposes on a 1 kHz loop before it does any work."""
+    n = int(round(seconds / period_s))
+    late = np.empty(n)
+    deadline = time.perf_counter() + period_s
+    for i in range(n):
+        if spin:
+            while time.perf_counter() < deadline:
+                pass
+        else:
+            left = deadline - time.perf_counter()
+            if left > 0.0:
+                time.sleep(left)
+        now = time.perf_counter()
+        late[i] = now - deadline
+        deadline = max(deadline + period_s, now)  # behind: the next deadline is now, as the loop restarts
+    us = late * 1e6
+    return {"seconds": seconds, "spin": spin, "p50_us": _r(np.median(us), 1), "p99_us": _r(np.percentile(us, 99), 1),
+            "p99_9_us": _r(np.percentile(us, 99.9), 1), "max_us": _r(us.max(), 1),
+            "late_for_budget_fraction": _r(float(np.mean(us > period_s * 1e6 - REALTIME_BUDGET_US)), 5)}
+
+
 def _realtime_targets(r: dict) -> dict:
     """The issue's targets on one real-time run. "p99 cycle time <= 300 us of compute + I/O":
     the supervisor's own work in a cycle (SYNC out, step, RPDOs out), not the drives' answer
@@ -447,8 +544,8 @@ def _realtime_targets(r: dict) -> dict:
     busy = r["compute_io_time_us"]
     miss_fraction = r["deadline_miss_fraction"]
     return {
-        "target_p99_cycle_us": 300.0,
-        "target_p99_met": busy["p99_us"] is not None and busy["p99_us"] <= 300.0,
+        "target_p99_cycle_us": REALTIME_BUDGET_US,
+        "target_p99_met": busy["p99_us"] is not None and busy["p99_us"] <= REALTIME_BUDGET_US,
         "target_miss_fraction": 0.005,
         "miss_fraction": round(miss_fraction, 5),
         "target_misses_met": miss_fraction < 0.005,
@@ -464,6 +561,7 @@ def bench_realtime(quick: bool) -> dict:
     from .crossprocess import realtime_crossprocess
 
     idle = step_time_with_idle_gap(300 if quick else 3000)
+    host = {mode: wake_lateness(REALTIME_SECONDS[quick] / 3, spin=mode == "spinning") for mode in ("sleeping", "spinning")}
     r = realtime_crossprocess(REALTIME_SECONDS[quick])
     hosted = realtime_crossprocess(REALTIME_SECONDS[quick], topology="rig-hosted", spin=True)
     keys = ("topology", "processes", "spin", "achieved_rate_hz", "cycle_time_us", "compute_time_us", "compute_io_time_us",
@@ -473,6 +571,7 @@ def bench_realtime(quick: bool) -> dict:
         **r,
         **_realtime_targets(r),
         "supervisor_step_idle_gap": idle,
+        "host_wake_lateness": host,
         "rig_hosted_spinning": {**{k: hosted[k] for k in keys}, **_realtime_targets(hosted)},
     }
 
@@ -599,6 +698,11 @@ def summary_text(report: dict) -> str:
                 f"{k.removesuffix('_us')} {v:.0f}" for k, v in r["breakdown_per_cycle"].items()) + " us")
         if "target_real_time_factor" in r:
             lines.append(f"  {'':<14} target {r['target_real_time_factor']:g}x: {'met' if r['target_met'] else 'NOT met'}")
+        if "floor_per_cycle" in r:
+            f = r["floor_per_cycle"]
+            lines.append(f"  {'':<14} floor per cycle: frames {f['frames_us']} ({f['frames_per_cycle']} per cycle) + allocation "
+                         f"{f['allocation_us']} + plant {f['plant_us']} = {f['total_us']} us, ceiling {f['ceiling_real_time_factor']}x; "
+                         f"the rest (Python logic) {f['logic_us']} us now, {f['logic_budget_at_target_us']} us at the target")
     rt = s["realtime_cross_process"]
     lines.append(f"3 real time across processes ({rt['scenario']}, {rt['seconds']:g} s at {1 / rt['period_s']:g} Hz): "
                  f"{rt['achieved_rate_hz']} Hz achieved, cycle p50 / p99 / max {rt['cycle_time_us']['p50_us']} / "
@@ -612,6 +716,10 @@ def summary_text(report: dict) -> str:
                  f"misses {100 * h['miss_fraction']:.2f} % (p99 <= 300 us: {'met' if h['target_p99_met'] else 'NOT met'}, "
                  f"< 0.5 %: {'met' if h['target_misses_met'] else 'NOT met'})")
     lines.append(f"  verdict: {_realtime_verdict(h)}")
+    for mode, w in rt["host_wake_lateness"].items():
+        lines.append(f"  host wake-up lateness, one idle process {mode} to 1 ms deadlines ({w['seconds']:g} s): p50 / p99 / p99.9 / max "
+                     f"{w['p50_us']} / {w['p99_us']} / {w['p99_9_us']} / {w['max_us']} us; woken too late for the "
+                     f"{REALTIME_BUDGET_US:g} us budget: {100 * w['late_for_budget_fraction']:.2f} %")
     idle = rt["supervisor_step_idle_gap"]
     lines.append(f"  supervisor step in process, p50 / p99: back to back {idle['back_to_back']['p50_us']} / {idle['back_to_back']['p99_us']} us, "
                  f"after {idle['gap_s'] * 1e3:g} ms asleep {idle['after_idle_gap']['p50_us']} / {idle['after_idle_gap']['p99_us']} us ({idle['p50_ratio']}x)")
