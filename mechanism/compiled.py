@@ -134,6 +134,24 @@ def rotor_coriolis_kernel(trans_kind, a_const, tp, ratio6, actuated, q, qd, jm, 
     return OK
 
 
+@njit(cache=True)
+def rotor_terms_kernel(trans_kind, a_const, tp, ratio6, actuated, q, qd, jm, step, a_out, mr_out, c_out):
+    """What the rotors add to the rigid-limit model at (q, qd), in one call: A(q) into
+    a_out (n x k), M_r = A diag(jm) A^T into mr_out (n x n), and its Coriolis terms
+    (rotor_coriolis_kernel) into c_out (n). Returns OK or OUT_OF_REACH."""
+    n, k = a_const.shape
+    h, theta, jac = np.empty(k), np.empty(6), np.empty((6, 3))
+    if transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, q, a_out, h, theta, jac) != OK:
+        return OUT_OF_REACH
+    for i in range(n):
+        for j in range(n):
+            m = 0.0
+            for c in range(k):
+                m += a_out[i, c] * jm[c] * a_out[j, c]
+            mr_out[i, j] = m
+    return rotor_coriolis_kernel(trans_kind, a_const, tp, ratio6, actuated, q, qd, jm, step, c_out)
+
+
 def pack(tr, n: int):
     """(trans_kind, A or a placeholder of A's shape, trans_params, ratio6, actuated): the
     arguments of ``transmission_kernel`` for a LinearTransmission or ParallelTransmission."""

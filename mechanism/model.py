@@ -323,15 +323,23 @@ class Mechanism:
         terms of the rotor inertia seen through a pose-dependent A(q),
         c_r = (dM_r/dt) qd - 1/2 d/dq (qd^T M_r qd), by central differences (zero for a
         linear transmission, whose M_r is constant)."""
+        return self.reflected_model(q, qd, step)[2]
+
+    def reflected_model(self, q: np.ndarray, qd: np.ndarray, step: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A(q), :meth:`reflected_mass_matrix`, :meth:`reflected_bias_nm`) at (q, qd)
+        together, as a control cycle needs them: for a parallel machine the rotors' share
+        of all three is one compiled call (``rotor_terms``)."""
         q = np.asarray(q, dtype=float)
         qd = np.asarray(qd, dtype=float)
-        bias = self.bias_nm(q, qd)
+        m, bias = self.mass_matrix(q), self.bias_nm(q, qd)
         if isinstance(self.transmission, LinearTransmission):
-            return bias
-        compiled = getattr(self.transmission, "rotor_coriolis_nm", None)
-        if compiled is not None:  # the same differences in one compiled call (ParallelTransmission)
-            return bias + compiled(q, qd, self.rotor_inertias_kgm2, step)
-        return bias + self.rotor_coriolis_reference_nm(q, qd, step)
+            return self.transmission.structure_matrix(q), m + self._constant_rotor_inertia_kgm2, bias
+        compiled = getattr(self.transmission, "rotor_terms", None)
+        if compiled is not None:
+            a, m_r, c_r = compiled(q, qd, self.rotor_inertias_kgm2, step)
+            return a, m + m_r, bias + c_r
+        a = self.structure_matrix(q)
+        return a, m + (a * self.rotor_inertias_kgm2) @ a.T, bias + self.rotor_coriolis_reference_nm(q, qd, step)
 
     def rotor_coriolis_reference_nm(self, q: np.ndarray, qd: np.ndarray, step: float = 1e-6) -> np.ndarray:
         """The rotor Coriolis terms of :meth:`reflected_bias_nm` in numpy (the reference)."""

@@ -147,11 +147,13 @@ class ParallelTransmission:
         a, h, _, _ = self._kernel("transmission_kernel", q, (), ((self.n, self.k), self.k, 6, (6, 3)))
         return a, h
 
-    def rotor_coriolis_nm(self, q: np.ndarray, qd: np.ndarray, rotor_inertia_kgm2: np.ndarray, step: float) -> np.ndarray:
-        """The rotor Coriolis terms of Mechanism.reflected_bias_nm in one compiled call."""
+    def rotor_terms(self, q: np.ndarray, qd: np.ndarray, rotor_inertia_kgm2: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A(q), A J_m A^T, its Coriolis terms at qd): the rotors' share of
+        Mechanism.reflected_model in one compiled call."""
         q = np.array(q, dtype=np.float64)
-        (out,) = self._kernel("rotor_coriolis_kernel", q, (np.array(qd, dtype=np.float64), rotor_inertia_kgm2, float(step)), (self.n,))
-        return out
+        a, m_r, c_r = self._kernel("rotor_terms_kernel", q, (np.array(qd, dtype=np.float64), rotor_inertia_kgm2, float(step)),
+                                   ((self.n, self.k), (self.n, self.n), self.n))
+        return a, m_r, c_r
 
     def motor_rates(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
         """Mechanism.motor_rates in one compiled call."""

@@ -660,11 +660,10 @@ class Supervisor:
         else:
             self.q = self.q + self.qd * cfg.period_s
         # The model at this cycle's estimate, once: structure matrix, inertia, bias.
-        a = self._a = self.model.structure_matrix(self.q)
-        m = self._m = self.model.reflected_mass_matrix(self.q, a)
-        self._bias = self.model.reflected_bias_nm(self.q, self.qd)
+        a, m, bias = self.model.reflected_model(self.q, self.qd)
+        self._a, self._m, self._bias = a, m, bias
         planned = self._no_load if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
-        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, self._bias)
+        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, bias)
         for det in self._detect_torque_loss(r):
             if self.mode != SAFE_STOP:
                 self._fail(det)
@@ -698,7 +697,6 @@ class Supervisor:
                     # Softer only through bidirectional meshes (backlash in the loop); a degraded
                     # machine that is still redundant keeps every mesh closed and its full gains.
                     scale = cfg.degraded_gain_scale if (self.bidirectional & self.healthy).any() else 1.0
-                    m, bias = self._m, self._bias
                     if self._pose_dependent:
                         # Model and allocation at the pose where this torque will act (see
                         # COMMAND_DELAY_PERIODS). The rotors' Coriolis terms through A(q) grow
@@ -708,9 +706,7 @@ class Supervisor:
                         # the tracking error (linearised: up to -1200 /s^2 against kp = 400 on
                         # the 6 s arc; measured 6.5 instead of 1.6 mrad there).
                         q_act = self.q + COMMAND_DELAY_PERIODS * cfg.period_s * qd_ref
-                        a = self.model.structure_matrix(q_act)
-                        m = self.model.reflected_mass_matrix(q_act, a)
-                        bias = self.model.reflected_bias_nm(q_act, qd_ref)
+                        a, m, bias = self.model.reflected_model(q_act, qd_ref)
                     self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=m, bias=bias) + planned
                     if self._pose_dependent:
                         # Keep the mesh torque xi - rotor share on the preload side, not only xi.

@@ -136,6 +136,25 @@ def test_compiled_kinematics_equal_the_numpy_reference(name):
         tr.phi(np.array([5.0, 5.0, 0.0]))
 
 
+@pytest.mark.parametrize("name", ["rrr3", "rpr3", "arm2"])
+def test_reflected_model_is_the_three_terms_together(name):
+    """One call for the control cycle: A(q), M + A J_m A^T and the bias, each as the
+    numpy reference builds it."""
+    mech = mechanism.load(name)
+    rng = np.random.default_rng(7)
+    poses = PATHS["circle"].poses[::40] if mech.n == 3 else rng.uniform(-1.0, 1.0, size=(5, mech.n))
+    for q in poses:
+        qd = rng.normal(scale=0.5, size=mech.n)
+        a, m, bias = mech.reflected_model(q, qd)
+        a_ref = mech.structure_matrix(q)
+        np.testing.assert_array_equal(a, a_ref)
+        m_ref = mech.mass_matrix(q) + (a_ref * mech.rotor_inertias_kgm2) @ a_ref.T
+        np.testing.assert_allclose(m, m_ref, rtol=1e-13, atol=0.0)
+        coriolis = 0.0 if name == "arm2" else mech.rotor_coriolis_reference_nm(q, qd)
+        np.testing.assert_allclose(bias, mech.bias_nm(q, qd) + coriolis, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(bias, mech.reflected_bias_nm(q, qd))
+
+
 @pytest.mark.parametrize("name", ["rrr3", "rpr3"])
 def test_compiled_rotor_coriolis_equals_the_numpy_reference(name):
     mech = mechanism.load(name)
