@@ -81,10 +81,11 @@ class SilenceDetector:
     def update(self, alive: np.ndarray, healthy: np.ndarray) -> list[int]:
         """``alive``: the lines that sent a TPDO since the last SYNC (late ones count)."""
         missing_now = healthy & ~alive
-        if not missing_now.any():  # the common cycle: every healthy drive answered
+        silent = np.count_nonzero(missing_now)
+        if not silent:  # the common cycle: every healthy drive answered
             self.missing[:] = 0
             return []
-        if missing_now.sum() >= 2:
+        if silent >= 2:
             # Several drives silent on the same SYNC: a bus problem, not one actuator.
             self.bus_suspect_cycles += 1
             return []

@@ -21,17 +21,21 @@ def gram_eigenvalue_range(a):
 
 
 @compiled_lazily
-def press_residuals(j, y):
-    """Leave-one-out (PRESS) residuals of the least-squares fit of y by a tall Jacobian J:
-    e_i / (1 - h_ii), with e = y - H y and H = J (J^T J)^-1 J^T -- what y_i misses from the
-    fit of the *other* rows, without refitting per row. NaN where 1 - h_ii <= 1e-9 (a row
-    the others cannot predict)."""
+def press_residuals(a, y, use):
+    """Leave-one-out (PRESS) residuals of the least-squares fit of y (k) by the rows
+    J_i = A[:, i]^T (A: n x k) of the lines with ``use``: e_i / (1 - h_ii), with
+    e = y - H y and H = J (J^T J)^-1 J^T over those rows -- what y_i misses from the fit
+    of the *other* rows, without refitting per row. NaN for the lines not used, and
+    where 1 - h_ii <= 1e-9 (a row the others cannot predict)."""
+    lines = np.flatnonzero(use)
+    j = np.ascontiguousarray(a[:, lines].T)
+    y_used = y[lines]
     hat = j @ np.linalg.solve(j.T @ j, j.T)
-    e = y - hat @ y
-    out = np.empty(y.size)
-    for i in range(y.size):
-        left = 1.0 - hat[i, i]
-        out[i] = e[i] / left if left > 1e-9 else np.nan
+    e = y_used - hat @ y_used
+    out = np.full(y.size, np.nan)
+    for r in range(lines.size):
+        left = 1.0 - hat[r, r]
+        out[lines[r]] = e[r] / left if left > 1e-9 else np.nan
     return out
 
 

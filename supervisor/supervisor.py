@@ -7,6 +7,9 @@ Per cycle (``step``, after ``master.send_sync()`` and ``master.collect()``):
 measure -> detect/isolate -> react -> estimate q -> control -> allocate ->
 verify -> send RPDOs. Modes: REDUNDANT -> DEGRADED -> SAFE_STOP, each change an
 event with time, cause and actuator.
+
+The per-cycle code counts the lines of a mask with ``np.count_nonzero``: on arrays of
+2..6 lines, ``.sum()`` and ``.any()`` cost ~0.7 µs of Python wrapper each, 0.2 µs for it.
 """
 from __future__ import annotations
 
@@ -326,7 +329,7 @@ class Supervisor:
     def _deflection_estimate(self) -> np.ndarray:
         """Expected mesh deflection from the reported torque (static mesh model)."""
         xi = self.torque_actual
-        if not self.bidirectional.any():  # every line on its preload flank
+        if not np.count_nonzero(self.bidirectional):  # every line on its preload flank
             return self.sense * (self.half_gap + np.abs(xi) / self.stiffness)
         # A bidirectional line crosses its gap when its torque reverses; blend the flank
         # smoothly (over +-10 mN m) so the joint estimate does not jump by b / ratio.
@@ -336,7 +339,7 @@ class Supervisor:
     def _estimate_q(self, use: np.ndarray, q_guess: np.ndarray | None = None, steps: int | None = None) -> np.ndarray | None:
         """Joint estimate from the motor encoders of the lines in ``use``: least squares
         of h_use(q) = phi - delta (Gauss-Newton; one step is exact for a linear h)."""
-        if use.sum() < self.n:
+        if np.count_nonzero(use) < self.n:
             return None
         target = self.phi - self._delta
         if not self._pose_dependent:
@@ -358,24 +361,21 @@ class Supervisor:
         lines, by the leave-one-out (PRESS) identity y_i - e_i / (1 - h_ii), instead of one
         fit per line. Linearised at the current estimate, as one Gauss-Newton step from it
         would be (exact for a constant A)."""
-        lines = np.flatnonzero(live)
         target = self.phi - self._delta
         if self._pose_dependent:
             a, h = self.model.structure_and_phi(self.q)
-            y = target[lines] - h[lines]
+            target = target - h
         else:
-            a, y = self.model.structure_matrix(), target[lines]
-        out = np.full(self.k, np.nan)
+            a = self.model.structure_matrix()
         try:
-            out[lines] = self.phi[lines] - small_linalg.press_residuals(np.ascontiguousarray(a[:, lines].T), y)
+            return self.phi - small_linalg.press_residuals(a, target, live)
         except np.linalg.LinAlgError:
-            pass  # the live lines do not span the joints
-        return out
+            return np.full(self.k, np.nan)  # the live lines do not span the joints
 
     def conditioning(self, a: np.ndarray, lines: np.ndarray) -> float:
         """sigma_min / sigma_max of the healthy columns, rows made commensurate and
         columns normalised: how far the remaining lines are from losing a direction."""
-        if lines.sum() < self.n:
+        if np.count_nonzero(lines) < self.n:
             return 0.0
         return float(small_linalg.scaled_sigma_ratio(a[:, lines], self._row_scale))
 
@@ -398,7 +398,7 @@ class Supervisor:
         # Torque stuck: the drive's own torque actual departs from the lagged command, at
         # the TPDO age the lines agree on. Encoder frozen: counts still while the other
         # lines say it moved.
-        n_live = int(live.sum())
+        n_live = np.count_nonzero(live)
         if self._started and n_live > self.n:
             predicted_counts = self._leave_one_out_phi(live) * self.counts_per_rad
         else:
@@ -631,7 +631,7 @@ class Supervisor:
         self._delta = self._deflection_estimate()  # once per cycle, from this cycle's torques
         # A measurement gap: several drives silent at once, or frames that arrive late in a
         # bunch (bus delay) -- the timing of these samples cannot be trusted.
-        gap = late or (self.healthy & ~fresh).sum() >= 2
+        gap = late or np.count_nonzero(self.healthy & ~fresh) >= 2
         age_before = self.timing.age_syncs
         found = self._detect(fresh, alive, gap)  # a gap restarts the TPDO-age acquisition
         self._stop_on_untrusted_timing()
@@ -696,7 +696,7 @@ class Supervisor:
                 else:
                     # Softer only through bidirectional meshes (backlash in the loop); a degraded
                     # machine that is still redundant keeps every mesh closed and its full gains.
-                    scale = cfg.degraded_gain_scale if (self.bidirectional & self.healthy).any() else 1.0
+                    scale = cfg.degraded_gain_scale if np.count_nonzero(self.bidirectional & self.healthy) else 1.0
                     if self._pose_dependent:
                         # Model and allocation at the pose where this torque will act (see
                         # COMMAND_DELAY_PERIODS). The rotors' Coriolis terms through A(q) grow
@@ -727,7 +727,7 @@ class Supervisor:
         return a @ self._motor_friction_nm(a.T @ qd_ref)
 
     def _non_redundant(self) -> bool:
-        return self.mode == DEGRADED and int(self.healthy.sum()) == self.n
+        return self.mode == DEGRADED and np.count_nonzero(self.healthy) == self.n
 
     def _filter_deviation(self, q_ref: np.ndarray, qd_ref: np.ndarray) -> None:
         """Low-pass (2nd order, critically damped, ``non_redundant_filter_hz``) the
@@ -749,7 +749,7 @@ class Supervisor:
                 return self._safe_stop_torque(a)
         sense = np.where(self.bidirectional, 0, self.sense)
         res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
-        if (res.status == STATUS_SATURATED and self.mode == DEGRADED and self.healthy.sum() > self.n
+        if (res.status == STATUS_SATURATED and self.mode == DEGRADED and np.count_nonzero(self.healthy) > self.n
                 and self.t_s - self._pattern_search_s >= 0.1):
             # Still redundant, but this pattern cannot produce the demand: look again at the
             # planned motion from here (kept when it is only this cycle's feedback; switched,

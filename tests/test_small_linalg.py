@@ -18,8 +18,15 @@ def test_compiled_equals_numpy(n, k):
         sv = np.linalg.svd(a, compute_uv=False)
         assert np.sqrt(hi) == pytest.approx(sv[0], rel=1e-12)
         y = rng.normal(size=k)
-        press = small_linalg.press_residuals(j, y)
-        np.testing.assert_allclose(press, small_linalg.press_residuals.py_func(j, y), rtol=1e-9, atol=1e-12)
+        every = np.ones(k, bool)
+        press = small_linalg.press_residuals(a, y, every)
+        np.testing.assert_allclose(press, small_linalg.press_residuals.py_func(a, y, every), rtol=1e-9, atol=1e-12)
+        use = every.copy()
+        use[rng.integers(k)] = False  # a line left out: NaN there, the others fitted without it
+        if np.count_nonzero(use) > n:
+            masked = small_linalg.press_residuals(a, y, use)
+            assert np.isnan(masked[~use]).all()
+            np.testing.assert_allclose(masked[use], small_linalg.press_residuals(a[:, use], y[use], np.ones(k - 1, bool)), rtol=1e-12)
         if k > n + 1:  # every row predictable from the others: the identity equals refitting without it
             for i in range(k):
                 others = np.arange(k) != i
@@ -30,7 +37,7 @@ def test_compiled_equals_numpy(n, k):
 def test_singular_systems_raise_like_numpy():
     a = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])  # rank 1
     with pytest.raises(np.linalg.LinAlgError):
-        small_linalg.press_residuals(np.ascontiguousarray(a.T), np.ones(3))
+        small_linalg.press_residuals(a, np.ones(3), np.ones(3, bool))
 
 
 def test_scaled_sigma_ratio_is_the_conditioning_of_the_scaled_normalised_columns():

@@ -565,13 +565,13 @@ class Evaluation:
         else:
             losses = np.asarray(contact_losses, int)
             new = losses - self._prev_losses
-            if new.any():
+            if np.count_nonzero(new):
                 self.losses_by_mode[mode] += new
                 if t_s < self.first_fault_s:
                     self.losses_before_fault += new
                 self._prev_losses = losses.copy()
         if mode != SAFE_STOP:
-            e = float(np.max(np.abs(np.asarray(q_ref) - np.asarray(q))))
+            e = max(map(abs, np.subtract(q_ref, q).tolist()))  # n <= 3: plain floats are cheaper
             if t_s < self.first_fault_s:
                 self.err_before = max(self.err_before, e)
             else:
