@@ -144,9 +144,16 @@ class Piecewise:
 
 @compiled_lazily
 def computed_torque(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref):
-    """(M accel + bias, accel) with accel = qdd_ref + kp (q_ref - q) + kd (qd_ref - qd)."""
+    """(M accel + bias, accel) with accel = qdd_ref + kp (q_ref - q) + kd (qd_ref - qd).
+    M accel as a loop: numba's ``@`` calls BLAS, several times dearer at n <= 3."""
     accel = qdd_ref + kp * (q_ref - q) + kd * (qd_ref - qd)
-    return m @ accel + bias, accel
+    tau = np.empty(bias.size)
+    for i in range(bias.size):
+        s = 0.0
+        for j in range(accel.size):
+            s += m[i, j] * accel[j]
+        tau[i] = s + bias[i]
+    return tau, accel
 
 
 class JointTracker:

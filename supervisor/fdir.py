@@ -299,9 +299,15 @@ class MomentumObserver:
 def momentum_observer_step(m, m_prev, qd, tau, bias, r, integral, p0, gain, period):
     """One period of MomentumObserver: ``integral`` += (tau - bias + M' qd + r) T (in place),
     returns the new r = K (M qd - p0 - integral); M' qd by the difference of M over the period."""
-    mdot_qd = (m - m_prev) @ qd / period
-    integral += (tau - bias + mdot_qd + r) * period
-    return gain * (m @ qd - p0 - integral)
+    n = qd.size
+    p = np.zeros(n)        # M qd
+    mdot_qd = np.zeros(n)  # (M - M_prev) qd / T
+    for i in range(n):     # loops: numba's ``@`` calls BLAS, several times dearer at n <= 3
+        for j in range(n):
+            p[i] += m[i, j] * qd[j]
+            mdot_qd[i] += (m[i, j] - m_prev[i, j]) * qd[j]
+    integral += (tau - bias + mdot_qd / period + r) * period
+    return gain * (p - p0 - integral)
 
 
 def isolate_by_column(r: np.ndarray, a: np.ndarray, candidates: list[int], xi: np.ndarray, sense: np.ndarray, tol: float):

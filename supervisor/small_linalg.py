@@ -3,6 +3,8 @@
 At these sizes numpy's ``linalg`` costs ~8 µs a call, nearly all of it the Python wrapper
 around LAPACK; the same LAPACK routines called from numba cost ~1-2 µs, and a
 pose-dependent machine (3-RRR) makes several such calls a cycle (see supervisor.jit).
+In the cycle, with the caches cold, a LAPACK call from numba costs several times that:
+``press_residuals``, called every cycle on every machine, is plain loops instead.
 Results agree with numpy to rounding (the tests compare them); a singular system raises
 ``numpy.linalg.LinAlgError`` either way.
 """
@@ -24,18 +26,58 @@ def gram_eigenvalue_range(a):
 def press_residuals(a, y, use):
     """Leave-one-out (PRESS) residuals of the least-squares fit of y (k) by the rows
     J_i = A[:, i]^T (A: n x k) of the lines with ``use``: e_i / (1 - h_ii), with
-    e = y - H y and H = J (J^T J)^-1 J^T over those rows -- what y_i misses from the fit
-    of the *other* rows, without refitting per row. NaN for the lines not used, and
-    where 1 - h_ii <= 1e-9 (a row the others cannot predict)."""
-    lines = np.flatnonzero(use)
-    j = np.ascontiguousarray(a[:, lines].T)
-    y_used = y[lines]
-    hat = j @ np.linalg.solve(j.T @ j, j.T)
-    e = y_used - hat @ y_used
-    out = np.full(y.size, np.nan)
-    for r in range(lines.size):
-        left = 1.0 - hat[r, r]
-        out[lines[r]] = e[r] / left if left > 1e-9 else np.nan
+    e = y - J beta, beta = (J^T J)^-1 J^T y and h_ii = J_i (J^T J)^-1 J_i^T over those
+    rows -- what y_i misses from the fit of the *other* rows, without refitting per row.
+    NaN for the lines not used, and where 1 - h_ii <= 1e-9 (a row the others cannot
+    predict). Written as loops over the n x n normal equations (Cholesky): numba's
+    LAPACK calls cost more than this whole function at these sizes."""
+    n, k = a.shape
+    chol = np.zeros((n, n))  # J^T J, lower triangle, then its Cholesky factor L in place
+    rhs = np.zeros(n)        # J^T y
+    for i in range(k):
+        if use[i]:
+            for r in range(n):
+                rhs[r] += a[r, i] * y[i]
+                for c in range(r + 1):
+                    chol[r, c] += a[r, i] * a[c, i]
+    for c in range(n):
+        pivot = chol[c, c]
+        for p in range(c):
+            pivot -= chol[c, p] * chol[c, p]
+        if not pivot > 1e-12 * chol[c, c]:  # also NaN
+            raise np.linalg.LinAlgError("the lines used do not span the joints")
+        chol[c, c] = np.sqrt(pivot)
+        for r in range(c + 1, n):
+            s = chol[r, c]
+            for p in range(c):
+                s -= chol[r, p] * chol[c, p]
+            chol[r, c] = s / chol[c, c]
+    beta = np.empty(n)  # L z = J^T y, then L^T beta = z
+    for r in range(n):
+        s = rhs[r]
+        for p in range(r):
+            s -= chol[r, p] * beta[p]
+        beta[r] = s / chol[r, r]
+    for r in range(n - 1, -1, -1):
+        s = beta[r]
+        for p in range(r + 1, n):
+            s -= chol[p, r] * beta[p]
+        beta[r] = s / chol[r, r]
+    out = np.full(k, np.nan)
+    w = np.empty(n)
+    for i in range(k):
+        if use[i]:
+            e = y[i]
+            h_ii = 0.0  # |w|^2 with L w = J_i^T
+            for r in range(n):
+                e -= a[r, i] * beta[r]
+                s = a[r, i]
+                for p in range(r):
+                    s -= chol[r, p] * w[p]
+                w[r] = s / chol[r, r]
+                h_ii += w[r] * w[r]
+            if 1.0 - h_ii > 1e-9:
+                out[i] = e / (1.0 - h_ii)
     return out
 
 

@@ -48,13 +48,6 @@ FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c ta
 COMMAND_DELAY_PERIODS = 1.5
 
 
-def _sigma_ratio(a: np.ndarray) -> float:
-    """sigma_min / sigma_max of a wide n x k matrix, from the eigenvalues of the n x n
-    Gram matrix A A^T (a third of an SVD's cost at these sizes)."""
-    lam_min, lam_max = small_linalg.gram_eigenvalue_range(np.ascontiguousarray(a))
-    return float(math.sqrt(max(lam_min, 0.0) / lam_max)) if lam_max > 0 else 0.0
-
-
 def _sigma_max(a: np.ndarray) -> float:
     """Spectral norm of a wide n x k matrix (as np.linalg.norm(a, 2))."""
     return float(math.sqrt(max(small_linalg.gram_eigenvalue_range(np.ascontiguousarray(a))[1], 0.0)))

@@ -51,3 +51,31 @@ def test_scaled_sigma_ratio_is_the_conditioning_of_the_scaled_normalised_columns
         assert small_linalg.scaled_sigma_ratio(a, row_scale) == pytest.approx(sv[-1] / sv[0], rel=1e-9)
         assert small_linalg.scaled_sigma_ratio.py_func(a, row_scale) == pytest.approx(sv[-1] / sv[0], rel=1e-9)
     assert small_linalg.scaled_sigma_ratio(np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]]), np.ones(2)) == pytest.approx(0.0, abs=1e-7)
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_cycle_kernels_written_as_loops_equal_their_formulas(n):
+    """computed_torque and momentum_observer_step spell M x as loops (numba's @ calls
+    BLAS): compiled and plain, they equal the matrix formulas of their docstrings."""
+    from supervisor.control import computed_torque
+    from supervisor.fdir import momentum_observer_step
+
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        m, m_prev = rng.normal(size=(2, n, n))  # not symmetric: a transposed loop shows
+        bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref = rng.normal(size=(8, n))
+        accel = qdd_ref + kp * (q_ref - q) + kd * (qd_ref - qd)
+        for f in (computed_torque, computed_torque.py_func):
+            tau, acc = f(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref)
+            np.testing.assert_allclose(acc, accel, rtol=1e-15)
+            np.testing.assert_allclose(tau, m @ accel + bias, rtol=1e-12, atol=1e-12)
+        tau_in, r, p0 = rng.normal(size=(3, n))
+        period, gain = 1e-3, 50.0
+        integral0 = rng.normal(size=n)
+        want_integral = integral0 + (tau_in - bias + (m - m_prev) @ qd / period + r) * period
+        want_r = gain * (m @ qd - p0 - want_integral)
+        for f in (momentum_observer_step, momentum_observer_step.py_func):
+            integral = integral0.copy()
+            got = f(m, m_prev, qd, tau_in, bias, r, integral, p0, gain, period)
+            np.testing.assert_allclose(integral, want_integral, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(got, want_r, rtol=1e-9, atol=1e-9)
