@@ -3,8 +3,8 @@
 At these sizes numpy's ``linalg`` costs ~8 µs a call, nearly all of it the Python wrapper
 around LAPACK; the same LAPACK routines called from numba cost ~1-2 µs, and a
 pose-dependent machine (3-RRR) makes several such calls a cycle (see supervisor.jit).
-In the cycle, with the caches cold, a LAPACK call from numba costs several times that:
-``press_residuals``, called every cycle on every machine, is plain loops instead.
+In the cycle, with the caches cold, a LAPACK call from numba costs several times that,
+so the functions here are plain loops (Cholesky, Jacobi rotations) instead.
 Results agree with numpy to rounding (the tests compare them); a singular system raises
 ``numpy.linalg.LinAlgError`` either way.
 """
@@ -13,13 +13,6 @@ from __future__ import annotations
 import numpy as np
 
 from .jit import compiled_lazily
-
-
-@compiled_lazily
-def gram_eigenvalue_range(a):
-    """(smallest, largest) eigenvalue of A A^T: sigma_min^2 and sigma_max^2 of a wide A."""
-    lam = np.linalg.eigvalsh(a @ a.T)
-    return lam[0], lam[-1]
 
 
 @compiled_lazily
@@ -82,11 +75,52 @@ def press_residuals(a, y, use):
 
 
 @compiled_lazily
-def scaled_sigma_ratio(a, row_scale):
-    """sigma_min / sigma_max of A with row i scaled by row_scale[i] and every column then
-    normalised to unit length (0 for a zero matrix)."""
-    b = a * row_scale.reshape(-1, 1)
-    for j in range(b.shape[1]):
-        b[:, j] /= np.sqrt(np.sum(b[:, j] ** 2))
-    lam = np.linalg.eigvalsh(b @ b.T)
-    return np.sqrt(max(lam[0], 0.0) / lam[-1]) if lam[-1] > 0 else 0.0
+def gram_eigenvalue_range(a, use, row_scale, unit_columns):
+    """(smallest, largest) eigenvalue of B B^T: sigma_min^2 and sigma_max^2 of B, the
+    columns of A (n x k) with ``use``, row i scaled by row_scale[i] and, with
+    ``unit_columns``, each column then scaled to unit length (a zero column stays zero).
+    Cyclic Jacobi rotations on the n x n Gram matrix, as loops (module docstring)."""
+    n, k = a.shape
+    g = np.zeros((n, n))
+    col = np.empty(n)
+    for c in range(k):
+        if not use[c]:
+            continue
+        norm2 = 0.0
+        for r in range(n):
+            col[r] = row_scale[r] * a[r, c]
+            norm2 += col[r] * col[r]
+        w = 1.0 / norm2 if unit_columns and norm2 > 0.0 else 1.0
+        for r in range(n):
+            for s in range(n):
+                g[r, s] += w * col[r] * col[s]
+    size2 = 0.0  # |G|_F^2: rotations stop once the off-diagonal part is below 1e-15 of it
+    for r in range(n):
+        for s in range(n):
+            size2 += g[r, s] * g[r, s]
+    for _ in range(50):
+        off2 = 0.0
+        for p in range(n):
+            for q in range(p + 1, n):
+                off2 += g[p, q] * g[p, q]
+        if off2 <= 1e-30 * size2:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                if g[p, q] == 0.0:
+                    continue
+                # the rotation J (c, s) in the (p, q) plane that zeroes G[p, q] of J^T G J
+                tau = (g[q, q] - g[p, p]) / (2.0 * g[p, q])
+                t = 1.0 / (tau + np.sqrt(1.0 + tau * tau)) if tau >= 0.0 else -1.0 / (-tau + np.sqrt(1.0 + tau * tau))
+                c = 1.0 / np.sqrt(1.0 + t * t)
+                s = t * c
+                for r in range(n):
+                    g_rp, g_rq = g[r, p], g[r, q]
+                    g[r, p], g[r, q] = c * g_rp - s * g_rq, s * g_rp + c * g_rq
+                for r in range(n):
+                    g_pr, g_qr = g[p, r], g[q, r]
+                    g[p, r], g[q, r] = c * g_pr - s * g_qr, s * g_pr + c * g_qr
+    lo, hi = g[0, 0], g[0, 0]
+    for r in range(1, n):
+        lo, hi = min(lo, g[r, r]), max(hi, g[r, r])
+    return lo, hi

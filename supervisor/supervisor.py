@@ -50,7 +50,8 @@ COMMAND_DELAY_PERIODS = 1.5
 
 def _sigma_max(a: np.ndarray) -> float:
     """Spectral norm of a wide n x k matrix (as np.linalg.norm(a, 2))."""
-    return float(math.sqrt(max(small_linalg.gram_eigenvalue_range(np.ascontiguousarray(a))[1], 0.0)))
+    every = np.ones(a.shape[1], bool)
+    return math.sqrt(max(small_linalg.gram_eigenvalue_range(a, every, np.ones(a.shape[0]), False)[1], 0.0))
 
 
 @compiled_lazily
@@ -370,7 +371,8 @@ class Supervisor:
         columns normalised: how far the remaining lines are from losing a direction."""
         if np.count_nonzero(lines) < self.n:
             return 0.0
-        return float(small_linalg.scaled_sigma_ratio(a[:, lines], self._row_scale))
+        lo, hi = small_linalg.gram_eigenvalue_range(a, lines, self._row_scale, True)
+        return math.sqrt(max(lo, 0.0) / hi) if hi > 0.0 else 0.0
 
     # -- FDIR ------------------------------------------------------------------
     def _detect(self, fresh: np.ndarray, alive: np.ndarray, gap: bool = False) -> list[Detection]:

@@ -12,11 +12,11 @@ def test_compiled_equals_numpy(n, k):
     for _ in range(20):
         a = rng.normal(size=(n, k))
         j = np.ascontiguousarray(a.T)
-        lo, hi = small_linalg.gram_eigenvalue_range(a)
-        plo, phi = small_linalg.gram_eigenvalue_range.py_func(a)
-        assert lo == pytest.approx(plo, rel=1e-9, abs=1e-12) and hi == pytest.approx(phi, rel=1e-12)
+        every, ones = np.ones(k, bool), np.ones(n)
         sv = np.linalg.svd(a, compute_uv=False)
-        assert np.sqrt(hi) == pytest.approx(sv[0], rel=1e-12)
+        for f in (small_linalg.gram_eigenvalue_range, small_linalg.gram_eigenvalue_range.py_func):
+            lo, hi = f(a, every, ones, False)  # sigma_min^2, sigma_max^2 of A
+            assert hi == pytest.approx(sv[0] ** 2, rel=1e-12) and lo == pytest.approx(sv[-1] ** 2, rel=1e-9, abs=1e-12)
         y = rng.normal(size=k)
         every = np.ones(k, bool)
         press = small_linalg.press_residuals(a, y, every)
@@ -40,17 +40,27 @@ def test_singular_systems_raise_like_numpy():
         small_linalg.press_residuals(a, np.ones(3), np.ones(3, bool))
 
 
-def test_scaled_sigma_ratio_is_the_conditioning_of_the_scaled_normalised_columns():
+def test_gram_eigenvalue_range_of_the_scaled_normalised_used_columns():
+    """The supervisor's conditioning: sigma_min / sigma_max of the used columns, rows
+    scaled, columns then normalised."""
     rng = np.random.default_rng(3)
+    row_scale = np.array([1.0, 1.0, 1 / 0.07])
     for k in (3, 4, 6):
         a = rng.normal(size=(3, k))
-        row_scale = np.array([1.0, 1.0, 1 / 0.07])
-        b = a * row_scale[:, None]
-        b = b / np.linalg.norm(b, axis=0)
-        sv = np.linalg.svd(b, compute_uv=False)
-        assert small_linalg.scaled_sigma_ratio(a, row_scale) == pytest.approx(sv[-1] / sv[0], rel=1e-9)
-        assert small_linalg.scaled_sigma_ratio.py_func(a, row_scale) == pytest.approx(sv[-1] / sv[0], rel=1e-9)
-    assert small_linalg.scaled_sigma_ratio(np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]]), np.ones(2)) == pytest.approx(0.0, abs=1e-7)
+        use = np.ones(k, bool)
+        if k > 3:
+            use[rng.integers(k)] = False  # a failed line's column left out
+        b = a[:, use] * row_scale[:, None]
+        sv = np.linalg.svd(b / np.linalg.norm(b, axis=0), compute_uv=False)
+        for f in (small_linalg.gram_eigenvalue_range, small_linalg.gram_eigenvalue_range.py_func):
+            lo, hi = f(a, use, row_scale, True)
+            assert np.sqrt(lo / hi) == pytest.approx(sv[-1] / sv[0], rel=1e-9)
+            assert hi == pytest.approx(sv[0] ** 2, rel=1e-12)
+    rank_one = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
+    lo, hi = small_linalg.gram_eigenvalue_range(rank_one, np.ones(3, bool), np.ones(2), True)
+    assert hi > 0 and lo == pytest.approx(0.0, abs=1e-12 * hi)
+    lo, hi = small_linalg.gram_eigenvalue_range(np.zeros((2, 3)), np.ones(3, bool), np.ones(2), True)
+    assert lo == hi == 0.0  # zero columns stay zero
 
 
 @pytest.mark.parametrize("n", [2, 3])
