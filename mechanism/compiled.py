@@ -16,6 +16,11 @@ import math
 import numpy as np
 from numba import njit
 
+from . import small_dense
+from .small_dense import back_solve_in_place, cholesky_in_place, forward_solve_in_place, weighted_gram
+
+small_dense.register_with_numba()
+
 # Transmission kinds (``trans_kind``) and the layout of ``trans_params`` for the parallel ones.
 TRANS_LINEAR = 0  # trans_params unused; ``a`` is the constant structure matrix
 TRANS_RRR = 1
@@ -143,12 +148,7 @@ def rotor_terms_kernel(trans_kind, a_const, tp, ratio6, actuated, q, qd, jm, ste
     h, theta, jac = np.empty(k), np.empty(6), np.empty((6, 3))
     if transmission_kernel(trans_kind, a_const, tp, ratio6, actuated, q, a_out, h, theta, jac) != OK:
         return OUT_OF_REACH
-    for i in range(n):
-        for j in range(n):
-            m = 0.0
-            for c in range(k):
-                m += a_out[i, c] * jm[c] * a_out[j, c]
-            mr_out[i, j] = m
+    weighted_gram(a_out, jm, mr_out)
     return rotor_coriolis_kernel(trans_kind, a_const, tp, ratio6, actuated, q, qd, jm, step, c_out)
 
 
@@ -232,32 +232,10 @@ def gauss_newton_kernel(trans_kind, a_const, tp, ratio6, actuated, q, target, us
                     rhs[i] += a[i, c] * (target[c] - h[c])
                     for j in range(n):
                         m[i, j] += a[i, c] * a[j, c]
-        # Cholesky of the symmetric normal matrix; a pivot <= rank_cut: the lines lost a direction.
-        scale = 0.0
-        for i in range(n):
-            scale = max(scale, m[i, i])
-        for j in range(n):
-            d = m[j, j]
-            for p in range(j):
-                d -= m[j, p] * m[j, p]
-            if not d > 1e-14 * scale:
-                return SINGULAR
-            m[j, j] = math.sqrt(d)
-            for i in range(j + 1, n):
-                v = m[i, j]
-                for p in range(j):
-                    v -= m[i, p] * m[j, p]
-                m[i, j] = v / m[j, j]
-        for i in range(n):  # forward: L y = rhs
-            v = rhs[i]
-            for p in range(i):
-                v -= m[i, p] * rhs[p]
-            rhs[i] = v / m[i, i]
-        for i in range(n - 1, -1, -1):  # back: L^T dq = y
-            v = rhs[i]
-            for p in range(i + 1, n):
-                v -= m[p, i] * rhs[p]
-            rhs[i] = v / m[i, i]
+        if not cholesky_in_place(m, 1e-14):  # a pivot that small: the lines lost a direction
+            return SINGULAR
+        forward_solve_in_place(m, rhs)
+        back_solve_in_place(m, rhs)  # (A A^T) dq = A r
         for i in range(n):
             out[i] += rhs[i]
     return OK

@@ -30,6 +30,7 @@ from numba import njit
 # Transmission kinds, trans_params layout and the A(q)/h(q) kernel: one implementation in
 # mechanism.compiled, shared with the supervisor's model.
 from mechanism.compiled import OK, OUT_OF_REACH, transmission_kernel
+from mechanism.small_dense import symmetric_eigenvalue_range, weighted_gram  # compiled in (mechanism.compiled registers them)
 
 # Body kinds (``body_kind``).
 BODY_DIAGONAL = 0  # body_params = the n joint inertias (kg m^2, or kg for platform translations)
@@ -187,7 +188,7 @@ def _largest_scaled_eigenvalue(g, per_line):
         ri = math.sqrt(per_line[i])
         for j in range(k):
             scaled[i, j] = ri * g[i, j] * math.sqrt(per_line[j])
-    return np.linalg.eigvalsh(scaled)[-1]
+    return symmetric_eigenvalue_range(scaled)[1]
 
 
 @njit(cache=True)
@@ -205,11 +206,7 @@ def mesh_mode_rates(trans_kind, a_const, trans_params, ratio6, actuated, line, i
     if transmission_kernel(trans_kind, a_const, trans_params, ratio6, actuated, q, a, h, theta, jac) != OK:
         return -1.0, -1.0
     g = np.empty((k, k))
+    weighted_gram(a.T, inv_mass, g)  # A^T M^-1 A
     for i in range(k):
-        for j in range(k):
-            s = 0.0
-            for m in range(n):
-                s += a[m, i] * inv_mass[m] * a[m, j]
-            g[i, j] = s
         g[i, i] += line[ROW_INV_ROTOR, i]
     return _largest_scaled_eigenvalue(g, line[ROW_DAMPING]), _largest_scaled_eigenvalue(g, line[ROW_STIFFNESS])

@@ -1,7 +1,8 @@
-"""The supervisor's compiled small algebra agrees with the same code in numpy."""
+"""The compiled small algebra (supervisor.small_linalg, mechanism.small_dense) agrees with numpy."""
 import numpy as np
 import pytest
 
+from mechanism import small_dense
 from supervisor import small_linalg
 
 
@@ -89,3 +90,55 @@ def test_cycle_kernels_written_as_loops_equal_their_formulas(n):
             got = f(m, m_prev, qd, tau_in, bias, r, integral, p0, gain, period)
             np.testing.assert_allclose(integral, want_integral, rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(got, want_r, rtol=1e-9, atol=1e-9)
+
+
+def _cholesky_solve(m, b):
+    """m x = b by mechanism.small_dense (x into b); False when m is singular."""
+    ok = small_dense.cholesky_in_place(m, 1e-12)
+    if ok:
+        small_dense.forward_solve_in_place(m, b)
+        small_dense.back_solve_in_place(m, b)
+    return ok
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6])
+def test_small_dense_loops_agree_with_lapack(n):
+    """mechanism.small_dense as plain Python and compiled into a jitted caller, as the
+    kernels use it, against numpy's LAPACK."""
+    from numba import njit
+
+    small_dense.register_with_numba()
+    solve = njit(_cholesky_solve)
+    eig_range = njit(lambda g: small_dense.symmetric_eigenvalue_range(g))
+    gram = njit(lambda b, w, out: small_dense.weighted_gram(b, w, out))
+    plain_solve = _cholesky_solve
+    rng = np.random.default_rng(40 + n)
+    for _ in range(20):
+        b = rng.normal(size=(n, n + 2))
+        spd, rhs = b @ b.T, rng.normal(size=n)
+        sym = rng.normal(size=(n, n))
+        sym = sym + sym.T  # indefinite too
+        for f_solve, f_eig in ((plain_solve, small_dense.symmetric_eigenvalue_range), (solve, eig_range)):
+            m, x = spd.copy(), rhs.copy()
+            assert f_solve(m, x)
+            np.testing.assert_allclose(np.tril(m), np.linalg.cholesky(spd), rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(x, np.linalg.solve(spd, rhs), rtol=1e-8, atol=1e-10)
+            ev = np.linalg.eigvalsh(sym)
+            lo, hi = f_eig(sym.copy())
+            scale = np.abs(ev).max()
+            assert lo == pytest.approx(ev[0], abs=1e-13 * scale) and hi == pytest.approx(ev[-1], abs=1e-13 * scale)
+    # singular to the tolerance: refused, not a silently wrong solve
+    v = rng.normal(size=(n, 1))
+    m = v @ v.T
+    assert solve(m.copy(), np.ones(n)) is (n == 1) and plain_solve(m.copy(), np.ones(n)) is (n == 1)
+    b, w = rng.normal(size=(n, n + 2)), rng.uniform(0.5, 2.0, size=n + 2)
+    for f in (small_dense.weighted_gram, gram):
+        out = np.empty((n, n))
+        f(b, w, out)
+        np.testing.assert_allclose(out, (b * w) @ b.T, rtol=1e-12, atol=1e-12)
+        out_t = np.empty((n + 2, n + 2))
+        f(b.T, w[:n], out_t)  # a transposed view, as plant.kernel passes A^T
+        np.testing.assert_allclose(out_t, (b.T * w[:n]) @ b, rtol=1e-12, atol=1e-12)
+    # repeated eigenvalues (the rotors' J^-1 block of the plant's mode matrix): still exact
+    lo, hi = eig_range(np.diag(np.full(n, 2.5)) + 0.0)
+    assert lo == hi == 2.5
