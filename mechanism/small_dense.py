@@ -5,6 +5,9 @@ supervisor.small_linalg; ``register_with_numba``): at these sizes a LAPACK call 
 numba costs 1-2 µs in a tight loop and several times that in a cycle, with the caches
 cold, more than these loops. As plain Python they run as written where numba is missing
 (the supervisor's fallback). Arrays are float64; results go into the arguments.
+
+numba's on-disk cache keys a kernel on its own source file only: after editing this
+file, delete the callers' cached kernels (``__pycache__/*.nbi``, ``*.nbc``).
 """
 from __future__ import annotations
 
