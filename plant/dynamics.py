@@ -257,9 +257,10 @@ def _substeps_from_rates(period_s: float, nominal: int, rate: float, omega_sq: f
     return max(nominal, math.ceil(period_s / h_max))
 
 
-# Relative error allowed between the compiled and the reference eigenvalues of
-# substeps_for: both are backward stable (error ~ k eps of the largest eigenvalue of a
-# PSD matrix, ~1e-15); a sub-step count that this much could change goes to the reference.
+# Relative error allowed between the compiled (Jacobi, mechanism.small_dense) and the
+# reference (LAPACK) eigenvalues of substeps_for: both are within ~1e-15 of the largest
+# eigenvalue of a PSD matrix (Jacobi stops at an off-diagonal part 1e-15 of the matrix);
+# a sub-step count that this much could change goes to the reference.
 _MODE_RATE_TOLERANCE = 1e-9
 
 
