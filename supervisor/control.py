@@ -178,8 +178,10 @@ class JointTracker:
         """``gain_scale`` s scales the loop to kp s^2, kd s, ki s^3 (same shape, s x bandwidth).
         ``m`` / ``bias``: the model's inertia and bias at (q, qd), when the caller has them."""
         kp, kd, ki = self._gains(gain_scale)
-        m = self.model.reflected_mass_matrix(q) if m is None else m
-        bias = self.model.reflected_bias_nm(q, qd) if bias is None else bias
+        if m is None or bias is None:  # the model at (q, qd), where the caller has not evaluated it
+            _, model_m, model_bias = self.model.reflected_model(q, qd)
+            m = model_m if m is None else m
+            bias = model_bias if bias is None else bias
         tau, accel = computed_torque(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref)
         if ki is not None:
             self.integral = np.clip(self.integral + (q_ref - q) * self.period_s, -self.integral_limit, self.integral_limit)

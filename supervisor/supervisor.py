@@ -264,6 +264,10 @@ class Supervisor:
         if self._booted:
             self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
 
+    def allocation_sense(self) -> np.ndarray:
+        """The sign each line's setpoint must keep: its preload sense, 0 where bidirectional."""
+        return np.where(self.bidirectional, 0, self.sense)
+
     def _window_nm(self, i: int) -> tuple[float, float]:
         """(negative limit, positive limit) magnitudes for line i's 0x60E1 / 0x60E0."""
         m = self.model.lines[i].max_torque_nm
@@ -452,7 +456,7 @@ class Supervisor:
             # better than a torque loss: let the encoder detector decide.
             self.residual_count = 0
             return []
-        best = isolate_by_column(r, a, live, self.xi_cmd, np.where(self.bidirectional, 0, self.sense), fd.fit_tolerance)
+        best = isolate_by_column(r, a, live, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance)
         if best is None:
             self.residual_count = 0
             return []
@@ -530,8 +534,8 @@ class Supervisor:
         a_list, tau_list, rotor_list, cond = [], [], [], []
         for t in times:
             q, qd, qdd = cfg.trajectory.sample(t)
-            a = self.model.structure_matrix(q)
-            tau = self.model.reflected_mass_matrix(q) @ qdd + self.model.reflected_bias_nm(q, qd)
+            a, m, bias = self.model.reflected_model(q, qd)
+            tau = m @ qdd + bias
             if cfg.planned_load is not None:
                 tau = tau + np.asarray(cfg.planned_load(t + cfg.startup_s), float)
             a_list.append(a[:, live])
@@ -742,7 +746,7 @@ class Supervisor:
                 # A force-uncertainty pose (Mao ch. 3): never drive into it blindly.
                 self._enter_safe_stop(None, f"near-singular pose: sigma_min/sigma_max = {c:.3f} at q = {np.round(self.q, 4).tolist()}")
                 return self._safe_stop_torque(a)
-        sense = np.where(self.bidirectional, 0, self.sense)
+        sense = self.allocation_sense()
         res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
         if (res.status == STATUS_SATURATED and self.mode == DEGRADED and np.count_nonzero(self.healthy) > self.n
                 and self.t_s - self._pattern_search_s >= 0.1):
@@ -752,7 +756,7 @@ class Supervisor:
             self._choose_sign_pattern("sign-constrained demand saturated", report_kept=False)
             if self.mode == SAFE_STOP:
                 return self._safe_stop_torque(a)
-            sense = np.where(self.bidirectional, 0, self.sense)
+            sense = self.allocation_sense()
             res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
         self.last_allocation = res
         self.bounds = res.box_nm

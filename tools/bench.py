@@ -293,7 +293,7 @@ def lockstep_floor(sc, repeats: int = 3) -> dict:
             sv.step()
             frames.append([(m.arbitration_id, bytes(m.data)) for m in _drain(sniffer)])
             # the cycle's demand, as the supervisor allocated it (preload sides, failed lines)
-            demands.append((sv.tau.copy(), np.array(sv._a), sv.healthy.copy(), np.where(sv.bidirectional, 0, sv.sense)))
+            demands.append((sv.tau.copy(), sv.model.structure_matrix(sv.q).copy(), sv.healthy.copy(), sv.allocation_sense()))
             states.append(copy.deepcopy(rig.state))
         xi_nm, plant, allocator = rig.xi_applied.copy(), rig.plant, sv.allocator
     channel = f"floor-{os.getpid()}-{time.perf_counter_ns()}"
@@ -391,13 +391,16 @@ def measure_bus_load(sc, window_s: float = 0.01) -> dict:
     meter = busload.BusLoadMeter(bitrate_bps=int(sc.bus["bitrate"]), window_s=window_s)
     cycles = int(round(sc.duration_s / sc.period_s))
     with _sniffed_lockstep(sc) as (rig, master, sv, sniffer, boot_frames):
-        rig.on_cycle = lambda: [meter.add(msg, rig.t_s) for msg in _drain(sniffer)]
+        def meter_frames() -> None:
+            for msg in _drain(sniffer):
+                meter.add(msg, rig.t_s)
+
+        rig.on_cycle = meter_frames
         for _ in range(cycles):
             master.send_sync()
             master.collect()
             sv.step()
-        for msg in _drain(sniffer):
-            meter.add(msg, rig.t_s)
+        meter_frames()
     out = meter.summary(sc.duration_s)
     out["boot_frames"] = boot_frames
     out["frames_per_cycle"] = _r(meter.frames / cycles, 2)
