@@ -16,7 +16,11 @@ Behaviour worth knowing (see also the package docstring):
 - A wrong RPDO length is ignored and signalled with EMCY 0x8210.
 - Loss of the master (heartbeat consumer 0x1016 timeout, RPDO timeout of
   ``rpdo_timeout_syncs``, NMT STOPPED or reset communication while
-  operational) sends an EMCY (0x8130 / 0x8250) and executes 0x6007.
+  operational, ``master_lost()`` from a watchdog outside) sends an EMCY
+  (0x8130 / 0x8250) and executes 0x6007. The heartbeat consumer runs on the
+  time the drive lives in: the ``now_s`` of on_message/tick (SYNC time in
+  lockstep), or the ``consumer_clock`` given at construction (the wall clock
+  of a drive in real time), checked by ``check_heartbeats()`` between SYNCs.
 - Quick stop and fault reaction "ramp" options ramp the torque to zero through
   the torque loop (lag + slew); the automatic transitions 12 (options 1..4)
   and 14 happen in ``advance()`` once |torque| < 1 per mille of rated torque.
@@ -171,8 +175,10 @@ def _abort(code: int) -> SdoAbortedError:
 class EmulatedDrive:
     """One emulated CiA 402 servo drive in cyclic synchronous torque mode."""
 
-    def __init__(self, config: DriveConfig, send: Callable[[can.Message], None]):
+    def __init__(self, config: DriveConfig, send: Callable[[can.Message], None],
+                 consumer_clock: Optional[Callable[[], float]] = None):
         self.config = config
+        self._consumer_clock = consumer_clock
         self.node_id = config.node_id
         self._send = send
         self.object_dictionary = load_object_dictionary(config.node_id)
@@ -257,7 +263,7 @@ class EmulatedDrive:
         if HEARTBEAT_BASE < cob <= HEARTBEAT_BASE + 127 and (cob - HEARTBEAT_BASE) in self._hb_consumers:
             if len(msg.data) == 1:
                 entry = self._hb_consumers[cob - HEARTBEAT_BASE]
-                entry[1] = now_s
+                entry[1] = now_s if self._consumer_clock is None else self._consumer_clock()
                 entry[2] = True
             else:
                 c.rx_garbage += 1
@@ -310,17 +316,47 @@ class EmulatedDrive:
             self._next_hb_s += self._hb_period_s
             if self._next_hb_s <= now_s:
                 self._next_hb_s = now_s + self._hb_period_s
-        for node, entry in self._hb_consumers.items():
-            timeout_s, last_s, armed = entry
-            if armed and timeout_s > 0 and now_s - last_s > timeout_s:
-                entry[2] = False                             # re-armed by the next heartbeat
-                self.counters.heartbeat_timeouts += 1
-                self._connection_lost(ErrorCode.HEARTBEAT_ERROR)
+        self.check_heartbeats(now_s)
         if self._event_tpdos and self._nmt is NmtState.OPERATIONAL:
             for pdo in self._event_tpdos:
                 if now_s >= pdo.next_event_s:
                     pdo.next_event_s = now_s + pdo.event_timer_ms / 1000.0
                     self._send_tpdo(pdo)
+
+    def check_heartbeats(self, now_s: Optional[float] = None) -> None:
+        """The heartbeat consumers (0x1016): a producer silent for its consumer time is a lost
+        master (EMCY 0x8130, the 0x6007 reaction). On the consumer clock when the drive has
+        one, else at ``now_s``. Monitoring starts with a producer's first heartbeat."""
+        if self._powered_off or not self._hb_consumers:
+            return
+        if self._consumer_clock is not None:
+            now_s = self._consumer_clock()
+        elif now_s is None:
+            return
+        for entry in self._hb_consumers.values():
+            timeout_s, last_s, armed = entry
+            if armed and timeout_s > 0 and now_s - last_s > timeout_s:
+                entry[2] = False                             # re-armed by the next heartbeat
+                self.counters.heartbeat_timeouts += 1
+                self._connection_lost(ErrorCode.HEARTBEAT_ERROR)
+
+    def master_lost(self) -> bool:
+        """A watchdog outside the drive (master silent on the wall clock while the drive's own
+        time stands still, in lockstep) found the master gone: the same reaction as a consumer
+        timeout, once per arming. Returns whether it acted (a consumer was armed)."""
+        armed = [entry for entry in self._hb_consumers.values() if entry[2]]
+        if self._powered_off or not armed:
+            return False
+        for entry in armed:
+            entry[2] = False
+        self.counters.heartbeat_timeouts += 1
+        self._connection_lost(ErrorCode.HEARTBEAT_ERROR)
+        return True
+
+    @property
+    def heartbeat_consumer_s(self) -> float:
+        """The longest consumer time configured in 0x1016 (0: none)."""
+        return max((entry[0] for entry in self._hb_consumers.values()), default=0.0)
 
     def advance(self, dt_s: float) -> float:
         """Advance the torque loop by dt_s; returns the torque applied to the motor (N·m)."""

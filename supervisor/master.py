@@ -10,7 +10,9 @@ the control law runs -> ``send_targets()`` writes RPDO1 (controlword, target
 torque) before the next SYNC, where the drives apply them.
 
 Waiting loops take a ``pump`` callable: in lockstep it runs the in-process rig
-until it is idle; against real drives or another process it is a no-op.
+until it is idle; against real drives or another process it is a no-op. Every wait
+has a wall-clock bound, all of them in ``WaitBounds``; a send or receive that the bus
+refuses is a ``BusError`` naming the frame, never a raw socket exception.
 """
 from __future__ import annotations
 
@@ -22,6 +24,8 @@ from typing import Callable, Sequence
 import can
 
 from protocol import cia301, cia402, pdo, units
+
+from .stops import BusError
 
 Pump = Callable[[], None]
 
@@ -59,6 +63,30 @@ class DriveLink:
 
 
 @dataclass(frozen=True)
+class WaitBounds:
+    """Every wait of the master on the bus, in wall-clock seconds: the one place they are set."""
+
+    sdo_s: float = 0.5  # one SDO answer
+    boot_s: float = 2.0  # the boot-up messages after NMT reset communication
+    # Lockstep across processes: a cycle's first TPDO (longer than the rig's worst period on a
+    # loaded machine; three of these in a row with nothing in are a lost link, LinkLost), then
+    # the others of the same burst once the first is in (what a silent drive costs per cycle).
+    first_tpdo_s: float = 0.25
+    other_tpdos_s: float = 0.1
+    send_s: float = 0.05  # one frame handed to the bus (a full adapter queue)
+    # Real time: a lost link also needs this long without any TPDO on the wall clock (a loaded
+    # host stalls a rig for several 1 ms SYNCs now and then; the run must not end on that).
+    link_lost_s: float = 0.1
+
+
+# 0x6007 abort connection option code: what a drive does when it loses the master (heartbeat
+# consumer timeout, NMT stop while enabled): 3 = quick stop (ramp to zero torque by 0x605A,
+# then SWITCH ON DISABLED): a geared axis is braked by its own drive, not let go (2, disable
+# voltage) and not latched in FAULT (1), so the machine can be restarted without a fault reset.
+ABORT_CONNECTION_QUICK_STOP = 3
+
+
+@dataclass(frozen=True)
 class MasterConfig:
     node_ids: tuple[int, ...]
     master_node_id: int = 0x7F
@@ -66,8 +94,11 @@ class MasterConfig:
     heartbeat_producer_ms: int = 10  # drives' 0x1017
     heartbeat_consumer_ms: int = 50  # drives watch the master's heartbeat (0x1016)
     master_heartbeat_ms: int = 10
-    boot_timeout_s: float = 2.0
-    sdo_timeout_s: float = 0.5
+    abort_connection_option: int = ABORT_CONNECTION_QUICK_STOP  # written to 0x6007 at boot, read back
+    # The drives live in wall-clock time (real time): the master's heartbeat is produced on the
+    # wall clock, not on SYNC time, and a lost link needs waits.link_lost_s of silence too.
+    realtime: bool = False
+    waits: WaitBounds = WaitBounds()
 
 
 class CanopenMaster:
@@ -80,6 +111,7 @@ class CanopenMaster:
         self.cycle = 0
         self.sim_time_s = 0.0
         self._last_master_hb_s = -1e9
+        self._last_master_hb_wall_s = -1e9
         self.on_emcy: Callable[[cia301.Emcy, int], None] | None = None
         self.unexpected_frames = 0
         self._tpdo_cob = {cia301.cob_tpdo(1, nid): nid for nid in config.node_ids}
@@ -120,10 +152,23 @@ class CanopenMaster:
             return
         self.unexpected_frames += 1
 
+    def send(self, msg: can.Message) -> None:
+        """Hand one frame to the bus; a refusal is a ``BusError`` naming the frame."""
+        try:
+            self.bus.send(msg, self.config.waits.send_s)
+        except (can.CanError, OSError, ValueError) as exc:  # python-can, sockets, a closed bus
+            raise BusError(f"sending 0x{msg.arbitration_id:03X} [{msg.data.hex(' ')}] failed: {exc}") from None
+
+    def recv(self, timeout_s: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout_s)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise BusError(f"receiving failed: {exc}") from None
+
     def drain(self) -> None:
         """Process every frame already received (non-blocking)."""
         while True:
-            msg = self.bus.recv(0.0)
+            msg = self.recv(0.0)
             if msg is None:
                 return
             self._dispatch(msg)
@@ -137,11 +182,11 @@ class CanopenMaster:
         wait_s = 0.0
         while True:
             self.pump()
-            msg = self.bus.recv(wait_s)
+            msg = self.recv(wait_s)
             while msg is not None:
                 if intercept is None or not intercept(msg):
                     self._dispatch(msg)
-                msg = self.bus.recv(0.0)
+                msg = self.recv(0.0)
             if predicate():
                 return True
             if self.clock() > deadline:
@@ -164,9 +209,10 @@ class CanopenMaster:
                 box.append(resp)
             return True
 
-        self.bus.send(request)
-        if not self._wait_for(lambda: bool(box), self.config.sdo_timeout_s, intercept):
-            raise BootError(f"node {node_id}: no SDO answer for 0x{index:04X}:{subindex} within {self.config.sdo_timeout_s} s")
+        self.send(request)
+        wait_s = self.config.waits.sdo_s
+        if not self._wait_for(lambda: bool(box), wait_s, intercept):
+            raise BootError(f"node {node_id}: no SDO answer for 0x{index:04X}:{subindex} within {wait_s:g} s")
         resp = box[0]
         if resp.kind == "abort":
             raise SdoAbortError(node_id, index, subindex, resp.abort_code)
@@ -193,18 +239,25 @@ class CanopenMaster:
         self.drain()  # boot-ups from before the reset must not count
         for link in self.links.values():
             link.booted = False
-        self.bus.send(cia301.nmt_frame(cia301.NmtCommand.RESET_COMMUNICATION, 0))
-        if not self._wait_for(lambda: all(l.booted for l in self.links.values()), self.config.boot_timeout_s):
+        self.nmt(cia301.NmtCommand.RESET_COMMUNICATION)
+        wait_s = self.config.waits.boot_s
+        if not self._wait_for(lambda: all(l.booted for l in self.links.values()), wait_s):
             missing = [nid for nid, l in self.links.items() if not l.booted]
-            raise BootError(f"no boot-up message from node(s) {missing} within {self.config.boot_timeout_s} s")
+            raise BootError(f"no boot-up message from node(s) {missing} within {wait_s:g} s")
         for nid in self.config.node_ids:
             try:
                 self._configure(nid, torque_windows[nid], max_torque_nm[nid], counts_per_rev[nid])
             except SdoAbortError as exc:
                 raise BootError(f"configuring node {nid}: {exc}") from None
-        self.bus.send(cia301.nmt_frame(cia301.NmtCommand.START, 0))
+        self.nmt(cia301.NmtCommand.START)
         for nid in self.config.node_ids:
             self.enable(nid)
+
+    def nmt(self, command: int, node_ids: Sequence[int] | None = None) -> None:
+        """NMT ``command`` addressed to each of ``node_ids`` (default: this master's nodes),
+        never to node 0: other devices on a shared bus are not this master's to command."""
+        for nid in self.config.node_ids if node_ids is None else node_ids:
+            self.send(cia301.nmt_frame(command, nid))
 
     def _configure(self, nid: int, window_nm: tuple[float, float], max_torque_nm: float, cpr: int) -> None:
         link = self.links[nid]
@@ -219,6 +272,11 @@ class CanopenMaster:
         self.configure_pdos(nid)
         self.sdo_write(nid, 0x1017, 0, "<H", self.config.heartbeat_producer_ms)
         self.sdo_write(nid, 0x1016, 1, "<L", (self.config.master_node_id << 16) | self.config.heartbeat_consumer_ms)
+        option = self.config.abort_connection_option
+        self.sdo_write(nid, 0x6007, 0, "<h", option)
+        read_back = self.sdo_read(nid, 0x6007, 0, "<h")
+        if read_back != option:
+            raise BootError(f"node {nid}: 0x6007 (abort connection option) reads {read_back} after writing {option}")
         self.sdo_write(nid, 0x6072, 0, "<H", units.torque_limit_nm_to_permille(max_torque_nm, link.rated_torque_nm))
         self.set_torque_window(nid, *window_nm)
         self.sdo_write(nid, 0x6060, 0, "<b", int(cia402.OperationMode.CYCLIC_SYNCHRONOUS_TORQUE))
@@ -259,10 +317,21 @@ class CanopenMaster:
     def send_sync(self) -> None:
         self.cycle += 1
         self.sim_time_s += self.config.period_s
-        self.bus.send(cia301.sync_frame())
-        if (self.sim_time_s - self._last_master_hb_s) * 1000.0 >= self.config.master_heartbeat_ms - 1e-9:
-            self._last_master_hb_s = self.sim_time_s
-            self.bus.send(cia301.heartbeat_frame(self.config.master_node_id, cia301.NmtState.OPERATIONAL))
+        self.send(cia301.sync_frame())
+        self.send_heartbeat_when_due()
+
+    def send_heartbeat_when_due(self) -> None:
+        """The master's heartbeat every ``master_heartbeat_ms``, on the clock its drives live in."""
+        if self.config.realtime:
+            now_s, last_s = self.clock(), self._last_master_hb_wall_s
+        else:
+            now_s, last_s = self.sim_time_s, self._last_master_hb_s
+        if (now_s - last_s) * 1000.0 >= self.config.master_heartbeat_ms - 1e-9:
+            if self.config.realtime:
+                self._last_master_hb_wall_s = now_s
+            else:
+                self._last_master_hb_s = now_s
+            self.send(cia301.heartbeat_frame(self.config.master_node_id, cia301.NmtState.OPERATIONAL))
 
     def collect(self) -> None:
         """Pump the rig (lockstep) and take in every frame that arrived for this cycle."""
@@ -285,4 +354,37 @@ class CanopenMaster:
         """RPDO1 per drive: (node_id, controlword, target torque in N m)."""
         for nid, controlword, torque_nm in targets:
             permille = units.torque_nm_to_permille(torque_nm, self.links[nid].rated_torque_nm)
-            self.bus.send(pdo.rpdo1_frame(nid, controlword, permille))
+            self.send(pdo.rpdo1_frame(nid, controlword, permille))
+
+    # -- the controlled stop ---------------------------------------------------
+    def controlled_stop(self) -> tuple[list[str], list[str]]:
+        """Best effort, while the bus works: every node quick-stopped (RPDO1 quick stop, zero
+        torque, made effective by one more SYNC), then NMT stop addressed to each node. Each
+        frame is tried even when an earlier one failed. Returns (what was sent, what not)."""
+        sent, failed = [], []
+
+        def attempt(what: str, msg: can.Message) -> None:
+            try:
+                self.send(msg)
+                sent.append(what)
+            except BusError as exc:
+                failed.append(f"{what} ({exc})")
+
+        nodes = list(self.config.node_ids)
+        for nid in nodes:
+            attempt(f"quick stop node {nid}", pdo.rpdo1_frame(nid, cia402.CMD_QUICK_STOP, 0))
+        attempt("SYNC", cia301.sync_frame())
+        self.cycle += 1
+        for nid in nodes:
+            attempt(f"NMT stop node {nid}", cia301.nmt_frame(cia301.NmtCommand.STOP, nid))
+        return _summarise(sent), failed
+
+
+
+def _summarise(sent: list[str]) -> list[str]:
+    """'quick stop node 1', 'quick stop node 2' -> 'quick stop nodes 1, 2' (one entry per kind)."""
+    kinds: dict[str, list[str]] = {}
+    for what in sent:
+        kind, sep, nid = what.rpartition(" node ")
+        kinds.setdefault(kind if sep else what, []).extend([nid] if sep else [])
+    return [f"{k} node{'s' if len(v) > 1 else ''} {', '.join(v)}" if v else k for k, v in kinds.items()]

@@ -29,7 +29,8 @@ from .control import JointTracker, Trajectory
 from .fdir import (FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LINE_STATE_ROWS, STUCK_CYCLES, Detection, FdirConfig, MomentumObserver,
                    SilenceDetector, TorqueLagModel, TpdoTiming, isolate_by_column, update_line_detectors)
 from .jit import compiled_lazily
-from .master import CanopenMaster
+from .master import CanopenMaster, MasterConfig
+from .stops import LinkLost, require_finite
 from . import small_linalg
 
 REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
@@ -99,6 +100,11 @@ class SupervisorConfig:
     pattern_horizon_s: float = 1.0
     pattern_points: int = 50
     pattern_headroom: float = 0.7  # fraction of max torque the plan may use; the rest is for feedback
+    # No TPDO from any healthy drive on this many consecutive SYNCs: the rig or the bus is
+    # gone (every drive at once is not one actuator failure): SAFE_STOP, no drive isolated,
+    # and the run ends (LinkLost). None: one more than fdir.max_tpdo_age_syncs -- a latency
+    # that all drives share starts with that many silent SYNCs and is tolerated up to there.
+    link_lost_syncs: int | None = None
 
 
 class CycleTimes:
@@ -197,6 +203,9 @@ class Supervisor:
         self.lag = TorqueLagModel(self.k, config.drive_torque_bandwidth_hz, config.period_s, fd.tpdo_age_range_syncs)
         self.timing = TpdoTiming(fd)
         self._tpdos_received = [0] * self.k  # per line, at the last cycle (or boot)
+        self.link_lost_syncs = config.link_lost_syncs or fd.max_tpdo_age_syncs + 1
+        self._silent_syncs = 0  # consecutive SYNCs with no TPDO from any healthy drive
+        self._last_alive_s = -math.inf  # master clock (wall) of the last cycle with one
         self.observer = MomentumObserver(self.n, fd.observer_gain_per_s, config.period_s)
         # Debounce state of the torque-stuck and encoder-frozen detectors (fdir.update_line_detectors),
         # and named views of its rows.
@@ -258,6 +267,46 @@ class Supervisor:
         self._torque_quantum_nm = np.array([units.permille_to_torque_nm(1, self.master.links[nid].rated_torque_nm) for nid in self.nodes])
         self._tpdos_received = [self.master.links[nid].tpdos_received for nid in self.nodes]
         self._booted = True
+
+    @property
+    def booted(self) -> bool:
+        return self._booted
+
+    def is_still(self, speed_rad_s: float) -> bool:
+        """Every joint speed estimate below ``speed_rad_s``."""
+        return float(np.max(np.abs(self.qd))) < speed_rad_s
+
+    def warm_up(self) -> None:
+        """Run a start-up cycle and a tracking cycle of a scratch copy, on a bus of its own
+        with made-up TPDOs at the start pose, so that every compiled kernel of the cycle is
+        compiled or loaded from its cache now, before the drives are enabled and their
+        heartbeat consumers armed: loading them in the first real cycles stalls those by
+        30-60 ms each (150-265 ms in all), longer than a 50 ms consumer time."""
+        import can
+
+        from protocol import pdo
+
+        cfg = self.config
+        bus = can.Bus(interface="virtual", channel=f"hil-warm-up-{id(self)}", receive_own_messages=False)
+        try:
+            master = CanopenMaster(bus, MasterConfig(node_ids=tuple(self.nodes), period_s=cfg.period_s))
+            scratch = Supervisor(master, cfg)
+            rated = [line.rated_torque_nm for line in self.model.lines]
+            for nid, r in zip(self.nodes, rated):
+                master.links[nid].rated_torque_nm = r
+            scratch._torque_quantum_nm = np.array([units.permille_to_torque_nm(1, r) for r in rated])
+            counts = np.floor(self.model.phi(scratch.q) * self.counts_per_rad).astype(int).tolist()
+            tracking = int(round(cfg.startup_s / cfg.period_s)) + 2
+            for c in (1, tracking, tracking + 1):  # start-up; tracking; the detectors once started
+                master.cycle = c
+                for nid, count in zip(self.nodes, counts):
+                    link = master.links[nid]
+                    link.last_tpdo = pdo.Tpdo1(0x1237, 0, count)
+                    link.tpdo_cycle = c
+                    link.tpdos_received += 1
+                scratch.step()
+        finally:
+            bus.shutdown()
 
     def _send_window(self, i: int) -> None:
         """Line i's torque window (0x60E0/0x60E1) over SDO; before boot, boot sends them all."""
@@ -627,6 +676,7 @@ class Supervisor:
         cfg = self.config
         self.t_s = self.master.cycle * cfg.period_s
         fresh, alive, late = self._measure()
+        self._check_link(alive)
         self._delta = self._deflection_estimate()  # once per cycle, from this cycle's torques
         # A measurement gap: several drives silent at once, or frames that arrive late in a
         # bunch (bus delay) -- the timing of these samples cannot be trusted.
@@ -658,8 +708,11 @@ class Supervisor:
             self.q = q_new + self.qd * (age * cfg.period_s) if age else q_new  # brought forward to this SYNC
         else:
             self.q = self.q + self.qd * cfg.period_s
+        require_finite("joint estimate q", self.q)
+        require_finite("joint speed estimate qd", self.qd)
         # The model at this cycle's estimate, once: structure matrix, inertia, bias.
         a, m, bias = self.model.reflected_model(self.q, self.qd)
+        require_finite("model (A, M, bias) at the estimate", (a.sum(), m.sum(), bias.sum()))
         self._a, self._m, self._bias = a, m, bias
         planned = self._no_load if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
         r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, bias)
@@ -712,11 +765,34 @@ class Supervisor:
                         rotor = self._rotor_share_nm(q_act, qd_ref, self.tracker.accel)
                         preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
                 xi = self._allocate(self.tau, a, preload)
+        require_finite("joint torque demand tau", self.tau)
+        require_finite("torque setpoints xi", xi)
         self._verify(xi)
         self.xi_cmd = xi
         self.lag.command(xi)  # exactly 0 on failed lines (_verify)
         self.master.send_targets(list(zip(self.nodes, controlwords, xi.tolist())))
         self.compute_times.add(time.perf_counter() - t0)
+
+    def _check_link(self, alive: np.ndarray) -> None:
+        """Every healthy drive silent for ``link_lost_syncs`` SYNCs in a row (in real time also
+        for ``WaitBounds.link_lost_s`` of wall time): the rig or the bus is gone. SAFE_STOP on
+        no drive, without the SDO of a brake (nobody would answer), and ``LinkLost`` ends the run."""
+        master = self.master
+        if np.count_nonzero(alive & self.healthy) or not np.count_nonzero(self.healthy):
+            self._silent_syncs = 0
+            self._last_alive_s = master.clock()
+            return
+        self._silent_syncs += 1
+        if self._silent_syncs < self.link_lost_syncs:
+            return
+        if master.config.realtime and master.clock() - self._last_alive_s < master.config.waits.link_lost_s:
+            return
+        nodes = [nid for nid, h in zip(self.nodes, self.healthy.tolist()) if h]
+        detail = f"no TPDO from any drive (nodes {', '.join(map(str, nodes))}) for {self._silent_syncs} SYNCs"
+        self.safe_stop_since = self.t_s
+        if self.mode != SAFE_STOP:
+            self._set_mode(SAFE_STOP, "link lost", None, detail)
+        raise LinkLost(detail)
 
     def _motor_friction_feedforward(self, a: np.ndarray, qd_ref: np.ndarray) -> np.ndarray:
         """Joint torque the model's motor friction takes at the reference velocity, for

@@ -10,7 +10,7 @@ import pytest
 
 import mechanism
 from supervisor.control import Hold
-from supervisor.master import BootError, CanopenMaster, MasterConfig
+from supervisor.master import BootError, CanopenMaster, MasterConfig, WaitBounds
 from supervisor.supervisor import Supervisor, SupervisorConfig
 from tools.rig import Rig, RigConfig
 from tools.scenario import ScenarioError, load_scenario
@@ -39,7 +39,7 @@ def test_boot_reports_the_drive_that_does_not_answer():
     try:
         rig = Rig(RigConfig(mech, (1, 2, 3)), rig_bus)
         rig.drives[1].inject_fault("power_loss")
-        master = CanopenMaster(sv_bus, MasterConfig((1, 2, 3), boot_timeout_s=0.2), pump=rig.pump)
+        master = CanopenMaster(sv_bus, MasterConfig((1, 2, 3), waits=WaitBounds(boot_s=0.2)), pump=rig.pump)
         sv = Supervisor(master, SupervisorConfig(mech, (1, 2, 3), Hold((0.0, 0.0)), (100.0, 100.0), (20.0, 20.0)))
         with pytest.raises(BootError, match=r"node\(s\) \[2\]"):
             sv.boot()

@@ -37,12 +37,33 @@ def test_a_latency_all_drives_share_is_no_actuator_fault(tmp_path, delay_cycles)
 
 
 def test_a_latency_beyond_the_limit_stops_the_machine_without_blaming_a_drive(tmp_path):
-    result = _delayed(tmp_path, 8)
+    # 3 SYNCs late, then 7: each onset is a silence shorter than a lost link (5 SYNCs), and
+    # TPDOs 7 SYNCs old are more than max_tpdo_age_syncs (4).
+    later = "\n[[faults]]\nat_s = 1.3\ntarget = \"bus\"\nkind = \"delay\"\nduration_s = 0.2\ndelay_cycles = 7\n"
+    text = (SCENARIO_DIR / "arm2_bus_delay.toml").read_text().replace("delay_cycles = 1", "delay_cycles = 3")
+    text = text.replace("duration_s = 0.5", "duration_s = 0.3") + later
+    path = tmp_path / "arm2_bus_delay_growing.toml"
+    path.write_text(text)
+    result = run_scenario(load_scenario(path))
     assert result.metrics["modes"] == ["REDUNDANT", "SAFE_STOP"]
     assert result.metrics["detections"] == []
     stop = result.events[-1]
     assert stop["cause"] == "TPDO latency" and stop["actuator"] is None
-    assert "8 SYNCs old" in stop["detail"]
+    assert "7 SYNCs old" in stop["detail"]
+    assert result.end["cause"] == "safe_stop"
+
+
+def test_a_silence_longer_than_any_usable_tpdo_is_a_lost_link(tmp_path):
+    # TPDOs held 8 SYNCs at once: 5 SYNCs with nothing from any drive is the rig or the bus
+    # gone, not an actuator: SAFE_STOP on no drive, and the run ends there (exit class 4).
+    result = _delayed(tmp_path, 8)
+    assert result.metrics["modes"] == ["REDUNDANT", "SAFE_STOP"]
+    assert result.metrics["detections"] == []
+    stop = result.events[-1]
+    assert stop["cause"] == "link lost" and stop["actuator"] is None
+    assert result.end["cause"] == "link_lost" and result.exit_code() == 4
+    assert abs(result.end["t_s"] - 1.005) < 1e-9  # onset at 1.0 s + 5 SYNCs
+    assert result.end["stop_frames"] == ["quick stop nodes 1, 2, 3", "SYNC", "NMT stop nodes 1, 2, 3"]
 
 
 def test_a_stuck_drive_is_still_found_while_the_tpdos_run_late(tmp_path):

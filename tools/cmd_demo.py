@@ -20,7 +20,7 @@ def run(args) -> int:
     sc = load_scenario(DEMO_SCENARIO)
     folder = Path(args.out or f"hil-demo-{time.strftime('%Y%m%d-%H%M%S')}")
     plot = folder / "demo.png"
-    result = run_with_logs(sc, folder, can_log="can.log", plot=plot)
+    result = run_with_logs(sc, folder, can_log="can.log", plot=plot, prog="hil demo")
     print(summary_text(result, sc))
     print(f"\nlogs: {folder}/signals.csv, {folder}/events.jsonl, {folder}/can.log; plot: {plot}")
-    return 0 if result.passed else 1
+    return result.exit_code()

@@ -5,13 +5,20 @@ python-can bus, for a supervisor in another process (`hil supervisor`) or on ano
 machine. Time advances one period per SYNC received. Prints ``hil rig: ready`` once it
 listens; ends on NMT stop (all nodes), SIGINT/SIGTERM, or when no SYNC came for
 ``--idle-timeout`` seconds after the first (the supervisor is gone), and then writes the
-plant truth (true q per cycle, contact losses, mesh reversals) to ``--report`` as JSON.
+plant truth (true q per cycle, contact losses, mesh reversals), the drives' final states
+and EMCYs to ``--report`` as JSON -- also when the bus failed under it.
+
+The drives protect themselves from a lost master: in real time their heartbeat consumers
+(0x1016, set by the supervisor) run on the wall clock; in lockstep the rig watches for
+master silence on the wall clock (the consumer time, at least 0.5 s). Either way every
+drive sends EMCY 0x8130 and reacts per 0x6007 (the supervisor sets quick stop).
 See tools/crossprocess.py for how the two sides keep time.
 """
 from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import time
 
 from . import busargs
@@ -46,11 +53,19 @@ def run(args) -> int:
     try:
         report = serve_rig(sc, bus, timing, stop=stop, idle_timeout_s=args.idle_timeout, on_ready=ready, spin=args.spin)
     finally:
-        bus.shutdown()
+        try:
+            bus.shutdown()
+        except Exception:  # a bus already gone: serve_rig has said so in its report
+            pass
         for s, h in old.items():
             signal.signal(s, h)
     if args.report:
         write_json(args.report, report)
+    loss = report["master_loss"]
+    if loss is not None:
+        states = ", ".join(f"node {d['node_id']} {d['state']}" for d in report["drives"])
+        print(f"hil rig: master lost ({loss['why']}, {loss['after_silence_s']} s after its last SYNC or heartbeat): "
+              f"{loss['drives_reacted']} drive(s) reacted per 0x6007 with EMCY 0x8130; now {states}", file=sys.stderr, flush=True)
     print(f"hil rig: stopped ({report['stop_reason']}) after {report['cycles']} cycles; "
           f"contact losses {report['contact_loss_changes'][-1][1] if report['contact_loss_changes'] else report['initial_contact_losses']}", flush=True)
     return 0

@@ -1,4 +1,7 @@
-"""`hil run SCENARIO [--json] [--log FILE] [--plot FILE]`: one scenario, exit 0 only when its criteria hold."""
+"""`hil run SCENARIO [--json] [--log FILE] [--plot FILE]`: one scenario in lockstep on the embedded bus.
+
+Exit code: 0 passed, 1 criteria failed, 2 usage or file error, 3 boot refused, 4 stopped by a
+failure of the system (non-finite numbers, software error), 5 stopped by the operator."""
 from __future__ import annotations
 
 import sys
@@ -39,4 +42,4 @@ def run(args) -> int:
         print_json(result)
     else:
         print(summary_text(result, sc))
-    return 0 if result.passed else 1
+    return result.exit_code()

@@ -2,14 +2,17 @@
 
 The supervisor side of a scenario only (CANopen master, control, allocation, FDIR, modes)
 on any python-can bus: against `hil rig` in another process, or against real drives. It
-boots the drives, runs the scenario's cycles, applies its reactions, and at the end
-quick-stops the drives and sends NMT stop. Ctrl-C / SIGTERM: controlled safe stop
-(brake, then every drive quick-stopped) before it exits.
+boots the drives, runs the scenario's cycles and applies its reactions. Every end --
+the last cycle, SAFE_STOP, Ctrl-C / SIGTERM, a lost rig or bus, an error in a cycle --
+takes the one way out: the brake where it can be trusted, quick stop and NMT stop to
+each node, one line naming the cause on stderr (and in --events), then the exit code:
+0 passed, 1 criteria failed, 2 usage or file error, 3 boot refused, 4 stopped by a
+failure of the system (bus, rig, numbers, software), 5 stopped by the operator.
 
 It evaluates the scenario's criteria from what it knows (modes, detections, latencies,
 tracking error of its own estimate); with ``--rig-report FILE`` (the rig's ``--report``)
 it waits for that file and evaluates with the plant truth, exactly as in-process.
-Exit code 0 only when the criteria hold. See tools/crossprocess.py.
+See tools/crossprocess.py.
 """
 from __future__ import annotations
 
@@ -20,9 +23,12 @@ import sys
 import time
 from pathlib import Path
 
-from supervisor.master import BootError
+from supervisor.master import WaitBounds
+from supervisor.stops import RunEnd
 
-from .crossprocess import add_common_arguments, start_command, LOCKSTEP_RIG_TIMEOUT_S, LOCKSTEP_TPDO_TIMEOUT_S, TIMINGS, combine, run_supervisor, write_json
+from .crossprocess import add_common_arguments, start_command, TIMINGS, combine, run_supervisor, write_json
+
+_WAITS = WaitBounds()
 
 
 def register(sub) -> None:
@@ -32,18 +38,23 @@ def register(sub) -> None:
     p.add_argument("--timing", choices=TIMINGS, default=None,
                    help="lockstep: step when every healthy drive's TPDO is in (or after --tpdo-timeout); "
                         "realtime: SYNC at the wall-clock period (default: the scenario's timing.mode)")
-    p.add_argument("--tpdo-timeout", type=float, default=LOCKSTEP_TPDO_TIMEOUT_S, metavar="S",
-                   help=f"lockstep: once a cycle's first TPDO is in, longest wait for the others (default {LOCKSTEP_TPDO_TIMEOUT_S:g} s)")
-    p.add_argument("--rig-timeout", type=float, default=LOCKSTEP_RIG_TIMEOUT_S, metavar="S",
-                   help=f"lockstep: longest wait for a cycle's first TPDO (default {LOCKSTEP_RIG_TIMEOUT_S:g} s)")
+    p.add_argument("--tpdo-timeout", type=float, default=_WAITS.other_tpdos_s, metavar="S",
+                   help=f"lockstep: once a cycle's first TPDO is in, longest wait for the others (default {_WAITS.other_tpdos_s:g} s)")
+    p.add_argument("--rig-timeout", type=float, default=_WAITS.first_tpdo_s, metavar="S",
+                   help=f"lockstep: longest wait for a cycle's first TPDO (default {_WAITS.first_tpdo_s:g} s; "
+                        "three of these with nothing from any drive end the run as a lost link)")
     p.add_argument("--json", action="store_true", help="print machine-readable results")
     p.add_argument("--out", metavar="FILE", help="write the supervisor report (JSON: events, detections, per-cycle record, timing)")
     p.add_argument("--rig-report", metavar="FILE", help="the rig's --report: wait for it at the end and evaluate with the plant truth")
     p.add_argument("--rig-report-timeout", type=float, default=10.0, metavar="S", help="how long to wait for --rig-report (default 10 s)")
+    p.add_argument("--events", metavar="FILE", help="write events.jsonl here: mode changes and the end, one JSON object per line, flushed as they come")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    import dataclasses
+
+    from .recording import EventLog
     from .runner import _progress_bar, print_json, summary_text
 
     rig_report = Path(args.rig_report) if args.rig_report else None
@@ -54,16 +65,31 @@ def run(args) -> int:
         return started
     sc, bus, stop, old = started
     timing = args.timing or sc.timing_mode
+    waits = dataclasses.replace(_WAITS, first_tpdo_s=args.rig_timeout, other_tpdos_s=args.tpdo_timeout)
+    events = EventLog(args.events) if args.events else None
+
+    def on_event(ev) -> None:
+        if events is not None:
+            events.write("mode", ev.t_s, mode=ev.mode, cause=ev.cause, actuator=ev.actuator, node_id=ev.node_id, detail=ev.detail)
+
+    def on_end(end: RunEnd) -> None:
+        if not end.judged_by_criteria:
+            print(f"hil supervisor: {end.line()}", file=sys.stderr, flush=True)
+        if events is not None:
+            events.write("stop", end.t_s, **end.as_dict())
+
     try:
         progress = None if args.json else _progress_bar(sc)  # a bar on a terminal only
-        sup = run_supervisor(sc, bus, timing, stop=stop, tpdo_timeout_s=args.tpdo_timeout, rig_timeout_s=args.rig_timeout, progress=progress, spin=args.spin)
+        sup = run_supervisor(sc, bus, timing, stop=stop, waits=waits, progress=progress, spin=args.spin, on_event=on_event, on_end=on_end)
         if progress is not None:
             progress(1.0)
-    except BootError as exc:
-        print(f"hil supervisor: error: {exc}", file=sys.stderr)
-        return 2
     finally:
-        bus.shutdown()
+        try:
+            bus.shutdown()
+        except Exception:  # a bus that is already gone: its end was reported above
+            pass
+        if events is not None:
+            events.close()
         for s, h in old.items():
             signal.signal(s, h)
     if args.out:
@@ -83,4 +109,4 @@ def run(args) -> int:
         print_json(result)
     else:
         print(summary_text(result, sc))
-    return 0 if result.passed else 1
+    return result.exit_code()

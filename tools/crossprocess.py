@@ -8,8 +8,8 @@ How the two sides keep time:
   one period per SYNC and sends that SYNC's frames together once integrated, TPDOs last
   (``Rig.defer_sync_output``): when the TPDOs are in, so are the EMCYs and heartbeats of
   the cycle, and once the first TPDO of a cycle is in, the others that exist follow in the
-  same burst. So the wait has two stages: up to ``LOCKSTEP_RIG_TIMEOUT_S`` for the first
-  TPDO (the rig's period on a loaded machine), then up to ``LOCKSTEP_TPDO_TIMEOUT_S`` for
+  same burst. So the wait has two stages: up to ``WaitBounds.first_tpdo_s`` for the first
+  TPDO (the rig's period on a loaded machine), then up to ``WaitBounds.other_tpdos_s`` for
   the rest (what a silent drive costs). Frames of one sender keep their order on every tier, so the RPDOs of cycle
   c reach the rig before SYNC c+1, as in process. Same scenario, same seed: the same
   cycles as the in-process run.
@@ -48,17 +48,12 @@ import numpy as np
 
 from protocol import cia301
 from protocol.socketcand_hub import quiet_python_can_socketcand_logging
-from supervisor.supervisor import CW_QUICK_STOP
+from supervisor.master import WaitBounds
+from supervisor.operation import Operation
+from supervisor.stops import RunEnd
 
 from .scenario import Evaluation, RunResult, Scenario, ScenarioError, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
 
-# Lockstep waits (wall clock): for the first TPDO of a cycle -- longer than the rig's worst
-# period on a loaded machine, else a late TPDO counts as missing and the run departs from the
-# in-process one; a cycle with every frame lost (a loss burst) costs it once -- then for the
-# others of the same burst, which the rig sends one by one and may be preempted in between
-# on a loaded machine (what a silent drive costs per cycle).
-LOCKSTEP_RIG_TIMEOUT_S = 0.25
-LOCKSTEP_TPDO_TIMEOUT_S = 0.1
 REALTIME_COLLECT_FRACTION = 0.6  # realtime: TPDOs are collected until 60 % of the period
 JOIN_SETTLE_S = 0.1  # the hub forwards to a new client 50 ms after its handshake
 TIMINGS = ("lockstep", "realtime")
@@ -109,67 +104,136 @@ def tune_for_realtime() -> None:
             pass
 
 
-def _is_nmt_stop_all(msg: can.Message) -> bool:
-    return msg.arbitration_id == cia301.COB_NMT and len(msg.data) == 2 and msg.data[0] == cia301.NmtCommand.STOP and msg.data[1] == 0
+def _nmt_stopped_nodes(msg: can.Message, node_ids: tuple[int, ...]) -> tuple[int, ...]:
+    """The rig's nodes an NMT stop frame addresses (node 0: all), else ()."""
+    if msg.arbitration_id != cia301.COB_NMT or len(msg.data) != 2 or msg.data[0] != cia301.NmtCommand.STOP:
+        return ()
+    return node_ids if msg.data[1] == 0 else tuple(n for n in node_ids if n == msg.data[1])
+
+
+# Lockstep: the drives' time stands still between SYNCs, so their heartbeat consumers cannot
+# see a master that died; the rig watches for master silence (no SYNC, no master heartbeat) on
+# the wall clock instead, for the drives' consumer time but at least this long (a supervisor's
+# own pauses -- a sign-pattern search at a failure -- stay well below it).
+LOCKSTEP_MASTER_SILENCE_S = 0.5
+REALTIME_POLL_S = 0.002  # real time: longest block on the bus, so consumers are checked this often
 
 
 # ---------------------------------------------------------------------------- rig side
 def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: threading.Event | None = None,
-              idle_timeout_s: float = 2.0, on_ready: Callable[[], None] | None = None, spin: bool = False) -> dict:
-    """Run the emulated hardware of ``sc`` on ``bus`` until NMT stop (all nodes), ``stop``,
-    or no SYNC for ``idle_timeout_s`` after the first one (the supervisor is gone).
-    ``spin``: poll the bus without blocking (see ``add_common_arguments``).
-    Returns the rig report: the plant truth per cycle (true q, contact losses) and totals."""
+              idle_timeout_s: float = 2.0, on_ready: Callable[[], None] | None = None, spin: bool = False,
+              master_node_id: int = 0x7F) -> dict:
+    """Run the emulated hardware of ``sc`` on ``bus`` until NMT stop of all its nodes, ``stop``,
+    a bus that fails, or no SYNC for ``idle_timeout_s`` after the first (the supervisor is gone).
+
+    The drives protect themselves from a lost master: in real time their heartbeat consumers
+    run on the wall clock; in lockstep the rig watches for master silence on the wall clock
+    (``LOCKSTEP_MASTER_SILENCE_S``). Either way the drives react per 0x6007 with EMCY 0x8130,
+    and physical time then goes on without SYNC (``Rig.free_period``) so their quick stops
+    complete. ``spin``: poll the bus without blocking (see ``add_common_arguments``).
+    Returns the rig report: the plant truth per cycle (true q, contact losses), totals, the
+    drives' final states and EMCYs, and how the master's loss was handled."""
     if timing not in TIMINGS:
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
-    rig = build_rig(sc, bus)
-    rig.defer_sync_output = timing == "lockstep"
+    realtime = timing == "realtime"
+    rig = build_rig(sc, bus, consumer_clock=time.perf_counter if realtime else None)
+    rig.defer_sync_output = not realtime
     q_true = array.array("d")
     loss_changes: list[list] = []  # [cycle index, cumulative contact losses per line] when they change
     last_losses = rig.state.contact_losses.copy()
     initial_losses = last_losses.tolist()
+    sync_cycles = 0
 
-    # The totals of the last few cycles: the supervisor's last cycle is not the rig's (the
-    # end-of-run quick-stop SYNC comes after it), and the evaluation takes the totals there.
-    recent_totals: collections.deque = collections.deque(maxlen=8)
+    # The totals of the last cycles: the supervisor's last recorded cycle is not the rig's (its
+    # brake, quick stop and NMT stop come after), and the evaluation takes the totals there.
+    recent_totals: collections.deque = collections.deque(maxlen=int(round(2.0 / sc.period_s)) + 16)
 
     def on_cycle() -> None:
-        nonlocal last_losses
+        nonlocal last_losses, sync_cycles
+        sync_cycles += 1
         st = rig.state
         q_true.extend(st.q.tolist())
-        recent_totals.append([rig.cycle, plant_summary(rig)])
+        recent_totals.append([sync_cycles, plant_summary(rig)])
         if not np.array_equal(st.contact_losses, last_losses):
             last_losses = st.contact_losses.copy()
-            loss_changes.append([rig.cycle - 1, last_losses.tolist()])
+            loss_changes.append([sync_cycles - 1, last_losses.tolist()])
 
     rig.on_cycle = on_cycle
     rig.warm_up()
-    if timing == "realtime":
+    if realtime:
         tune_for_realtime()
     period_work = array.array("d")  # wall time the rig spends on each SYNC
     reason = None
-    last_sync = None
+    last_sync = last_master = None  # wall clock of the last SYNC, and of the last SYNC or master heartbeat
+    master_hb_cob = cia301.cob_heartbeat(master_node_id)
+    stopped_nodes: set[int] = set()
+    master_loss: dict | None = None  # when and how the drives reacted to a lost master
+    free_next = None  # wall clock of the next free-running period (master gone)
+    tx_errors = 0
     if on_ready is not None:
         on_ready()
+
+    def lose_master(why: str, now: float) -> None:
+        """The drives react to the master's loss (those whose consumer has not fired already),
+        and physical time goes on from ``now``."""
+        nonlocal master_loss, free_next
+        if master_loss is not None:
+            return
+        before = rig.powered_drives
+        rig.master_lost()
+        master_loss = {"why": why, "after_silence_s": None if last_master is None else round(now - last_master, 4),
+                       "drives_reacted": sum(1 for d in rig.drives if d.counters.heartbeat_timeouts),
+                       "powered_before": before}
+        free_next = now
+
     while reason is None:
         if stop is not None and stop.is_set():
             reason = "signal"
             break
-        msg = bus.recv(0.0 if spin else 0.05)
+        try:
+            msg = bus.recv(0.0 if spin else (REALTIME_POLL_S if realtime or master_loss else 0.05))
+        except (can.CanError, OSError, ValueError) as exc:
+            reason = f"bus lost ({exc})"
+            lose_master("bus lost", time.perf_counter())
+            break
         now = time.perf_counter()
-        if msg is None:
-            if last_sync is not None and now - last_sync > idle_timeout_s:
-                reason = f"supervisor gone (no SYNC for {idle_timeout_s:g} s)"
-            continue
-        if msg.arbitration_id == cia301.COB_SYNC:
-            rig.handle(msg)
-            last_sync = time.perf_counter()
-            period_work.append(last_sync - now)
-        else:
-            rig.handle(msg)
-            if _is_nmt_stop_all(msg):
-                reason = "NMT stop"
-    if timing == "realtime":
+        if msg is not None:
+            if msg.arbitration_id == cia301.COB_SYNC:
+                rig.handle(msg)
+                last_sync = last_master = time.perf_counter()
+                period_work.append(last_sync - now)
+            else:
+                rig.handle(msg)
+                if msg.arbitration_id == master_hb_cob:
+                    last_master = now
+                stopped_nodes.update(_nmt_stopped_nodes(msg, sc.node_ids))
+                if len(stopped_nodes) == len(sc.node_ids):
+                    reason = "NMT stop"
+        if master_loss is None and last_master is not None:
+            if realtime:
+                rig.check_heartbeats()
+                if any(d.counters.heartbeat_timeouts for d in rig.drives):
+                    lose_master("heartbeat consumer", now)
+            elif now - last_master > rig.master_silence_limit_s(LOCKSTEP_MASTER_SILENCE_S):
+                lose_master("master silent (wall-clock watchdog)", now)
+        if master_loss is not None and rig.powered_drives and now >= free_next:
+            rig.free_period()  # physical time goes on: the drives' quick stops complete
+            free_next += sc.period_s
+            if not rig.powered_drives:
+                master_loss["drives_off_after_s"] = round(now - last_master, 4) if last_master else None
+        errors = sum(d.counters.tx_errors for d in rig.drives)
+        if errors > tx_errors and reason is None and last_sync is not None:
+            reason = f"bus lost ({errors - tx_errors} frames could not be sent)"
+            lose_master("bus lost", now)
+        tx_errors = errors
+        if msg is None and last_sync is not None and now - last_sync > idle_timeout_s:
+            reason = f"supervisor gone (no SYNC for {idle_timeout_s:g} s)"
+    if master_loss is not None:  # finish the drives' reactions before reporting (bounded)
+        for _ in range(int(round(1.0 / sc.period_s))):
+            if not rig.powered_drives:
+                break
+            rig.free_period()
+    if realtime:
         gc.unfreeze()
     work = _percentiles_us(period_work)
     return {
@@ -177,8 +241,12 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
         "timing": timing,
         "period_s": sc.period_s,
         "n": sc.mechanism.n,
-        "cycles": rig.cycle,
+        "cycles": sync_cycles,
         "stop_reason": reason,
+        "master_loss": master_loss,
+        "drives": [{"node_id": d.node_id, "state": d.state.value, "torque_nm": round(d.torque_nm, 6),
+                    "emcy": [f"0x{code:04X}" for _, code in d.emcy_log], "heartbeat_timeouts": d.counters.heartbeat_timeouts}
+                   for d in rig.drives],
         "q_true": list(q_true),
         "initial_contact_losses": initial_losses,
         "contact_loss_changes": loss_changes,
@@ -190,37 +258,40 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
 
 # ---------------------------------------------------------------------------- supervisor side
 def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: threading.Event | None = None,
-                   tpdo_timeout_s: float = LOCKSTEP_TPDO_TIMEOUT_S, rig_timeout_s: float = LOCKSTEP_RIG_TIMEOUT_S,
-                   collect_fraction: float = REALTIME_COLLECT_FRACTION,
+                   waits: WaitBounds = WaitBounds(), collect_fraction: float = REALTIME_COLLECT_FRACTION,
                    progress: Callable[[float], None] | None = None, on_event: Callable | None = None,
-                   time_scale: float = 1.0, spin: bool = False) -> dict:
-    """The supervisor side of ``sc`` on ``bus`` (no rig in this process): boot the drives, run
-    ``sc.duration_s`` of cycles, quick-stop the drives and send NMT stop at the end. ``stop``
-    set (Ctrl-C): controlled safe stop first. ``time_scale`` < 1 runs the real-time loop on a
-    slowed wall clock (SYNC every period / time_scale), e.g. to try it on a loaded machine.
-    ``spin``: wait for the TPDOs (and in real time for the next SYNC time) by polling,
-    never sleeping (see ``add_common_arguments``). Returns the supervisor report."""
+                   time_scale: float = 1.0, spin: bool = False, on_end: Callable[[RunEnd], None] | None = None) -> dict:
+    """The supervisor side of ``sc`` on ``bus`` (no rig in this process), through the one way out
+    of ``supervisor.operation``: boot the drives, run ``sc.duration_s`` of cycles, then brake,
+    quick-stop and NMT-stop each node, whatever ended the run (``stop`` set by a signal, a lost
+    rig or bus, an exception). ``waits``: the lockstep waits for a cycle's TPDOs.
+    ``time_scale`` < 1 runs the real-time loop on a slowed wall clock (SYNC every period /
+    time_scale), e.g. to try it on a loaded machine. ``spin``: wait for the TPDOs (and in real
+    time for the next SYNC time) by polling, never sleeping (see ``add_common_arguments``).
+    Returns the supervisor report (``end``: why it ended, ``RunEnd.as_dict``)."""
     if timing not in TIMINGS:
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
-    master, sv = build_supervisor(sc, bus)
+    realtime = timing == "realtime"
+    master, sv = build_supervisor(sc, bus, waits=waits, realtime=realtime)
     if on_event is not None:
         sv.on_event = on_event
-    realtime = timing == "realtime"
     period = sc.period_s / time_scale  # wall-clock period of the real-time loop
     q_ref, q_est = array.array("d"), array.array("d")
     mode_changes: list[list] = []
     cycle_time, tpdo_wait, late_tpdos = array.array("d"), array.array("d"), 0
     busy_time = array.array("d")  # this side's compute + bus I/O of a cycle, without the waits
     overruns = skipped = 0
+    wall0 = t_sync = None
     time.sleep(JOIN_SETTLE_S)
-    sv.boot()
-    if realtime:
-        tune_for_realtime()
-    wall0 = time.perf_counter()
-    t_sync = wall0
 
-    def one_cycle(record: bool) -> None:
-        nonlocal t_sync, late_tpdos, overruns, skipped
+    heard_last_cycle = True  # lockstep: some TPDO came in the last cycle
+
+    def one_cycle() -> None:
+        nonlocal t_sync, wall0, late_tpdos, overruns, skipped, heard_last_cycle
+        if wall0 is None:  # the first cycle, right after boot
+            if realtime:
+                tune_for_realtime()
+            wall0 = t_sync = time.perf_counter()
         if realtime:
             now = time.perf_counter()
             if now < t_sync:
@@ -246,8 +317,12 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         if realtime:
             all_in = master.wait_for_tpdos(healthy, t_sync + collect_fraction * period - time.perf_counter(), spin=spin)
         else:
-            master.wait_for_tpdos(sv.nodes, rig_timeout_s, at_least=1, spin=spin)
-            all_in = master.wait_for_tpdos(healthy, tpdo_timeout_s, spin=spin)
+            # Nothing at all from the rig within the first wait: no second wait; after a cycle
+            # with nothing, the first wait is the short one (a stall was given its time once;
+            # a lost rig is found within link_lost_syncs cycles, well inside 1 s).
+            first_s = waits.first_tpdo_s if heard_last_cycle else waits.other_tpdos_s
+            heard_last_cycle = master.wait_for_tpdos(sv.nodes, first_s, at_least=1, spin=spin)
+            all_in = heard_last_cycle and master.wait_for_tpdos(healthy, waits.other_tpdos_s, spin=spin)
         if not all_in:
             late_tpdos += 1
         collected = time.perf_counter()
@@ -260,33 +335,25 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
             t_sync += period
             if end > t_sync:
                 overruns += 1
-        if record:
-            q_ref.extend(np.asarray(sv.q_ref, float).tolist())
-            q_est.extend(np.asarray(sv.q, float).tolist())
-            if not mode_changes or mode_changes[-1][1] != sv.mode:
-                mode_changes.append([master.cycle - 1, sv.mode])
 
-    cycles = int(round(sc.duration_s / sc.period_s))
-    interrupted = False
-    for c in range(cycles):
-        if stop is not None and stop.is_set():
-            interrupted = True
-            break
-        one_cycle(record=True)
+    def after_cycle(c: int) -> None:
+        q_ref.extend(np.asarray(sv.q_ref, float).tolist())
+        q_est.extend(np.asarray(sv.q, float).tolist())
+        if not mode_changes or mode_changes[-1][1] != sv.mode:
+            mode_changes.append([master.cycle - 1, sv.mode])
         if progress is not None and c % 100 == 0:
             progress(c / cycles)
-    recorded = master.cycle
-    wall = time.perf_counter() - wall0
-    if interrupted:
-        sv.request_safe_stop("interrupted")
-        for _ in range(int(sv.config.brake_s / sc.period_s) + 2):
-            one_cycle(record=False)
-    if realtime:
-        gc.unfreeze()
-    # End of the run: every drive quick-stopped at the next SYNC, then NMT stop (the rig ends).
-    master.send_targets([(nid, CW_QUICK_STOP, 0.0) for nid in sv.nodes])
-    master.send_sync()
-    master.bus.send(cia301.nmt_frame(cia301.NmtCommand.STOP, 0))
+
+    cycles = int(round(sc.duration_s / sc.period_s))
+    op = Operation(sv, one_cycle, stop, on_end=on_end)
+    try:
+        end = op.run(cycles, after_cycle)
+    finally:
+        if realtime and wall0 is not None:
+            gc.unfreeze()
+    recorded = len(q_ref) // sc.mechanism.n
+    wall = 0.0 if wall0 is None else time.perf_counter() - wall0
+    first = cycle_time[:10]
     stats = {
         "mode": timing,
         "period_s": sc.period_s,
@@ -295,6 +362,9 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         "wall_s": round(wall, 3),
         "achieved_rate_hz": round(recorded / wall, 1) if wall > 0 else None,
         "cycle_time": _percentiles_us(cycle_time[:recorded]),
+        # the longest of the first cycles, against the drives' heartbeat consumer time
+        "first_cycles_max_us": round(max(first) * 1e6, 1) if first else None,
+        "heartbeat_consumer_ms": master.config.heartbeat_consumer_ms,
         "compute_time": _percentiles_us(sv.compute_times.samples()[:recorded]),
         # drain + SYNC out, then step + RPDOs out: what this side spends, not the drives' answer
         "compute_io_time": _percentiles_us(busy_time[:recorded]),
@@ -308,12 +378,12 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         "scenario": sc.name,
         "n": sc.mechanism.n,
         "cycles": recorded,
-        "interrupted": interrupted,
+        "end": end.as_dict(),
         "timing": stats,
         "q_ref": list(q_ref),
         "q_est": list(q_est),
         "mode_changes": mode_changes,
-        **supervisor_summary(sv),
+        **supervisor_summary(sv, op.events_in_run),
     }
 
 
@@ -348,7 +418,7 @@ def combine(sc: Scenario, sup: dict, rig: dict | None) -> RunResult:
     if rig is not None:
         # Totals after the supervisor's last cycle (JSON object keys are strings).
         plant = rig["totals_after_cycle"].get(str(cycles)) or {k: rig[k] for k in ("mesh_reversals", "time_out_of_contact_s", "dropped_frames")}
-    result = evaluate(sc, ev, sup, plant, sup["timing"]["wall_s"], sup["interrupted"], timing=sup["timing"])
+    result = evaluate(sc, ev, sup, plant, sup["timing"]["wall_s"], sup["end"], timing=sup["timing"])
     if rig is not None:
         result.metrics["rig"] = {"cycles": rig["cycles"], "stop_reason": rig["stop_reason"], "work_per_sync": rig["rig_work_per_sync"]}
         if rig["cycles"] < sup["cycles"]:  # the rig stopped early: part of the run has no truth
@@ -492,6 +562,8 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
         "contact_losses": result.metrics["contact_losses"],
         "criteria": result.criteria,
         "passed": result.passed,
+        "end": sup["end"],
+        "rig_stop_reason": rig_report["stop_reason"],
     }
 
 

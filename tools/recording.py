@@ -295,8 +295,7 @@ class RunRecorder:
 
     def event(self, kind: str, t_s: float, **fields: Any) -> None:
         """One line of events.jsonl, flushed at once (signals and CAN log are flushed with it)."""
-        record = {"kind": str(kind), "t_s": float(t_s), **fields}
-        line = json.dumps(_clean_floats(record), default=_json_default, allow_nan=False)
+        line = event_line(kind, t_s, **fields)
         with self._lock:
             if self.closed:
                 raise ValueError(f"event {kind!r}: the recorder of {self.folder} is closed")
@@ -366,6 +365,29 @@ class RunRecorder:
     def load(folder: Path | str) -> "RunData":
         """Read a run folder back (also one left by a run that was killed)."""
         return load_run(folder)
+
+
+def event_line(kind: str, t_s: float, **fields: Any) -> str:
+    """One events.jsonl record: ``{"kind": ..., "t_s": ..., **fields}`` (non-finite floats as strings)."""
+    record = {"kind": str(kind), "t_s": float(t_s), **fields}
+    return json.dumps(_clean_floats(record), default=_json_default, allow_nan=False)
+
+
+class EventLog:
+    """An events.jsonl file alone (a process with no per-cycle signals: `hil supervisor`):
+    each event a line, flushed as it comes, so a killed process leaves every event before."""
+
+    def __init__(self, path: Path | str):
+        self.path = Path(path)
+        self._file = open(self.path, "w", encoding="utf-8")
+
+    def write(self, kind: str, t_s: float, **fields: Any) -> None:
+        if not self._file.closed:
+            self._file.write(event_line(kind, t_s, **fields) + "\n")
+            self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
 
 
 def _open_can_writer(path: Path) -> can.io.MessageWriter:

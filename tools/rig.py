@@ -29,8 +29,10 @@ from drive import DriveConfig, EmulatedDrive
 from mechanism import Mechanism
 from plant import Plant, SensorConfig, Sensors
 from protocol import cia301
+from protocol.cia402 import ErrorCode, State402
 
 LoadFn = Callable[[float], np.ndarray]
+_POWERED_STATES = (State402.OPERATION_ENABLED, State402.QUICK_STOP_ACTIVE, State402.FAULT_REACTION_ACTIVE)
 
 
 @dataclass(frozen=True)
@@ -63,7 +65,9 @@ class RigConfig:
 
 
 class Rig:
-    def __init__(self, config: RigConfig, bus: can.BusABC):
+    def __init__(self, config: RigConfig, bus: can.BusABC, consumer_clock: Callable[[], float] | None = None):
+        """``consumer_clock``: the clock the drives' heartbeat consumers run on (the wall clock
+        for a rig in real time); None: the rig's SYNC time."""
         self.config = config
         self.bus = bus
         mech = config.mechanism
@@ -80,11 +84,13 @@ class Rig:
                     encoder_counts_per_rev=line.encoder_counts_per_rev, heartbeat_producer_ms=config.heartbeat_producer_ms,
                 ),
                 self._send if config.bus_faults else self._emit,  # no bus fault: nothing to filter
+                consumer_clock,
             )
             for nid, line in zip(config.node_ids, mech.lines)
         ]  # fmt: skip
         self.t_s = 0.0
         self.cycle = 0
+        self.plant_failure: str | None = None  # set once the plant state went non-finite
         self.xi_applied = np.zeros(mech.k)
         self.dropped_frames = 0
         self._held: list[tuple[int, can.Message]] = []
@@ -187,6 +193,32 @@ class Rig:
             if msg is not None:
                 self.handle(msg)
 
+    # -- the master's absence ------------------------------------------------------
+    @property
+    def powered_drives(self) -> int:
+        """Drives whose power stage is on (OPERATION ENABLED, quick stop or fault reaction active)."""
+        return sum(1 for d in self.drives if d.state in _POWERED_STATES)
+
+    def master_silence_limit_s(self, floor_s: float) -> float:
+        """How long the master may be silent on the wall clock: the drives' longest heartbeat
+        consumer time, at least ``floor_s``."""
+        return max([floor_s] + [d.heartbeat_consumer_s for d in self.drives])
+
+    def master_lost(self) -> int:
+        """A watchdog found the master silent: every drive with an armed consumer reacts as on
+        a consumer timeout (EMCY 0x8130, 0x6007). Returns how many reacted."""
+        return sum(1 for d in self.drives if d.master_lost())
+
+    def check_heartbeats(self) -> None:
+        """The drives' heartbeat consumers between SYNCs (drives with a consumer clock)."""
+        for d in self.drives:
+            d.check_heartbeats()
+
+    def free_period(self) -> None:
+        """One period of physical time with no SYNC (the master is gone): the drives' torque
+        loops and reactions and the plant go on; no TPDO is sampled."""
+        self._sync_period(None, deliver=False)
+
     # -- physics ---------------------------------------------------------------
     def _on_sync(self, msg: can.Message, deliver: bool = True) -> None:
         if self.defer_sync_output:
@@ -226,10 +258,25 @@ class Rig:
         xi_rows_nm = np.empty((substeps, len(self.drives)))
         for i, d in enumerate(self.drives):
             d.advance_period_into(xi_rows_nm[:, i], dt_s)
+        self.xi_applied = xi_rows_nm[-1].copy()
+        if self.plant_failure is not None:
+            return  # the plant stands at its last state; the drives' torque loops run on
         tau_ext = None if self.config.load is None else np.asarray(self.config.load(self.t_s), float)
         self.plant.step_period(self.state, xi_rows_nm, tau_ext, dt_s)
-        self.xi_applied = xi_rows_nm[-1].copy()
+        st = self.state
+        if not math.isfinite(float(st.q.sum() + st.qd.sum() + st.phi.sum() + st.phid.sum())):
+            self._plant_failed()
+            return
         self._update_encoders()
+
+    def _plant_failed(self) -> None:
+        """The plant state went non-finite (a load or a gain beyond the model): it stops
+        there, and every drive sees its encoder fail (EMCY 0x7305, fault reaction: no torque)."""
+        st = self.state
+        self.plant_failure = (f"plant state not finite after t = {self.t_s:.4f} s: q = {st.q.tolist()}, "
+                              f"motor angles = {st.phi.tolist()} (load {None if self.config.load is None else np.asarray(self.config.load(self.t_s)).tolist()} N m)")
+        for d in self.drives:
+            d.inject_fault("internal", code=ErrorCode.INCREMENTAL_SENSOR_1)
 
     def _update_encoders(self) -> None:
         for d, counts in zip(self.drives, self.sensors.motor_counts(self.state).tolist()):

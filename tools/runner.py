@@ -1,18 +1,45 @@
 """Run a scenario with its logs and plot: the shared path of `hil run` and `hil demo`."""
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import can
 
+from supervisor.stops import RunEnd
+
 from .scenario import RunResult, Scenario, _run, build, open_lockstep_bus
 
 
-def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", plot: Path | None = None, show_progress: bool = True) -> RunResult:
+@contextlib.contextmanager
+def stop_on_signals():
+    """SIGINT and SIGTERM set the yielded event (the run then takes its way out: brake, quick
+    stop, NMT stop) instead of raising wherever the process happens to be; the handlers
+    before are restored after."""
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def print_end(prog: str, end: RunEnd) -> None:
+    """The one line on stderr for a run the system or the operator ended."""
+    if not end.judged_by_criteria:
+        print(f"{prog}: {end.line()}", file=sys.stderr, flush=True)
+
+
+def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", plot: Path | None = None, show_progress: bool = True,
+                  prog: str = "hil run") -> RunResult:
     """Run ``sc`` in lockstep; with ``folder``, write signals.csv, events.jsonl and the CAN log
-    there (kept up to a failure), and a PNG when ``plot`` is given."""
+    there (kept up to a failure), and a PNG when ``plot`` is given. SIGINT/SIGTERM end the run
+    through its way out; a run ended by the system or the operator prints one line."""
     rig, master, sv, buses = build(sc)
     recorder = None
     try:
@@ -25,7 +52,8 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", p
             buses = (*buses, sniffer)
             rig.on_cycle = lambda: _drain_into(sniffer, recorder, rig.t_s)
         progress = _progress_bar(sc) if show_progress else None
-        result = _run(sc, rig, master, sv, recorder, progress)
+        with stop_on_signals() as stop:
+            result = _run(sc, rig, master, sv, recorder, progress, stop, on_end=lambda end: print_end(prog, end))
         if progress is not None:
             progress(1.0)
         if recorder is not None:
@@ -96,6 +124,9 @@ def summary_text(result: RunResult, sc: Scenario) -> str:
     lines.append("criteria:")
     for name, c in result.criteria.items():
         lines.append(f"  [{'PASS' if c['passed'] else 'FAIL'}] {name}: {c['value']} (limit {c['limit']})")
+    end = result.end or {}
+    if end and end["cause"] not in ("end", "safe_stop"):
+        lines.append(f"ended: {end['cause']}: {end['detail']}; controlled stop: {'; '.join(end['stop_frames']) or 'nothing sent'}")
     lines.append("RESULT: " + ("PASS" if result.passed else "FAIL"))
     return "\n".join(lines)
 

@@ -33,7 +33,9 @@ from protocol.busload import check_load, cyclic_load_fraction
 from plant import SensorConfig
 from supervisor.control import CuttingPath, Hold, Piecewise, Quintic, Sine
 from supervisor.fdir import FdirConfig
-from supervisor.master import CanopenMaster, MasterConfig
+from supervisor.master import CanopenMaster, MasterConfig, WaitBounds
+from supervisor.operation import Operation
+from supervisor.stops import EXIT_OF_CAUSE, RunEnd
 from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, STARTUP_S, Supervisor, SupervisorConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -44,6 +46,10 @@ BUS_FAULTS = {"loss_burst", "delay", "random_loss"}
 LATENCY_BUDGET_CYCLES = {"power_loss": 3, "internal": 1, "torque_loss": 20, "torque_stuck": 20, "encoder_frozen": 20}
 # Which detector a fault class should trip.
 DETECTOR_OF = {"power_loss": "silent", "internal": "drive_fault", "torque_loss": "torque_loss", "torque_stuck": "torque_stuck", "encoder_frozen": "encoder_frozen"}
+
+
+# Ends a scenario may expect (criteria.expected_stop): the system failures of supervisor.stops.
+SYSTEM_STOP_CAUSES = tuple(cause for cause, code in EXIT_OF_CAUSE.items() if code == 4)
 
 
 class ScenarioError(ValueError):
@@ -68,6 +74,7 @@ class Criteria:
     max_overruns: int = 0
     min_contact_losses: int = 0  # for baselines that must show backlash
     max_contact_losses_degraded_healthy: int | None = None  # still-redundant degraded modes: losses on the healthy lines
+    expected_stop: str | None = None  # a run meant to end by a failure of the system (supervisor.stops cause)
 
 
 @dataclass(frozen=True)
@@ -300,6 +307,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         max_overruns=crit.get("max_overruns", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
         min_contact_losses=crit.get("min_contact_losses", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
         max_contact_losses_degraded_healthy=crit.get("max_contact_losses_degraded_healthy", None, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
+        expected_stop=crit.get("expected_stop", None, lambda v: v if v in SYSTEM_STOP_CAUSES else None, f"one of {list(SYSTEM_STOP_CAUSES)}"),
     )
     crit.finish()
     top.finish()
@@ -389,8 +397,18 @@ class RunResult:
     metrics: dict[str, Any]
     events: list[dict]
 
+    end: dict | None = None  # RunEnd.as_dict(): why the run ended and what the controlled stop sent
+
     def as_dict(self) -> dict:
-        return {"scenario": self.scenario, "passed": self.passed, "criteria": self.criteria, "metrics": self.metrics, "events": self.events}
+        return {"scenario": self.scenario, "passed": self.passed, "criteria": self.criteria, "metrics": self.metrics, "events": self.events,
+                "end": self.end}
+
+    def exit_code(self) -> int:
+        """0 passed; else the class of a system end (3 boot, 4 system, 5 operator), else 1."""
+        if self.passed:
+            return 0
+        code = EXIT_OF_CAUSE.get((self.end or {}).get("cause"))
+        return 1 if code is None else code
 
 
 _channel_counter = itertools.count()
@@ -434,8 +452,9 @@ def _smooth_step(t: float, start_s: float, ramp_s: float) -> float:
     return u * u * (3.0 - 2.0 * u)
 
 
-def build_rig(sc: Scenario, bus: can.BusABC):
-    """The emulated hardware of ``sc`` (drives + plant + its injected faults) on ``bus``."""
+def build_rig(sc: Scenario, bus: can.BusABC, consumer_clock=None):
+    """The emulated hardware of ``sc`` (drives + plant + its injected faults) on ``bus``;
+    ``consumer_clock``: the clock of the drives' heartbeat consumers (wall clock in real time)."""
     from .rig import BusFault, Rig, RigConfig  # drive/ and plant/: only the rig side needs them
 
     bus_faults = [BusFault(at_s=f.at_s, kind=f.kind, **f.params) for f in sc.faults if f.target == "bus"]
@@ -444,7 +463,7 @@ def build_rig(sc: Scenario, bus: can.BusABC):
     rig = Rig(
         RigConfig(mechanism=sc.mechanism, node_ids=sc.node_ids, period_s=sc.period_s, sensors=sc.sensors, q0_rad=sc.q0_rad,
                   load=_load_fn(sc), bus_faults=tuple(bus_faults)),
-        bus,
+        bus, consumer_clock,
     )  # fmt: skip
     line_index = {line.name: i for i, line in enumerate(sc.mechanism.lines)}
     for f in sc.faults:
@@ -453,9 +472,11 @@ def build_rig(sc: Scenario, bus: can.BusABC):
     return rig
 
 
-def build_supervisor(sc: Scenario, bus: can.BusABC, pump=None) -> tuple[CanopenMaster, Supervisor]:
-    """Master + supervisor of ``sc`` on ``bus``; ``pump`` runs an in-process rig (lockstep)."""
-    master_config = MasterConfig(node_ids=sc.node_ids, period_s=sc.period_s)
+def build_supervisor(sc: Scenario, bus: can.BusABC, pump=None, waits: WaitBounds = WaitBounds(),
+                     realtime: bool = False) -> tuple[CanopenMaster, Supervisor]:
+    """Master + supervisor of ``sc`` on ``bus``; ``pump`` runs an in-process rig (lockstep);
+    ``realtime`` for drives that live in wall-clock time (MasterConfig.realtime)."""
+    master_config = MasterConfig(node_ids=sc.node_ids, period_s=sc.period_s, waits=waits, realtime=realtime)
     master = CanopenMaster(bus, master_config) if pump is None else CanopenMaster(bus, master_config, pump=pump)
     sv = Supervisor(
         master,
@@ -480,53 +501,50 @@ def build(sc: Scenario, channel: str | None = None):
     return rig, master, sv, (rig_bus, sv_bus)
 
 
-def run_scenario(sc: Scenario, recorder=None, progress: Callable[[float], None] | None = None) -> RunResult:
+def run_scenario(sc: Scenario, recorder=None, progress: Callable[[float], None] | None = None, stop=None) -> RunResult:
     rig, master, sv, buses = build(sc)
     try:
-        return _run(sc, rig, master, sv, recorder, progress)
+        return _run(sc, rig, master, sv, recorder, progress, stop)
     finally:
         for b in buses:
             b.shutdown()
 
 
-def _run(sc: Scenario, rig, master: CanopenMaster, sv: Supervisor, recorder, progress) -> RunResult:
+def _run(sc: Scenario, rig, master: CanopenMaster, sv: Supervisor, recorder, progress, stop=None, on_end=None) -> RunResult:
+    """The in-process lockstep run: ``Operation`` (boot, cycles, the one way out) with the rig
+    pumped inside the master's waits; the evaluation fed live from the supervisor and the rig."""
     wall0 = time.perf_counter()
     if recorder is not None:
         sv.on_event = lambda ev: recorder.event("mode", ev.t_s, mode=ev.mode, cause=ev.cause, actuator=ev.actuator, node_id=ev.node_id, detail=ev.detail)
         for f in sc.faults:
             recorder.event("fault_scheduled", f.at_s, target=f.target, fault=f.kind, **f.params)
-    sv.boot()
     cycles = int(round(sc.duration_s / sc.period_s))
     ev = Evaluation(sc, sv.config.startup_s)
-    interrupted = False
-    aborted = None
-    try:
-        for c in range(cycles):
-            master.send_sync()
-            master.collect()
-            sv.step()
-            st = rig.state
-            ev.cycle(c, sv.t_s, sv.mode, sv.q_ref, st.q, st.contact_losses)
-            if recorder is not None:
-                lo, hi = sv.bounds
-                recorder.record_cycle(sv.t_s, sv.mode, sv.q_ref, st.q, sv.tau, sv.xi_cmd, lo, hi, st.contact_side, st.mesh_torque_nm)
-            if progress is not None and c % 100 == 0:
-                progress(c / cycles)
-    except KeyboardInterrupt:
-        interrupted = True
-        sv.request_safe_stop("interrupted")
-        for _ in range(int(sv.config.brake_s / sc.period_s) + 2):
-            master.send_sync()
-            master.collect()
-            sv.step()
-    except MechanismError as exc:
-        # The machine left the kinematic model's reach (a parallel machine driven out of
-        # its workspace): the run ends here as failed, with what was recorded so far.
-        aborted = f"t = {sv.t_s:.3f} s: {exc}"
+
+    def cycle() -> None:
+        master.send_sync()
+        master.collect()
+        sv.step()
+
+    def after_cycle(c: int) -> None:
+        st = rig.state
+        ev.cycle(c, sv.t_s, sv.mode, sv.q_ref, st.q, st.contact_losses)
         if recorder is not None:
-            recorder.event("aborted", sv.t_s, reason=aborted)
+            lo, hi = sv.bounds
+            recorder.record_cycle(sv.t_s, sv.mode, sv.q_ref, st.q, sv.tau, sv.xi_cmd, lo, hi, st.contact_side, st.mesh_torque_nm)
+        if progress is not None and c % 100 == 0:
+            progress(c / cycles)
+
+    def ended(end: RunEnd) -> None:
+        if recorder is not None:
+            recorder.event("stop", end.t_s, **end.as_dict())
+        if on_end is not None:
+            on_end(end)
+
+    op = Operation(sv, cycle, stop, on_end=ended)
+    end = op.run(cycles, after_cycle)
     wall = time.perf_counter() - wall0
-    return evaluate(sc, ev, supervisor_summary(sv), plant_summary(rig), wall, interrupted, aborted=aborted)
+    return evaluate(sc, ev, supervisor_summary(sv, op.events_in_run), plant_summary(rig), wall, end)
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -550,6 +568,7 @@ class Evaluation:
         self.err_before = 0.0
         self.err_after = 0.0
         self.has_truth = True  # False once fed without contact losses (supervisor-only evaluation)
+        self.non_finite_cycles = 0  # cycles whose q_ref or q had a NaN or an infinity
         self._prev_losses = None
         self._started = False
 
@@ -570,19 +589,23 @@ class Evaluation:
                 if t_s < self.first_fault_s:
                     self.losses_before_fault += new
                 self._prev_losses = losses.copy()
-        if mode != SAFE_STOP:
-            e = max(map(abs, np.subtract(q_ref, q).tolist()))  # n <= 3: plain floats are cheaper
+        d = np.subtract(q_ref, q).tolist()  # n <= 3: plain floats are cheaper
+        if not math.isfinite(sum(d)):  # max() would let a NaN vanish
+            self.non_finite_cycles += 1
+        elif mode != SAFE_STOP:
+            e = max(map(abs, d))
             if t_s < self.first_fault_s:
                 self.err_before = max(self.err_before, e)
             else:
                 self.err_after = max(self.err_after, e)
 
 
-def supervisor_summary(sv: Supervisor) -> dict:
-    """What the evaluation needs from the supervisor, as plain (JSON) data."""
+def supervisor_summary(sv: Supervisor, events: int | None = None) -> dict:
+    """What the evaluation needs from the supervisor, as plain (JSON) data; ``events``: how
+    many of its mode events belong to the run (the way out's brake comes after)."""
     return {
         "startup_s": sv.config.startup_s,
-        "events": [dataclasses.asdict(e) for e in sv.events],
+        "events": [dataclasses.asdict(e) for e in sv.events[:events]],
         "detections": [{"line": int(d.line), "kind": d.kind, "cycle": int(d.cycle), "detail": d.detail} for d in sv.detections],
         "wrong_sign_setpoints": int(sv.wrong_sign_setpoints),
         "bus_suspect_cycles": int(sv.silence.bus_suspect_cycles),
@@ -600,14 +623,18 @@ def plant_summary(rig) -> dict:
         "mesh_reversals": st.mesh_reversals.tolist(),
         "time_out_of_contact_s": np.round(st.time_out_of_contact_s, 6).tolist(),
         "dropped_frames": int(rig.dropped_frames),
+        "non_finite_plant": rig.plant_failure,
     }
 
 
-def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s: float, interrupted: bool,
-             timing: dict | None = None, aborted: str | None = None) -> RunResult:
-    """The pass criteria of ``sc`` from the per-cycle ``ev``, the ``supervisor_summary`` and the
-    ``plant_summary`` (None: no plant truth, contact-loss criteria are not evaluated). ``timing``
-    (cross-process runs): in real time, its ``overruns`` are checked against ``max_overruns``."""
+def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s: float, end: RunEnd | dict,
+             timing: dict | None = None) -> RunResult:
+    """The pass criteria of ``sc`` from the per-cycle ``ev``, the ``supervisor_summary``, the
+    ``plant_summary`` (None: no plant truth, contact-loss criteria are not evaluated) and how
+    the run ended (``end``: a run cut short by the system or the operator has not completed,
+    unless the scenario expects that stop). ``timing`` (cross-process runs): in real time, its
+    ``overruns`` are checked against ``max_overruns``."""
+    end = end.as_dict() if isinstance(end, RunEnd) else end
     cr = sc.criteria
     line_names = [l.name for l in sc.mechanism.lines]
     truth = plant is not None and ev.has_truth
@@ -660,8 +687,13 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
         check("contact_losses_degraded_healthy_lines", losses, cr.max_contact_losses_degraded_healthy, losses <= cr.max_contact_losses_degraded_healthy)
     if timing is not None and timing.get("mode") == "realtime":
         check("overruns", timing["overruns"], cr.max_overruns, timing["overruns"] <= cr.max_overruns)
-    if interrupted or aborted:
-        check("completed", aborted or "interrupted", True, False)
+    ended_by_system = EXIT_OF_CAUSE[end["cause"]] is not None
+    if ended_by_system or cr.expected_stop is not None:
+        check("completed", f"{end['cause']}: {end['detail']}", cr.expected_stop or "end",
+              end["cause"] == cr.expected_stop if cr.expected_stop else not ended_by_system)
+    if ev.non_finite_cycles or (plant is not None and plant.get("non_finite_plant")):
+        # NaN vanishes inside max(): a run with a non-finite sample never passes.
+        check("finite_samples", {"non_finite_cycles": ev.non_finite_cycles, "plant": plant.get("non_finite_plant") if plant else None}, 0, False)
     per_line = lambda values: None if values is None else dict(zip(line_names, values))  # noqa: E731
     metrics = {
         "mechanism": sc.mechanism.name,
@@ -684,9 +716,10 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
         "rig_dropped_frames": plant["dropped_frames"] if plant else None,
         "compute_p50_us": sup["compute_p50_us"],
         "overruns": sup["overruns"],
+        "end": end,
     }
     if not truth:
         metrics["tracking_error_of"] = "supervisor estimate (no plant truth)"
     if timing is not None:
         metrics["timing"] = timing
-    return RunResult(sc.name, all(r["passed"] for r in results.values()), results, metrics, events)
+    return RunResult(sc.name, all(r["passed"] for r in results.values()), results, metrics, events, end)
