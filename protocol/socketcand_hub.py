@@ -623,12 +623,14 @@ _DRIVE_IDS = (0x181, 0x182, 0x183)          # 3 TPDO per cycle
 
 
 def quiet_python_can_socketcand_logging() -> None:
-    """Silence python-can's socketcand client warning "Got incomplete message".
+    """Silence python-can's socketcand client logging.
 
     The client reads 1024 bytes at a time and logs a WARNING whenever a read
-    ends inside a frame line -- routine under load, not an error.
+    ends inside a frame line -- routine under load, not an error. When the
+    connection fails it logs an ERROR with a traceback and raises too; the
+    callers here report what they raise in one line of their own.
     """
-    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.CRITICAL)
 
 
 def _latency_worker(role, host, port, channel, cycles, period, tcp_tune, ready, go, results):

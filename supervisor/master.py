@@ -25,7 +25,7 @@ import can
 
 from protocol import cia301, cia402, pdo, units
 
-from .stops import BusError
+from .stops import BusError, one_line
 
 Pump = Callable[[], None]
 
@@ -157,13 +157,13 @@ class CanopenMaster:
         try:
             self.bus.send(msg, self.config.waits.send_s)
         except (can.CanError, OSError, ValueError) as exc:  # python-can, sockets, a closed bus
-            raise BusError(f"sending 0x{msg.arbitration_id:03X} [{msg.data.hex(' ')}] failed: {exc}") from None
+            raise BusError(f"sending 0x{msg.arbitration_id:03X} [{msg.data.hex(' ')}] failed: {one_line(exc)}") from None
 
     def recv(self, timeout_s: float) -> can.Message | None:
         try:
             return self.bus.recv(timeout_s)
         except (can.CanError, OSError, ValueError) as exc:
-            raise BusError(f"receiving failed: {exc}") from None
+            raise BusError(f"receiving failed: {one_line(exc)}") from None
 
     def drain(self) -> None:
         """Process every frame already received (non-blocking)."""
@@ -361,14 +361,15 @@ class CanopenMaster:
         """Best effort, while the bus works: every node quick-stopped (RPDO1 quick stop, zero
         torque, made effective by one more SYNC), then NMT stop addressed to each node. Each
         frame is tried even when an earlier one failed. Returns (what was sent, what not)."""
-        sent, failed = [], []
+        sent: list[str] = []
+        failed: list[tuple[str, str]] = []
 
         def attempt(what: str, msg: can.Message) -> None:
             try:
                 self.send(msg)
                 sent.append(what)
             except BusError as exc:
-                failed.append(f"{what} ({exc})")
+                failed.append((what, str(exc).rsplit(" failed: ", 1)[-1]))
 
         nodes = list(self.config.node_ids)
         for nid in nodes:
@@ -377,7 +378,10 @@ class CanopenMaster:
         self.cycle += 1
         for nid in nodes:
             attempt(f"NMT stop node {nid}", cia301.nmt_frame(cia301.NmtCommand.STOP, nid))
-        return _summarise(sent), failed
+        if failed and not sent:  # the bus is gone: one reason for all
+            why = failed[0][1]
+            return [], [f"{'; '.join(_summarise([what for what, _ in failed]))} ({why})"]
+        return _summarise(sent), [f"{what} ({why})" for what, why in failed]
 
 
 

@@ -80,11 +80,15 @@ class Operation:
             end.stop_errors.append(f"controlled stop interrupted: {type(exc).__name__}: {exc}")
         self.end = end
         if self.on_end is not None:
-            self.on_end(end)
+            try:
+                self.on_end(end)
+            except Exception as exc:  # a log that cannot be written must not hide the end
+                end.stop_errors.append(f"reporting the end failed: {type(exc).__name__}: {exc}")
         return end
 
     def _end(self, cause: str, detail: str) -> RunEnd:
-        return RunEnd(cause, detail, self.sv.t_s, self.sv.master.cycle)
+        cycle = self.sv.master.cycle
+        return RunEnd(cause, detail, cycle * self.sv.config.period_s, cycle)
 
     def _brake(self, end: RunEnd) -> None:
         """SAFE_STOP braking until the joints are still or ``brake_s`` has passed. A failure

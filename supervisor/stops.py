@@ -57,6 +57,12 @@ class NonFiniteValue(SystemFailure):
     cause = NON_FINITE
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (some libraries put a traceback into it)."""
+    text = str(exc).strip()
+    return text.split("\n", 1)[0].split("  Traceback", 1)[0].strip() or type(exc).__name__
+
+
 def require_finite(quantity: str, values) -> None:
     """Raise ``NonFiniteValue`` naming ``quantity`` when any of ``values`` is NaN or infinite.
     One sum per call in the common case (a NaN or an infinity makes the sum non-finite; a
@@ -101,8 +107,12 @@ class RunEnd:
         return f"{CAUSE_TEXT[self.cause]} at {where}: {self.detail} [controlled stop: {stop}]"
 
     def as_dict(self) -> dict:
-        return {"cause": self.cause, "detail": self.detail, "t_s": round(self.t_s, 6), "cycle": self.cycle,
-                "exit_class": EXIT_OF_CAUSE[self.cause], "stop_frames": list(self.stop_frames), "stop_errors": list(self.stop_errors)}
+        return {"t_s": round(self.t_s, 6), **self.event_fields()}
+
+    def event_fields(self) -> dict:
+        """What an events.jsonl "stop" record holds besides its time."""
+        return {"cause": self.cause, "detail": self.detail, "cycle": self.cycle, "exit_class": EXIT_OF_CAUSE[self.cause],
+                "stop_frames": list(self.stop_frames), "stop_errors": list(self.stop_errors)}
 
 
 CAUSE_TEXT = {END: "run ended", SAFE_STOP_END: "safe stop", OPERATOR: "stopped by the operator", BOOT: "boot refused",

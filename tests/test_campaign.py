@@ -226,7 +226,7 @@ def test_process_pool_outputs_and_resume(sweep3, tmp_path, capsys):
     full = json.loads((out / "results.json").read_text())
     assert [e["name"] for e in full] == [r["name"] for r in rows]
     for e, r in zip(full, rows):
-        assert set(e["result"]) == {"scenario", "passed", "criteria", "metrics", "events"}
+        assert set(e["result"]) == {"scenario", "passed", "criteria", "metrics", "events", "end"}
         assert e["result"]["scenario"] == e["name"] and str(e["passed"]) == r["passed"]
     all_passed = all(e["passed"] for e in full)
     assert rc == (0 if all_passed else 1)

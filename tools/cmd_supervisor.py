@@ -76,7 +76,7 @@ def run(args) -> int:
         if not end.judged_by_criteria:
             print(f"hil supervisor: {end.line()}", file=sys.stderr, flush=True)
         if events is not None:
-            events.write("stop", end.t_s, **end.as_dict())
+            events.write("stop", end.t_s, **end.event_fields())
 
     try:
         progress = None if args.json else _progress_bar(sc)  # a bar on a terminal only

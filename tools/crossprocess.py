@@ -50,7 +50,7 @@ from protocol import cia301
 from protocol.socketcand_hub import quiet_python_can_socketcand_logging
 from supervisor.master import WaitBounds
 from supervisor.operation import Operation
-from supervisor.stops import RunEnd
+from supervisor.stops import RunEnd, one_line
 
 from .scenario import Evaluation, RunResult, Scenario, ScenarioError, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
 
@@ -193,7 +193,7 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
         try:
             msg = bus.recv(0.0 if spin else (REALTIME_POLL_S if realtime or master_loss else 0.05))
         except (can.CanError, OSError, ValueError) as exc:
-            reason = f"bus lost ({exc})"
+            reason = f"bus lost ({one_line(exc)})"
             lose_master("bus lost", time.perf_counter())
             break
         now = time.perf_counter()
@@ -446,7 +446,7 @@ def start_rig_process(scenario: str | Path, bus_args: list[str], timing: str, re
                       ready_timeout_s: float = 20.0, extra_args: tuple[str, ...] = ()) -> subprocess.Popen:
     """`hil rig` as a subprocess, returned once it says it is ready."""
     proc = subprocess.Popen(_cli("rig", str(scenario), *bus_args, "--timing", timing, "--report", str(report), *extra_args),
-                            stdout=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + ready_timeout_s
     while time.monotonic() < deadline:
         line = proc.stdout.readline()

@@ -537,7 +537,7 @@ def _run(sc: Scenario, rig, master: CanopenMaster, sv: Supervisor, recorder, pro
 
     def ended(end: RunEnd) -> None:
         if recorder is not None:
-            recorder.event("stop", end.t_s, **end.as_dict())
+            recorder.event("stop", end.t_s, **end.event_fields())
         if on_end is not None:
             on_end(end)
 
