@@ -25,7 +25,7 @@ import can
 
 from protocol import cia301, cia402, pdo, units
 
-from .stops import BusError, one_line
+from .stops import BusError, LinkLost, one_line
 
 Pump = Callable[[], None]
 
@@ -73,10 +73,13 @@ class WaitBounds:
     # the others of the same burst once the first is in (what a silent drive costs per cycle).
     first_tpdo_s: float = 0.25
     other_tpdos_s: float = 0.1
+    # ... and the first wait after a cycle with nothing at all: a stall had its first_tpdo_s
+    # once; a rig that is gone is then found within ~0.35 s.
+    silent_tpdo_s: float = 0.025
     send_s: float = 0.05  # one frame handed to the bus (a full adapter queue)
     # Real time: a lost link also needs this long without any TPDO on the wall clock (a loaded
     # host stalls a rig for several 1 ms SYNCs now and then; the run must not end on that).
-    link_lost_s: float = 0.1
+    link_lost_s: float = 0.25
 
 
 # 0x6007 abort connection option code: what a drive does when it loses the master (heartbeat
@@ -117,10 +120,15 @@ class CanopenMaster:
         self._tpdo_cob = {cia301.cob_tpdo(1, nid): nid for nid in config.node_ids}
         self._emcy_cob = {cia301.cob_emcy(nid): nid for nid in config.node_ids}
         self._hb_cob = {cia301.cob_heartbeat(nid): nid for nid in config.node_ids}
+        self._heard_cobs = set(self._tpdo_cob) | set(self._emcy_cob) | set(self._hb_cob)
+        self.last_heard_s = -float("inf")  # clock of the last TPDO, EMCY or heartbeat of a node
+        self.booted_once = False  # the drives have been heard from and configured
 
     # -- frame dispatch --------------------------------------------------------
     def _dispatch(self, msg: can.Message) -> None:
         cob = msg.arbitration_id
+        if cob in self._heard_cobs:
+            self.last_heard_s = self.clock()
         nid = self._tpdo_cob.get(cob)
         if nid is not None:
             link = self.links[nid]
@@ -212,7 +220,11 @@ class CanopenMaster:
         self.send(request)
         wait_s = self.config.waits.sdo_s
         if not self._wait_for(lambda: bool(box), wait_s, intercept):
-            raise BootError(f"node {node_id}: no SDO answer for 0x{index:04X}:{subindex} within {wait_s:g} s")
+            what = f"node {node_id}: no SDO answer for 0x{index:04X}:{subindex} within {wait_s:g} s"
+            if self.booted_once and self.clock() - self.last_heard_s > wait_s:
+                # Not one frame from any node meanwhile (their heartbeats stopped too): the link is gone.
+                raise LinkLost(f"no frame from any drive for {self.clock() - self.last_heard_s:.2f} s ({what})")
+            raise BootError(what)
         resp = box[0]
         if resp.kind == "abort":
             raise SdoAbortError(node_id, index, subindex, resp.abort_code)
@@ -252,6 +264,7 @@ class CanopenMaster:
         self.nmt(cia301.NmtCommand.START)
         for nid in self.config.node_ids:
             self.enable(nid)
+        self.booted_once = True
 
     def nmt(self, command: int, node_ids: Sequence[int] | None = None) -> None:
         """NMT ``command`` addressed to each of ``node_ids`` (default: this master's nodes),

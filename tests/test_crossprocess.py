@@ -168,7 +168,12 @@ def test_realtime_smoke_1khz_across_processes(tmp_path):
     path.write_text(SLOW_SINE)
     out = realtime_crossprocess(1.5, path)
     print(json.dumps({k: v for k, v in out.items() if k != "criteria"}, indent=1))
-    assert out["cycles"] == 1500
+    if out["end"]["cause"] == "safe_stop":
+        # A starved host: the supervisor stopped the machine itself on its TPDO timing (and the
+        # run ends there), never on an actuator.
+        assert out["end"]["detail"].startswith(("TPDO timing", "TPDO latency")), out["end"]
+    else:
+        assert out["end"]["cause"] == "end" and out["cycles"] == 1500, out["end"]
     assert isinstance(out["overruns"], int) and isinstance(out["deadline_misses"], int)
     assert out["cycle_time_us"]["p50_us"] is not None and out["rig_work_per_sync_us"]["p50_us"] is not None
     assert "overruns" in out["criteria"]  # counted, and judged against max_overruns

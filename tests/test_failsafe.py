@@ -29,6 +29,7 @@ from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
 NODES = (1, 2, 3)
 QUICK_STOP = cia402.CMD_QUICK_STOP
+SUPERVISOR_CMD = os.environ.get("HIL_TEST_SUPERVISOR", "-m tools.cli").split()
 
 
 def _scenario(tmp_path: Path, duration_s: float = 20.0, period_s: float = 0.001, mode: str = "lockstep", extra: str = "") -> Path:
@@ -104,7 +105,7 @@ def _events(path: Path) -> list[dict]:
 
 
 def _supervisor(scenario: Path, port: int, tmp_path: Path, timing: str = "lockstep", *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "tools.cli", "supervisor", str(scenario), *socketcand_args(port), "--timing", timing,
+    return subprocess.Popen([sys.executable, *SUPERVISOR_CMD, "supervisor", str(scenario), *socketcand_args(port), "--timing", timing,
                              "--events", str(tmp_path / "events.jsonl"), "--json", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -122,10 +123,11 @@ def hub():
 
 def _start_pair(hub, tmp_path: Path, timing: str = "lockstep", scenario: Path | None = None, rig_args: tuple[str, ...] = ()):
     proc, port, sniffer = hub
-    scenario = scenario or _scenario(tmp_path, mode=timing)
+    # Real time at a period this machine keeps under load (4 ms); lockstep at the scenario's.
+    scenario = scenario or _scenario(tmp_path, mode=timing, period_s=0.004 if timing == "realtime" else 0.001)
     rig = start_rig_process(scenario, socketcand_args(port), timing, tmp_path / "rig.json", extra_args=rig_args)
     sv = _supervisor(scenario, port, tmp_path, timing)
-    sniffer.wait_for_syncs(400)  # booted, warmed up, past the start-up, tracking
+    sniffer.wait_for_syncs(100 if timing == "realtime" else 400)  # booted, warmed up, past the start-up
     return rig, sv
 
 
@@ -144,10 +146,15 @@ def test_kill_9_of_the_rig_stops_the_supervisor_within_a_second(hub, tmp_path, t
     killed = time.monotonic()
     rig.kill()
     rig.wait()
+    first_line = sv.stderr.readline()
+    stopped = time.monotonic() - killed  # the controlled stop is sent just before this line
     out, err = _finish(sv)
     exited = time.monotonic() - killed
+    err = first_line + err
+    print(f"kill -9 of the rig ({timing}): controlled stop and cause line {stopped:.3f} s, exit {exited:.3f} s after the kill")
     assert sv.returncode == 4, err
-    assert exited < 1.0 + 0.5, f"exited {exited:.2f} s after the kill"  # 0.5 s: process exit and pipe teardown here
+    assert stopped < 0.6, f"cause line {stopped:.2f} s after the kill"
+    assert exited < 1.5, f"exited {exited:.2f} s after the kill"  # the interpreter's own teardown: 0.1-0.5 s here
     assert "lost the drives (rig or bus gone)" in err and "no TPDO from any drive" in err
     _no_traceback(err)
     result = json.loads(out)
@@ -170,6 +177,8 @@ def test_kill_9_of_the_supervisor_makes_every_drive_stop_itself(hub, tmp_path, t
     _no_traceback(out, err)
     report = json.loads((tmp_path / "rig.json").read_text())
     loss = report["master_loss"]
+    print(f"kill -9 of the supervisor ({timing}): drives reacted {loss and loss['after_silence_s']} s after the master's "
+          f"last frame, all off after {loss and loss.get('drives_off_after_s')} s")
     assert loss is not None and loss["drives_reacted"] == 3, loss
     # Real time: the drives' own consumers (50 ms, set by the supervisor over 0x1016) on the
     # wall clock, checked every 2 ms; lockstep: the rig's wall-clock watchdog (0.5 s).
@@ -190,8 +199,11 @@ def test_the_hub_dying_ends_both_sides_with_one_line(hub, tmp_path):
     proc.kill()
     proc.wait()
     sv_out, sv_err = _finish(sv)
+    sv_s = time.monotonic() - killed
     rig_out, rig_err = _finish(rig)
-    assert time.monotonic() - killed < 10.0
+    rig_s = time.monotonic() - killed
+    print(f"hub killed: the supervisor exited after {sv_s:.3f} s, the rig after {rig_s:.3f} s")
+    assert rig_s < 10.0
     _no_traceback(sv_err, rig_out, rig_err)
     assert sv.returncode == 4, sv_err
     assert "could no longer reach the drives" in sv_err or "lost the drives" in sv_err, sv_err
@@ -310,6 +322,7 @@ def test_wall_clock_drives_see_no_heartbeat_loss_in_a_baseline(hub, tmp_path):
     assert report["master_loss"] is None, report["master_loss"]
     assert all("0x8130" not in d["emcy"] for d in report["drives"]), report["drives"]
     first = json.loads((tmp_path / "sup.json").read_text())["timing"]["first_cycles_max_us"]
+    print(f"wall-clock drives, 4 ms: longest of the first 10 cycles {first} us (consumer time 50 ms)")
     assert first < 50_000, f"first cycles up to {first} us: longer than the consumer time"
     # A starved host may still make the supervisor stop on its TPDO timing; never on its link.
     assert json.loads(out)["end"]["cause"] in ("end", "safe_stop")

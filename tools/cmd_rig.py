@@ -17,7 +17,6 @@ See tools/crossprocess.py for how the two sides keep time.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 
@@ -43,7 +42,8 @@ def run(args) -> int:
     started = start_command(args, "hil rig")
     if isinstance(started, int):
         return started
-    sc, bus, stop, old = started
+    sc, bus, operator = started
+    stop = operator.event
     timing = args.timing or sc.timing_mode
 
     def ready() -> None:
@@ -57,8 +57,7 @@ def run(args) -> int:
             bus.shutdown()
         except Exception:  # a bus already gone: serve_rig has said so in its report
             pass
-        for s, h in old.items():
-            signal.signal(s, h)
+        operator.restore()
     if args.report:
         write_json(args.report, report)
     loss = report["master_loss"]

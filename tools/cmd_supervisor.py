@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 from pathlib import Path
@@ -60,13 +59,18 @@ def run(args) -> int:
     rig_report = Path(args.rig_report) if args.rig_report else None
     if rig_report is not None and rig_report.exists():
         rig_report.unlink()  # a report from an earlier run must not be taken for this one's
+    try:
+        events = EventLog(args.events) if args.events else None
+    except OSError as exc:
+        print(f"hil supervisor: error: cannot write --events {args.events}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     started = start_command(args, "hil supervisor")
     if isinstance(started, int):
         return started
-    sc, bus, stop, old = started
+    sc, bus, operator = started
+    stop = operator.event
     timing = args.timing or sc.timing_mode
     waits = dataclasses.replace(_WAITS, first_tpdo_s=args.rig_timeout, other_tpdos_s=args.tpdo_timeout)
-    events = EventLog(args.events) if args.events else None
 
     def on_event(ev) -> None:
         if events is not None:
@@ -90,8 +94,7 @@ def run(args) -> int:
             pass
         if events is not None:
             events.close()
-        for s, h in old.items():
-            signal.signal(s, h)
+        operator.restore()
     if args.out:
         write_json(args.out, sup)
     rig = None

@@ -320,7 +320,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
             # Nothing at all from the rig within the first wait: no second wait; after a cycle
             # with nothing, the first wait is the short one (a stall was given its time once;
             # a lost rig is found within link_lost_syncs cycles, well inside 1 s).
-            first_s = waits.first_tpdo_s if heard_last_cycle else waits.other_tpdos_s
+            first_s = waits.first_tpdo_s if heard_last_cycle else waits.silent_tpdo_s
             heard_last_cycle = master.wait_for_tpdos(sv.nodes, first_s, at_least=1, spin=spin)
             all_in = heard_last_cycle and master.wait_for_tpdos(healthy, waits.other_tpdos_s, spin=spin)
         if not all_in:
@@ -583,15 +583,14 @@ def add_common_arguments(p) -> None:
 
 def start_command(args, prog: str):
     """The shared start of `hil rig` and `hil supervisor`: the scenario, the bus (python-can
-    options), SCHED_FIFO when asked, and SIGINT/SIGTERM setting a stop event.
-    Returns (scenario, bus, stop event, previous signal handlers), or the exit code 2
-    after printing what is wrong."""
-    import signal
+    options), SCHED_FIFO when asked, and SIGINT/SIGTERM setting a stop event from here on.
+    Returns (scenario, bus, ``runner.OperatorStop``), or the exit code 2 after printing what
+    is wrong."""
     import sys
-    import threading
 
     from . import busargs
     from .cmd_run import resolve
+    from .runner import OperatorStop
 
     try:
         sc = load_scenario(resolve(args.scenario))
@@ -601,12 +600,10 @@ def start_command(args, prog: str):
     try:
         bus = busargs.open_logged_bus(args)
     except Exception as exc:  # python-can raises many kinds; name the bus and the cause
-        print(f"{prog}: error: cannot open the bus ({busargs.describe(args)}): {exc.__cause__ or exc}", file=sys.stderr)
+        print(f"{prog}: error: cannot open the bus ({busargs.describe(args)}): {one_line(exc.__cause__ or exc)}", file=sys.stderr)
         return 2
     if args.rt_priority is not None:
         note = set_rt_priority(args.rt_priority)
         if note:
             print(f"{prog}: warning: {note}", file=sys.stderr)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    return sc, bus, stop, old
+    return sc, bus, OperatorStop()

@@ -1,7 +1,6 @@
 """Run a scenario with its logs and plot: the shared path of `hil run` and `hil demo`."""
 from __future__ import annotations
 
-import contextlib
 import json
 import signal
 import sys
@@ -15,18 +14,25 @@ from supervisor.stops import RunEnd
 from .scenario import RunResult, Scenario, _run, build, open_lockstep_bus
 
 
-@contextlib.contextmanager
-def stop_on_signals():
-    """SIGINT and SIGTERM set the yielded event (the run then takes its way out: brake, quick
-    stop, NMT stop) instead of raising wherever the process happens to be; the handlers
-    before are restored after."""
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield stop
-    finally:
-        for s, h in old.items():
+class OperatorStop:
+    """SIGINT and SIGTERM set ``event`` (the run then takes its way out: brake, quick stop,
+    NMT stop) instead of raising wherever the process happens to be; ``restore()`` (or the
+    end of a ``with`` block) puts the handlers before back."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self._old = {s: signal.signal(s, lambda signum, frame: self.event.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
             signal.signal(s, h)
+        self._old = {}
+
+    def __enter__(self) -> threading.Event:
+        return self.event
+
+    def __exit__(self, *exc) -> None:
+        self.restore()
 
 
 def print_end(prog: str, end: RunEnd) -> None:
@@ -52,7 +58,7 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", p
             buses = (*buses, sniffer)
             rig.on_cycle = lambda: _drain_into(sniffer, recorder, rig.t_s)
         progress = _progress_bar(sc) if show_progress else None
-        with stop_on_signals() as stop:
+        with OperatorStop() as stop:
             result = _run(sc, rig, master, sv, recorder, progress, stop, on_end=lambda end: print_end(prog, end))
         if progress is not None:
             progress(1.0)
