@@ -143,6 +143,7 @@ def _finish(proc: subprocess.Popen, timeout_s: float = 30.0) -> tuple[str, str]:
 def test_kill_9_of_the_rig_stops_the_supervisor_within_a_second(hub, tmp_path, timing):
     _, _, sniffer = hub
     rig, sv = _start_pair(hub, tmp_path, timing)
+    assert sv.poll() is None, f"the supervisor ended before the kill: {sv.communicate()[1]}"
     killed = time.monotonic()
     rig.kill()
     rig.wait()
@@ -154,7 +155,7 @@ def test_kill_9_of_the_rig_stops_the_supervisor_within_a_second(hub, tmp_path, t
     print(f"kill -9 of the rig ({timing}): controlled stop and cause line {stopped:.3f} s, exit {exited:.3f} s after the kill")
     assert sv.returncode == 4, err
     assert stopped < 0.6, f"cause line {stopped:.2f} s after the kill"
-    assert exited < 1.5, f"exited {exited:.2f} s after the kill"  # the interpreter's own teardown: 0.1-0.5 s here
+    assert exited < 1.0, f"exited {exited:.2f} s after the kill"
     assert "lost the drives (rig or bus gone)" in err and "no TPDO from any drive" in err
     _no_traceback(err)
     result = json.loads(out)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # Modules under tools/ that contribute a sub-command, in help order.
@@ -41,10 +42,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    if getattr(args, "exit_at_once", False) and argv is None:
+        # `hil rig` / `hil supervisor` have closed their bus and files: leave now. The
+        # interpreter's own teardown of the numeric stack (numba, cvxpy, scipy) takes 0.1 s
+        # idle and over 1 s on a loaded host -- a process whose drives are stopped should be
+        # gone when it says so (a peer waiting for it, a test, a shell script).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":

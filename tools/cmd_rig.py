@@ -35,7 +35,7 @@ def register(sub) -> None:
     p.add_argument("--report", metavar="FILE", help="write the plant-truth report (JSON) here at exit")
     p.add_argument("--idle-timeout", type=float, default=3.0, metavar="S",
                    help="end when no SYNC came for S seconds after the first (default 3)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, exit_at_once=True)
 
 
 def run(args) -> int:

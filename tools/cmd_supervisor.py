@@ -47,7 +47,7 @@ def register(sub) -> None:
     p.add_argument("--rig-report", metavar="FILE", help="the rig's --report: wait for it at the end and evaluate with the plant truth")
     p.add_argument("--rig-report-timeout", type=float, default=10.0, metavar="S", help="how long to wait for --rig-report (default 10 s)")
     p.add_argument("--events", metavar="FILE", help="write events.jsonl here: mode changes and the end, one JSON object per line, flushed as they come")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, exit_at_once=True)
 
 
 def run(args) -> int:
