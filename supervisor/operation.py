@@ -20,6 +20,7 @@ differs between an in-process rig, a rig in another process in lockstep, and rea
 from __future__ import annotations
 
 import threading
+import time
 from typing import Callable
 
 from .master import BootError, SdoAbortError
@@ -34,22 +35,28 @@ class Operation:
     ``sv.step()``, RPDOs out), ending through the one shutdown path above."""
 
     def __init__(self, sv: Supervisor, cycle: Callable[[], None], stop: threading.Event | None = None,
-                 on_end: Callable[[RunEnd], None] | None = None):
+                 on_end: Callable[[RunEnd], None] | None = None, warm_up: bool = True):
+        """``warm_up``: ``Supervisor.warm_up`` before the boot, for drives that live in wall-clock
+        time (another process, real drives); an in-process lockstep rig lives in SYNC time only."""
+        self.warm_up = warm_up
         self.sv = sv
         self.cycle = cycle
         self.stop = stop
         self.on_end = on_end
         self.end: RunEnd | None = None
         self.events_in_run = 0  # sv.events up to the end of the run (the brake's come after)
+        self.run_wall_s = 0.0  # wall time of boot and cycles, without the way out
 
     def run(self, cycles: int, after_cycle: Callable[[int], None] | None = None) -> RunEnd:
         """Boot, then up to ``cycles`` cycles (``after_cycle(c)`` after each), then the way out."""
         sv = self.sv
         end: RunEnd | None = None
         brake = False
+        wall0 = time.perf_counter()
         try:
             try:
-                sv.warm_up()
+                if self.warm_up:
+                    sv.warm_up()
                 sv.boot()
             except (BootError, SdoAbortError) as exc:
                 end = self._end(BOOT, str(exc))
@@ -72,6 +79,7 @@ class Operation:
         except BaseException as exc:  # every other way out of boot or a cycle ends here too
             end = self._end(*classify(exc))
         self.events_in_run = len(sv.events)
+        self.run_wall_s = time.perf_counter() - wall0
         if brake:
             self._brake(end)
         try:

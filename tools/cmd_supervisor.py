@@ -54,7 +54,7 @@ def run(args) -> int:
     import dataclasses
 
     from .recording import EventLog
-    from .runner import _progress_bar, print_json, summary_text
+    from .runner import _progress_bar, print_end, print_json, summary_text
 
     rig_report = Path(args.rig_report) if args.rig_report else None
     if rig_report is not None and rig_report.exists():
@@ -77,8 +77,7 @@ def run(args) -> int:
             events.write("mode", ev.t_s, mode=ev.mode, cause=ev.cause, actuator=ev.actuator, node_id=ev.node_id, detail=ev.detail)
 
     def on_end(end: RunEnd) -> None:
-        if not end.judged_by_criteria:
-            print(f"hil supervisor: {end.line()}", file=sys.stderr, flush=True)
+        print_end("hil supervisor", end)
         if events is not None:
             events.write("stop", end.t_s, **end.event_fields())
 

@@ -36,9 +36,8 @@ class OperatorStop:
 
 
 def print_end(prog: str, end: RunEnd) -> None:
-    """The one line on stderr for a run the system or the operator ended."""
-    if not end.judged_by_criteria:
-        print(f"{prog}: {end.line()}", file=sys.stderr, flush=True)
+    """The one line on stderr naming how the run ended and what its controlled stop sent."""
+    print(f"{prog}: {end.line()}", file=sys.stderr, flush=True)
 
 
 def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", plot: Path | None = None, show_progress: bool = True,

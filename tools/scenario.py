@@ -512,8 +512,8 @@ def run_scenario(sc: Scenario, recorder=None, progress: Callable[[float], None] 
 
 def _run(sc: Scenario, rig, master: CanopenMaster, sv: Supervisor, recorder, progress, stop=None, on_end=None) -> RunResult:
     """The in-process lockstep run: ``Operation`` (boot, cycles, the one way out) with the rig
-    pumped inside the master's waits; the evaluation fed live from the supervisor and the rig."""
-    wall0 = time.perf_counter()
+    pumped inside the master's waits; the evaluation fed live from the supervisor and the rig.
+    Its wall time is that of boot and cycles (the way out's brake is not the run's)."""
     if recorder is not None:
         sv.on_event = lambda ev: recorder.event("mode", ev.t_s, mode=ev.mode, cause=ev.cause, actuator=ev.actuator, node_id=ev.node_id, detail=ev.detail)
         for f in sc.faults:
@@ -541,10 +541,9 @@ def _run(sc: Scenario, rig, master: CanopenMaster, sv: Supervisor, recorder, pro
         if on_end is not None:
             on_end(end)
 
-    op = Operation(sv, cycle, stop, on_end=ended)
+    op = Operation(sv, cycle, stop, on_end=ended, warm_up=False)  # the rig lives in SYNC time: no stall can starve it
     end = op.run(cycles, after_cycle)
-    wall = time.perf_counter() - wall0
-    return evaluate(sc, ev, supervisor_summary(sv, op.events_in_run), plant_summary(rig), wall, end)
+    return evaluate(sc, ev, supervisor_summary(sv, op.events_in_run), plant_summary(rig), op.run_wall_s, end)
 
 
 # ---------------------------------------------------------------------------- evaluation
