@@ -377,13 +377,13 @@ def size_from_specs(a: Any, senses: Sequence[int], specs: Sequence[dict], accel:
                 continue
             for t, sp in enumerate(specs):
                 acc, vmax, _, grav = _spec_terms(sp["G"], sp["P"], sp["f"], c[i, j], accel, speed, Wa_inv, Wv)
-                pre = p[i] * mu[j] / mu[i]
-                total = acc + vmax + grav + pre
+                pre = float(p[i] * mu[j] / mu[i])
+                total = float(acc + vmax + grav + pre)
                 if total > red[j] or not terms[j]:
                     red[j] = total
                     terms[j] = {"held_low": i, "pose": t, "eq38_acceleration": acc, "eq44_velocity": vmax,
                                 "eq30_position": grav, "preload": pre, "total": total}
-        red[j] = max(red[j], p[j])
+        red[j] = max(red[j], float(p[j]))
     failures = []
     for j in range(k):
         keep = [i for i in range(k) if i != j]

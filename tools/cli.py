@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "tools.cmd_supervisor",
     "tools.cmd_analyze",
     "tools.cmd_enumerate",
+    "tools.cmd_design",
     "tools.cmd_export",
     "tools.cmd_bench",
 ]
