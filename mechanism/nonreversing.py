@@ -240,10 +240,12 @@ def mao_optimise(st: PathStatics, signs: Sequence[int], specified: Sequence[int]
             "of_per_point": best[0], "mean_abs": math.sqrt(best[0] / 6.0), **sol}
 
 
-def mao_all_combinations(st: PathStatics, specified: Sequence[int] | None = None, starts: int = 3) -> dict:
-    """The 2^3 sign combinations (Mao Tables 5.1-5.6) and the best converged one."""
+def mao_all_combinations(st: PathStatics, specified: Sequence[int] | None = None, starts: int = 3,
+                         combinations: Sequence[Sequence[int]] | None = None) -> dict:
+    """The 2^3 sign combinations (Mao Tables 5.1-5.6), or the given ones, and the best converged one."""
     spec = list(choose_specified(st) if specified is None else specified)
-    results = [mao_optimise(st, signs, spec, starts) for signs in itertools.product((1, -1), repeat=3)]
+    combos = list(itertools.product((1, -1), repeat=3)) if combinations is None else [tuple(c) for c in combinations]
+    results = [mao_optimise(st, signs, spec, starts) for signs in combos]
     ok = [r for r in results if r["converged"]]
     return {"specified": spec, "combinations": results, "best": min(ok, key=lambda r: r["of_per_point"]) if ok else None}
 
@@ -295,10 +297,11 @@ def summary(st: PathStatics, sol: dict) -> dict:
     }
 
 
-def compare(mech, path: str, n_points: int = parallel_paths.N_POINTS, starts: int = 3, margin_nm: float = 0.02) -> dict:
+def compare(mech, path: str, n_points: int = parallel_paths.N_POINTS, starts: int = 3, margin_nm: float = 0.02,
+            combinations: Sequence[Sequence[int]] | None = None) -> dict:
     """All five solutions on one path, with their summaries (the table of ``hil design mao``)."""
     st = path_statics(mech, path, n_points)
-    mao = mao_all_combinations(st, starts=starts)
+    mao = mao_all_combinations(st, starts=starts, combinations=combinations)
     qp = per_cycle_qp(st, margin_nm=margin_nm)
     sols = {"base_only": nonredundant(st, BASE), "second_only": nonredundant(st, (3, 4, 5)),
             "pseudo_inverse": pseudo_inverse(st)}

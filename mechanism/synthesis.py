@@ -155,7 +155,7 @@ def _pattern(pattern: Any, n: int) -> np.ndarray:
     return P.astype(bool)
 
 
-def isotropic_matrix(jtj: Any, pattern: Any, u: Sequence[float] | None = None, starts: int = 12) -> dict:
+def isotropic_matrix(jtj: Any, pattern: Any, u: Sequence[float] | None = None, starts: int = 6) -> dict:
     """E with the zero/non-zero ``pattern`` and E U E^T = J^T J (Chen eq. (13)/(16), K_v = 1).
 
     Signs follow Chen's Axiom 4 (each column's first non-zero positive). Equations n(n+1)/2,
@@ -193,7 +193,7 @@ def isotropic_matrix(jtj: Any, pattern: Any, u: Sequence[float] | None = None, s
     for s in range(starts):
         x0 = rng.uniform(0.2, 1.0, m) * math.sqrt(scale) * rng.choice((-1.0, 1.0), m)
         res = minimize(objective, x0, method="SLSQP", constraints=[{"type": "eq", "fun": eq13}],
-                       options={"maxiter": 300, "ftol": 1e-13})
+                       options={"maxiter": 150, "ftol": 1e-13})
         r = float(np.max(np.abs(eq13(res.x))))
         if r > 1e-9 or np.any(np.abs(res.x) < 1e-9 * math.sqrt(scale)):
             continue

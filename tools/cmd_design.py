@@ -49,6 +49,7 @@ def register(subparsers) -> None:
     m.add_argument("--path", choices=("circle", "spiral", "arc", "all"), default="all")
     m.add_argument("--points", type=int, default=201, help="points along the path (Mao: 201)")
     m.add_argument("--starts", type=int, default=3, help="SLSQP starting points per sign combination")
+    m.add_argument("--signs", metavar="S", help="only these sign combinations of the specified joints, e.g. '--+,+++' (default: all 8)")
     m.add_argument("--plots", metavar="DIR", help="write one torque-curve PNG per path here")
     m.add_argument("--json", action="store_true")
     p.set_defaults(func=run)
@@ -230,9 +231,14 @@ def _mao(args) -> int:
 
     mech = mechanism.load(args.mech)
     paths = ("circle", "spiral", "arc") if args.path == "all" else (args.path,)
+    combos = None
+    if args.signs:
+        combos = [[1 if ch == "+" else -1 for ch in c] for c in args.signs.split(",")]
+        if any(len(c) != 3 or set(c_text) - {"+", "-"} for c, c_text in zip(combos, args.signs.split(","))):
+            return _fail(f"--signs: expected combinations of three '+'/'-' separated by commas, got {args.signs!r}")
     report = {}
     for name in paths:
-        r = nonreversing.compare(mech, name, n_points=args.points, starts=args.starts)
+        r = nonreversing.compare(mech, name, n_points=args.points, starts=args.starts, combinations=combos)
         if args.plots:
             Path(args.plots).mkdir(parents=True, exist_ok=True)
             png = Path(args.plots) / f"{args.mech}_{name}.png"

@@ -114,14 +114,17 @@ def toml_text(table: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def verify(task: dict, design: dict, out_dir: Path, progress=None) -> dict:
-    """Write the mechanism and scenario files into ``out_dir`` and run every case."""
+def verify(task: dict, design: dict, out_dir: Path, progress=None, cases_to_run=None) -> dict:
+    """Write the mechanism and scenario files into ``out_dir`` and run every case (or only the
+    names in ``cases_to_run``: "baseline", "power_loss_m1", ...)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     mech_file = out_dir / f"{task['name']}.toml"
     mech_file.write_text(design["mechanism_toml"])
     sine, timing = verification_sine(task)
     cases = {}
     for case, table in scenario_tables(task, design, mech_file, sine).items():
+        if cases_to_run is not None and case not in cases_to_run:
+            continue
         path = out_dir / f"{table['name']}.toml"
         path.write_text(toml_text(table))
         sc = scen.load_scenario(path)
