@@ -126,6 +126,7 @@ OBJECTS = [
      [_var("Positive torque limit value", U16, "rw", "3000", pdo=1)]),
     (0x60E1, "Negative torque limit value", 0x7,
      [_var("Negative torque limit value", U16, "rw", "3000", pdo=1)]),
+    (0x607E, "Polarity", 0x7, [_var("Polarity", U8, "rw", "0")]),
     (0x6502, "Supported drive modes", 0x7,
      [_var("Supported drive modes", U32, "ro", "0x00000200")]),
 ]

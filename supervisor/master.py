@@ -25,6 +25,8 @@ import can
 
 from protocol import cia301, cia402, pdo, units
 
+from . import boot as production_boot
+from .boot import DriveExpectation
 from .stops import BusError, LinkLost, one_line
 
 Pump = Callable[[], None]
@@ -51,7 +53,8 @@ class DriveLink:
 
     node_id: int
     rated_torque_nm: float = 1.0
-    counts_per_rev: int = 1
+    counts_per_rev: float = 1.0  # encoder increments per motor revolution (0x608F)
+    identity: tuple[int, int, int] | None = None  # 0x1018:1..3 as read at boot
     booted: bool = False
     last_tpdo: pdo.Tpdo1 | None = None
     tpdo_cycle: int = -1  # cycle in which the last TPDO arrived
@@ -80,6 +83,9 @@ class WaitBounds:
     # Real time: a lost link also needs this long without any TPDO on the wall clock (a loaded
     # host stalls a rig for several 1 ms SYNCs now and then; the run must not end on that).
     link_lost_s: float = 0.25
+    # Boot: one CiA 402 state transition (also NOT READY TO SWITCH ON, a fault reset), awaited
+    # while polling 0x6041; real drives take 10-100 ms per transition.
+    transition_s: float = 1.0
 
 
 # 0x6007 abort connection option code: what a drive does when it loses the master (heartbeat
@@ -102,6 +108,8 @@ class MasterConfig:
     # wall clock, not on SYNC time, and a lost link needs waits.link_lost_s of silence too.
     realtime: bool = False
     waits: WaitBounds = WaitBounds()
+    # What each node is expected to be (identity, polarity, units); absent: read, not checked.
+    expectations: dict[int, DriveExpectation] = field(default_factory=dict)
 
 
 class CanopenMaster:
@@ -123,6 +131,8 @@ class CanopenMaster:
         self._heard_cobs = set(self._tpdo_cob) | set(self._emcy_cob) | set(self._hb_cob)
         self.last_heard_s = -float("inf")  # clock of the last TPDO, EMCY or heartbeat of a node
         self.booted_once = False  # the drives have been heard from and configured
+        self.boot_notes: list[str] = []  # what the boot found and repaired (a fault reset)
+        self.on_boot_note: Callable[[str], None] | None = None
 
     # -- frame dispatch --------------------------------------------------------
     def _dispatch(self, msg: can.Message) -> None:
@@ -241,11 +251,14 @@ class CanopenMaster:
         self._sdo(node_id, cia301.sdo_download_request(node_id, index, subindex, struct.pack(fmt, value)), index, subindex)
 
     # -- boot ------------------------------------------------------------------
-    def boot(self, torque_windows: dict[int, tuple[float, float]], max_torque_nm: dict[int, float], counts_per_rev: dict[int, int]) -> None:
-        """Reset communication, wait for boot-ups, configure every drive, start, enable.
+    def boot(self, torque_windows: dict[int, tuple[float, float]], max_torque_nm: dict[int, float],
+             counts_per_rev: dict[int, float] | None = None) -> None:
+        """The production boot (``supervisor.boot``): reset communication per node, await the
+        boot-ups, check and configure every drive, start, enable.
 
         ``torque_windows[node] = (negative_limit_nm, positive_limit_nm)`` as magnitudes:
         a unidirectional drive pushing + gets (0, max), one pushing - gets (max, 0).
+        ``counts_per_rev``: the encoder resolution of a drive without 0x608F.
         """
         self.pump()
         self.drain()  # boot-ups from before the reset must not count
@@ -258,13 +271,21 @@ class CanopenMaster:
             raise BootError(f"no boot-up message from node(s) {missing} within {wait_s:g} s")
         for nid in self.config.node_ids:
             try:
-                self._configure(nid, torque_windows[nid], max_torque_nm[nid], counts_per_rev[nid])
+                self._configure(nid, torque_windows[nid], max_torque_nm[nid], (counts_per_rev or {}).get(nid, 1.0))
             except SdoAbortError as exc:
                 raise BootError(f"configuring node {nid}: {exc}") from None
         self.nmt(cia301.NmtCommand.START)
         for nid in self.config.node_ids:
-            self.enable(nid)
+            try:
+                self.enable(nid)
+            except SdoAbortError as exc:
+                raise BootError(f"enabling node {nid}: {exc}") from None
         self.booted_once = True
+
+    def note_boot(self, line: str) -> None:
+        self.boot_notes.append(line)
+        if self.on_boot_note is not None:
+            self.on_boot_note(line)
 
     def nmt(self, command: int, node_ids: Sequence[int] | None = None) -> None:
         """NMT ``command`` addressed to each of ``node_ids`` (default: this master's nodes),
@@ -272,16 +293,21 @@ class CanopenMaster:
         for nid in self.config.node_ids if node_ids is None else node_ids:
             self.send(cia301.nmt_frame(command, nid))
 
-    def _configure(self, nid: int, window_nm: tuple[float, float], max_torque_nm: float, cpr: int) -> None:
+    def expectation(self, nid: int) -> DriveExpectation:
+        return self.config.expectations.get(nid, DriveExpectation())
+
+    def _configure(self, nid: int, window_nm: tuple[float, float], max_torque_nm: float, cpr: float) -> None:
         link = self.links[nid]
-        link.counts_per_rev = cpr
+        expected = self.expectation(nid)
         device_type = self.sdo_read(nid, 0x1000, 0, "<L")
         if device_type & 0xFFFF != 402:
-            raise BootError(f"node {nid}: device type 0x{device_type:08X} is not a CiA 402 drive")
+            raise BootError(f"node {nid}: device type 0x1000 is 0x{device_type:08X}, expected low 16 bits 402 (0x0192, a CiA 402 drive)")
+        link.identity = production_boot.check_identity(self, nid, expected)
         modes = self.sdo_read(nid, 0x6502, 0, "<L")
         if not modes & cia402.supported_mode_bit(cia402.OperationMode.CYCLIC_SYNCHRONOUS_TORQUE):
             raise BootError(f"node {nid}: 0x6502 = 0x{modes:08X} does not list cyclic synchronous torque")
-        link.rated_torque_nm = units.rated_torque_mnm_to_nm(self.sdo_read(nid, 0x6076, 0, "<L"))
+        link.rated_torque_nm, link.counts_per_rev = production_boot.read_units(self, nid, expected, cpr)
+        production_boot.set_polarity(self, nid, expected.polarity)
         self.configure_pdos(nid)
         self.sdo_write(nid, 0x1017, 0, "<H", self.config.heartbeat_producer_ms)
         self.sdo_write(nid, 0x1016, 1, "<L", (self.config.master_node_id << 16) | self.config.heartbeat_consumer_ms)
@@ -296,18 +322,9 @@ class CanopenMaster:
 
     def configure_pdos(self, nid: int) -> None:
         """RPDO1 = controlword + target torque, TPDO1 = statusword + torque actual +
-        position actual, both synchronous (transmission type 1)."""
-        for comm, mapping, entries, cob in (
-            (0x1400, 0x1600, pdo.DEFAULT_RPDO1, cia301.cob_rpdo(1, nid)),
-            (0x1800, 0x1A00, pdo.DEFAULT_TPDO1, cia301.cob_tpdo(1, nid)),
-        ):
-            self.sdo_write(nid, comm, 1, "<L", cob | pdo.PDO_NOT_VALID)
-            self.sdo_write(nid, mapping, 0, "<B", 0)
-            for sub, entry in enumerate(entries, start=1):
-                self.sdo_write(nid, mapping, sub, "<L", pdo.encode_mapping_entry(entry))
-            self.sdo_write(nid, mapping, 0, "<B", len(entries))
-            self.sdo_write(nid, comm, 2, "<B", 1)
-            self.sdo_write(nid, comm, 1, "<L", cob)
+        position actual, both synchronous (transmission type 1), read back."""
+        production_boot.configure_pdo(self, nid, 0x1400, 0x1600, pdo.DEFAULT_RPDO1, cia301.cob_rpdo(1, nid))
+        production_boot.configure_pdo(self, nid, 0x1800, 0x1A00, pdo.DEFAULT_TPDO1, cia301.cob_tpdo(1, nid))
 
     def set_torque_window(self, nid: int, negative_nm: float, positive_nm: float) -> None:
         rated = self.links[nid].rated_torque_nm
@@ -315,16 +332,8 @@ class CanopenMaster:
         self.sdo_write(nid, 0x60E1, 0, "<H", units.torque_limit_nm_to_permille(negative_nm, rated))
 
     def enable(self, nid: int) -> None:
-        """Walk the CiA 402 state machine to OPERATION ENABLED over SDO."""
-        for _ in range(6):
-            state = cia402.decode_statusword(self.sdo_read(nid, 0x6041, 0, "<H"))
-            if state == cia402.State402.OPERATION_ENABLED:
-                return
-            cw = cia402.controlword_toward(state, cia402.State402.OPERATION_ENABLED)
-            if cw is None:
-                break
-            self.sdo_write(nid, 0x6040, 0, "<H", cw)
-        raise BootError(f"node {nid}: did not reach OPERATION ENABLED (statusword state {state.value})")
+        """Walk the CiA 402 state machine to OPERATION ENABLED over SDO (``supervisor.boot``)."""
+        production_boot.enable(self, nid)
 
     # -- cyclic ----------------------------------------------------------------
     def send_sync(self) -> None:

@@ -264,6 +264,8 @@ class Supervisor:
             maxima[nid] = line.max_torque_nm
             cpr[nid] = line.encoder_counts_per_rev
         self.master.boot(windows, maxima, cpr)
+        # The drives' own encoder resolution (0x608F), as the boot read it.
+        self.counts_per_rad = np.array([self.master.links[nid].counts_per_rev for nid in self.nodes], float) / (2 * math.pi)
         self._torque_quantum_nm = np.array([units.permille_to_torque_nm(1, self.master.links[nid].rated_torque_nm) for nid in self.nodes])
         self._tpdos_received = [self.master.links[nid].tpdos_received for nid in self.nodes]
         self._booted = True
@@ -325,6 +327,8 @@ class Supervisor:
 
     # -- measurements ----------------------------------------------------------
     def _on_emcy(self, emcy, cycle: int) -> None:
+        if not self._booted:
+            return  # a fault from before the boot: the boot reports it and resets it (supervisor.boot)
         i = self.nodes.index(emcy.node_id)
         if (emcy.error_code >> 12) in DEVICE_ERROR_CLASSES and self.healthy[i]:
             self.device_faults[i] = f"EMCY 0x{emcy.error_code:04X}"

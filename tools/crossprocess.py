@@ -197,6 +197,7 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
             lose_master("bus lost", time.perf_counter())
             break
         now = time.perf_counter()
+        rig.poll_drives()
         if msg is not None:
             if msg.arbitration_id == cia301.COB_SYNC:
                 rig.handle(msg)
@@ -273,6 +274,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
     realtime = timing == "realtime"
     master, sv = build_supervisor(sc, bus, waits=waits, realtime=realtime)
+    master.on_boot_note = lambda line: print(f"hil supervisor: boot: {line}", file=sys.stderr, flush=True)
     if on_event is not None:
         sv.on_event = on_event
     period = sc.period_s / time_scale  # wall-clock period of the real-time loop
@@ -571,7 +573,9 @@ def add_common_arguments(p) -> None:
     """The arguments `hil rig` and `hil supervisor` share: scenario, python-can bus, log, priority."""
     from . import busargs
 
-    p.add_argument("scenario", help="a scenario .toml file, or the name of a shipped scenario")
+    p.add_argument("scenario", nargs="?", help="a scenario .toml file, or the name of a shipped scenario")
+    p.add_argument("--machine", metavar="M.toml", help="a machine file (docs/machine.md) instead of a scenario: hold the start "
+                                                       "pose until stopped (SIGINT/SIGTERM); its [bus] unless bus arguments are given")
     busargs.add_bus_arguments(p)
     busargs.add_log_argument(p)
     p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
@@ -579,6 +583,17 @@ def add_common_arguments(p) -> None:
                    help="busy-poll the bus (and in real time the clock) instead of sleeping. A process that sleeps "
                         "every cycle wakes up with cold caches (2x slower on a VM) and a wake-up latency; spinning costs "
                         "a whole core, so give each spinning process its own")
+
+
+def _bus_of_machine(args, bus: dict) -> None:
+    """A machine file's [bus] where the command line names no bus."""
+    if any(k in args for k in ("interface", "channel", "bus_kwargs")) or bus["interface"] is None:
+        return
+    args.interface, args.bitrate = bus["interface"], bus["bitrate"]
+    if bus["channel"] is not None:
+        args.channel = bus["channel"]
+    if bus["kwargs"]:
+        args.bus_kwargs = dict(bus["kwargs"])
 
 
 def start_command(args, prog: str):
@@ -592,8 +607,18 @@ def start_command(args, prog: str):
     from .cmd_run import resolve
     from .runner import OperatorStop
 
+    if (args.scenario is None) == (getattr(args, "machine", None) is None):
+        print(f"{prog}: error: give a scenario or --machine M.toml (one of them)", file=sys.stderr)
+        return 2
     try:
-        sc = load_scenario(resolve(args.scenario))
+        if args.scenario is not None:
+            sc = load_scenario(resolve(args.scenario))
+        else:
+            from .machine import load_machine
+
+            machine = load_machine(args.machine)
+            sc = machine.scenario()
+            _bus_of_machine(args, machine.bus)
     except ScenarioError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

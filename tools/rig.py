@@ -62,6 +62,8 @@ class RigConfig:
     heartbeat_producer_ms: int = 10
     load: LoadFn | None = None
     bus_faults: tuple[BusFault, ...] = ()
+    # One protocol.profiles.DriveProfile per line (None: the project's own drives, no quirks).
+    profiles: tuple | None = None
 
 
 class Rig:
@@ -76,18 +78,11 @@ class Rig:
         self.plant.substep_s = config.period_s / self.substeps
         self.sensors = Sensors(mech, config.sensors)
         self.state = self.plant.initial_state(config.q0_rad)
-        self.drives = [
-            EmulatedDrive(
-                DriveConfig(
-                    node_id=nid, rated_torque_nm=line.rated_torque_nm, max_torque_nm=line.max_torque_nm,
-                    torque_bandwidth_hz=config.torque_bandwidth_hz, torque_slew_nm_per_s=config.torque_slew_nm_per_s,
-                    encoder_counts_per_rev=line.encoder_counts_per_rev, heartbeat_producer_ms=config.heartbeat_producer_ms,
-                ),
-                self._send if config.bus_faults else self._emit,  # no bus fault: nothing to filter
-                consumer_clock,
-            )
-            for nid, line in zip(config.node_ids, mech.lines)
-        ]  # fmt: skip
+        self.drives = [self._make_drive(i, nid, line, consumer_clock) for i, (nid, line) in enumerate(zip(config.node_ids, mech.lines))]
+        # Drives whose quirks run on the wall clock: polled whenever the rig is pumped.
+        self._polled = [d for d in self.drives if getattr(d, "profile", None) is not None and d.profile.wall_clock]
+        for i, d in enumerate(self.drives):  # a drive's own encoder resolution (0x608F:1)
+            self.sensors.counts_per_rad[i] = d.config.encoder_counts_per_rev / (2.0 * math.pi)
         self.t_s = 0.0
         self.cycle = 0
         self.plant_failure: str | None = None  # set once the plant state went non-finite
@@ -107,6 +102,21 @@ class Rig:
         self._update_encoders()
         for d in self.drives:
             d.start(0.0)
+
+    def _make_drive(self, i: int, nid: int, line, consumer_clock):
+        config = self.config
+        kwargs = dict(
+            node_id=nid, rated_torque_nm=line.rated_torque_nm, max_torque_nm=line.max_torque_nm,
+            torque_bandwidth_hz=config.torque_bandwidth_hz, torque_slew_nm_per_s=config.torque_slew_nm_per_s,
+            encoder_counts_per_rev=line.encoder_counts_per_rev, heartbeat_producer_ms=config.heartbeat_producer_ms,
+        )  # fmt: skip
+        send = self._send if config.bus_faults else self._emit  # no bus fault: nothing to filter
+        if config.profiles is None:
+            return EmulatedDrive(DriveConfig(**kwargs), send, consumer_clock)
+        from drive.profiles import ProfiledDrive, config_for
+
+        profile = config.profiles[i]
+        return ProfiledDrive(config_for(profile, **kwargs), send, profile, consumer_clock)
 
     # -- bus side --------------------------------------------------------------
     def _active(self, kind: str) -> BusFault | None:
@@ -180,16 +190,23 @@ class Rig:
 
     def pump(self) -> None:
         """Handle every frame waiting on the bus (lockstep: the supervisor calls this)."""
+        self.poll_drives()
         while True:
             msg = self.bus.recv(0.0)
             if msg is None:
                 return
             self.handle(msg)
 
+    def poll_drives(self) -> None:
+        """What is due on the wall clock in drives with a profile's timed quirks (drive.profiles)."""
+        for d in self._polled:
+            d.poll()
+
     def serve(self, stop: threading.Event, poll_s: float = 0.05) -> None:
         """Real time / other process: block on the bus and handle frames until ``stop``."""
         while not stop.is_set():
-            msg = self.bus.recv(poll_s)
+            self.poll_drives()
+            msg = self.bus.recv(0.001 if self._polled else poll_s)
             if msg is not None:
                 self.handle(msg)
 

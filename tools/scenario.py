@@ -110,6 +110,9 @@ class Scenario:
     fdir: FdirConfig = FdirConfig()
     bus_load: float = 0.0  # static worst-case load of the cyclic traffic (protocol.busload)
     warnings: tuple[str, ...] = ()
+    drive_profiles: tuple[str, ...] | None = None  # per line, protocol.profiles (None: the project's drives)
+    master: dict = field(default_factory=dict)  # MasterConfig keyword arguments (a machine file's)
+    expectations: dict = field(default_factory=dict)  # node -> supervisor.boot.DriveExpectation
 
 
 # ---------------------------------------------------------------------------- loading
@@ -268,6 +271,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     err.finish()
 
     line_names = [line.name for line in mech.lines]
+    drive_profiles = _drive_profiles(top.table("drives"), line_names)
     faults = []
     top.used.add("faults")
     raw_faults = data.get("faults", [])
@@ -317,7 +321,22 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         preload_margin_nm=preload, q0_rad=q0, load_constant_nm=load_constant, load_sine_nm=load_sine,
         load_sine_hz=load_hz, load_sine_phase_rad=load_phase, load_start_s=load_start, load_ramp_s=load_ramp, load_path_force_n=path_force, feedforward_load=feedforward_load, sensors=sensors, tpdo_loss=tpdo_loss, faults=tuple(faults), criteria=criteria,
         node_ids=tuple(range(1, k + 1)), bus_load=bus_load, warnings=scenario_warnings,
+        drive_profiles=drive_profiles,
     )  # fmt: skip
+
+
+def _drive_profiles(t: _Table, line_names: list[str]) -> tuple[str, ...] | None:
+    """``[drives] profile = "typical_servo"`` for every line, ``m2 = "awkward"`` for one."""
+    from protocol.profiles import SHIPPED
+
+    names = sorted(SHIPPED)
+    known = lambda v: v if v in SHIPPED else None
+    default = t.get("profile", None, known, f"a drive profile, one of {names}")
+    per_line = [t.get(name, default, known, f"a drive profile, one of {names}") for name in line_names]
+    t.finish()
+    if all(p is None for p in per_line):
+        return None
+    return tuple(p or "ideal" for p in per_line)
 
 
 def _trajectory(t: _Table, n: int):
@@ -462,7 +481,7 @@ def build_rig(sc: Scenario, bus: can.BusABC, consumer_clock=None):
         bus_faults.append(BusFault(at_s=0.0, kind="random_loss", probability=sc.tpdo_loss, seed=sc.sensors.seed))
     rig = Rig(
         RigConfig(mechanism=sc.mechanism, node_ids=sc.node_ids, period_s=sc.period_s, sensors=sc.sensors, q0_rad=sc.q0_rad,
-                  load=_load_fn(sc), bus_faults=tuple(bus_faults)),
+                  load=_load_fn(sc), bus_faults=tuple(bus_faults), profiles=_profiles(sc)),
         bus, consumer_clock,
     )  # fmt: skip
     line_index = {line.name: i for i, line in enumerate(sc.mechanism.lines)}
@@ -472,11 +491,18 @@ def build_rig(sc: Scenario, bus: can.BusABC, consumer_clock=None):
     return rig
 
 
+def _profiles(sc: Scenario):
+    from protocol.profiles import profile
+
+    return None if sc.drive_profiles is None else tuple(profile(name) for name in sc.drive_profiles)
+
+
 def build_supervisor(sc: Scenario, bus: can.BusABC, pump=None, waits: WaitBounds = WaitBounds(),
                      realtime: bool = False) -> tuple[CanopenMaster, Supervisor]:
     """Master + supervisor of ``sc`` on ``bus``; ``pump`` runs an in-process rig (lockstep);
     ``realtime`` for drives that live in wall-clock time (MasterConfig.realtime)."""
-    master_config = MasterConfig(node_ids=sc.node_ids, period_s=sc.period_s, waits=waits, realtime=realtime)
+    master_config = MasterConfig(**{"period_s": sc.period_s, **sc.master}, node_ids=sc.node_ids, waits=waits, realtime=realtime,
+                                 expectations=dict(sc.expectations))
     master = CanopenMaster(bus, master_config) if pump is None else CanopenMaster(bus, master_config, pump=pump)
     sv = Supervisor(
         master,
