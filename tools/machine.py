@@ -23,7 +23,7 @@ from supervisor.boot import DriveExpectation
 from supervisor.control import Hold
 from supervisor.master import ABORT_CONNECTION_QUICK_STOP
 
-from .scenario import Scenario, ScenarioError, _Table, _positive, _vector
+from .scenario import Scenario, ScenarioError, _Table, _positive, _vector, load_mechanism_key
 
 FOREVER_S = 1.0e7  # a machine runs until it is stopped
 
@@ -77,15 +77,7 @@ def parse_machine(data: dict, path: Path | None = None) -> Machine:
 def _parse(data: dict, path: Path | None) -> Machine:
     top = _Table(data, "", path)
     name = top.get("name", path.stem if path else "machine", lambda v: v if isinstance(v, str) and v else None, "a non-empty string")
-    mech_name = top.get("mechanism", None, lambda v: v if isinstance(v, str) and v else None, "a built-in mechanism name or a .toml path")
-    if mech_name is None:
-        raise top.fail("mechanism", None, f"one of {mechanism.names()} or a .toml path")
-    if mech_name.endswith(".toml") and path is not None and not Path(mech_name).is_absolute():
-        mech_name = str(path.parent / mech_name)
-    try:
-        mech = mechanism.load(mech_name)
-    except mechanism.MechanismError as exc:
-        raise top.fail("mechanism", mech_name, str(exc)) from None
+    mech = load_mechanism_key(top, path)
     period_s = top.get("period_s", 1e-3, lambda v: _positive(v) if _positive(v) and v <= 0.1 else None, "a period in seconds, 0 < period <= 0.1")
     home = top.get("home_rad", None, _vector(mech.n), f"{mech.n} joint angles (rad): the pose the machine is homed at")
 

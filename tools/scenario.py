@@ -194,15 +194,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     top = _Table(data, "", path)
     name = top.get("name", path.stem if path else "scenario", lambda v: v if isinstance(v, str) and v else None, "a non-empty string")
     description = top.get("description", "", lambda v: v if isinstance(v, str) else None, "a string")
-    mech_name = top.get("mechanism", None, lambda v: v if isinstance(v, str) else None, "a built-in mechanism name or a .toml path")
-    if mech_name is None:
-        raise top.fail("mechanism", None, f"one of {mechanism.names()} or a .toml path")
-    if mech_name.endswith(".toml") and path is not None and not Path(mech_name).is_absolute():
-        mech_name = str(path.parent / mech_name)
-    try:
-        mech = mechanism.load(mech_name)
-    except mechanism.MechanismError as exc:
-        raise top.fail("mechanism", mech_name, str(exc)) from None
+    mech = load_mechanism_key(top, path)
     n, k = mech.n, mech.k
 
     bus_t = top.table("bus")
@@ -337,6 +329,20 @@ def _drive_profiles(t: _Table, line_names: list[str]) -> tuple[str, ...] | None:
     if all(p is None for p in per_line):
         return None
     return tuple(p or "ideal" for p in per_line)
+
+
+def load_mechanism_key(top: _Table, path: Path | None) -> Mechanism:
+    """The ``mechanism`` key of a scenario or machine file: a built-in name, or a .toml path
+    relative to the file."""
+    mech_name = top.get("mechanism", None, lambda v: v if isinstance(v, str) else None, "a built-in mechanism name or a .toml path")
+    if mech_name is None:
+        raise top.fail("mechanism", None, f"one of {mechanism.names()} or a .toml path")
+    if mech_name.endswith(".toml") and path is not None and not Path(mech_name).is_absolute():
+        mech_name = str(path.parent / mech_name)
+    try:
+        return mechanism.load(mech_name)
+    except mechanism.MechanismError as exc:
+        raise top.fail("mechanism", mech_name, str(exc)) from None
 
 
 def _trajectory(t: _Table, n: int):
