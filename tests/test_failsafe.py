@@ -165,7 +165,9 @@ def test_kill_9_of_the_rig_stops_the_supervisor_within_a_second(hub, tmp_path, t
         assert result["end"]["detail"].startswith("TPDO timing"), result["end"]
         return
     assert sv.returncode == 4, err
-    assert "lost the drives (rig or bus gone)" in err and "no TPDO from any drive" in err
+    # Found by the silent SYNCs, or (a SAFE_STOP's torque window under way) by an SDO that no
+    # drive answered while none was heard at all.
+    assert "lost the drives (rig or bus gone)" in err and ("no TPDO from any drive" in err or "no frame from any drive" in err)
     assert result["end"]["cause"] == "link_lost"
     events = _events(tmp_path / "events.jsonl")
     assert events[-1]["kind"] == "stop" and events[-1]["cause"] == "link_lost"

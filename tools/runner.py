@@ -63,7 +63,7 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", p
             progress(1.0)
         if recorder is not None:
             _drain_into(sniffer, recorder, rig.t_s)  # the way out's frames, after the last SYNC
-            recorder.event("result", sc.duration_s, passed=result.passed, criteria=result.criteria)
+            recorder.event("result", result.end["t_s"], passed=result.passed, criteria=result.criteria)
         return result
     finally:
         if recorder is not None:
