@@ -94,6 +94,9 @@ class Quintic:
         return q0 + (q1 - q0) * s, (q1 - q0) * ds, (q1 - q0) * dds
 
 
+CUTTING_TIMINGS = ("quintic", "time_optimal")
+
+
 @dataclass(frozen=True)
 class CuttingPath:
     """One pass along one of Mao's cutting paths (``mechanism.parallel_paths``: circle,
@@ -105,10 +108,19 @@ class CuttingPath:
     path: str
     duration_s: float
     start_s: float = 0.0
+    # "time_optimal": the fastest timing the sign constraints admit, times ``speed_factor``,
+    # replaces this one (``timing_law.resolve_timing``, which needs the machine's model);
+    # ``duration_s`` is then not used.
+    timing: str = "quintic"
+    speed_factor: float = 1.0
 
     def __post_init__(self) -> None:
         if self.path not in parallel_paths.ALL_PATHS:
             raise ValueError(f"path = {self.path!r}: expected one of {', '.join(parallel_paths.ALL_PATHS)}")
+        if self.timing not in CUTTING_TIMINGS:
+            raise ValueError(f"timing = {self.timing!r}: expected one of {', '.join(CUTTING_TIMINGS)}")
+        if not 0.0 < self.speed_factor <= 1.0 or (self.timing == "quintic" and self.speed_factor != 1.0):
+            raise ValueError(f"speed_factor = {self.speed_factor}: expected 0 < factor <= 1, and only with timing \"time_optimal\"")
 
     @property
     def end_s(self) -> float:

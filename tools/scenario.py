@@ -31,7 +31,8 @@ from mechanism.files import read_toml
 from protocol import lockstep_bus
 from protocol.busload import check_load, cyclic_load_fraction
 from plant import SensorConfig
-from supervisor.control import CuttingPath, Hold, Piecewise, Quintic, Sine
+from supervisor.control import CUTTING_TIMINGS, CuttingPath, Hold, Piecewise, Quintic, Sine
+from supervisor.timing_law import TimedPath, TimingError, resolve_timing
 from supervisor.fdir import FdirConfig
 from supervisor.master import CanopenMaster, MasterConfig, WaitBounds
 from supervisor.operation import Operation
@@ -227,7 +228,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     preload = control.get("preload_margin_nm", 0.02, _nonneg, "a torque margin in N m >= 0")
     q0 = control.get("q0_rad", None, _vector(n), f"{n} joint angles (rad)")
     feedforward_load = control.get("feedforward_load", False, lambda v: v if isinstance(v, bool) else None, "true or false")
-    if q0 is None and isinstance(traj, CuttingPath):
+    if q0 is None and isinstance(traj, (CuttingPath, TimedPath)):
         q0 = tuple(float(v) for v in traj.sample(0.0)[0])  # a platform path starts where it is homed
     control.finish()
 
@@ -239,7 +240,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     load_start = load.get("start_s", 0.0, _nonneg, "a time in s >= 0")
     load_ramp = load.get("ramp_s", 0.0, _nonneg, "a fade-in time in s >= 0")
     path_force = load.get("path_force_n", 0.0, _nonneg, "a force in N >= 0")
-    if path_force and not isinstance(traj, CuttingPath):
+    if path_force and not isinstance(traj, (CuttingPath, TimedPath)):
         raise load.fail("path_force_n", path_force, 'a force along a [trajectory] of kind "path" (it is tangent to that path)')
     load.finish()
     if feedforward_load and load_constant is None and load_sine is None and not path_force:
@@ -261,6 +262,10 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         err.get("clearance_scale", 1.0, _positive, "a positive scale factor"),
     )
     err.finish()
+    try:  # a path of timing "time_optimal": timed now, for the supervisor's model and margins
+        traj = resolve_timing(traj, model, preload, cut_force_n=path_force if feedforward_load else 0.0)
+    except TimingError as exc:
+        raise ScenarioError(f"{path}: [trajectory] timing = \"time_optimal\": {exc}") from None
 
     line_names = [line.name for line in mech.lines]
     drive_profiles = _drive_profiles(top.table("drives"), line_names)
@@ -358,6 +363,8 @@ def _trajectory(t: _Table, n: int):
             path=name,
             duration_s=t.get("duration_s", 1.0, _positive, "a duration in s > 0"),
             start_s=t.get("start_s", 0.0, _nonneg, "a start time in s >= 0"),
+            timing=t.get("timing", "quintic", lambda v: v if v in CUTTING_TIMINGS else None, f"one of {list(CUTTING_TIMINGS)}"),
+            speed_factor=t.get("speed_factor", 1.0, lambda v: float(v) if isinstance(v, (int, float)) and 0 < v <= 1 else None, "a factor 0 < f <= 1 on the path speed"),
         )
     elif kind == "hold":
         traj = Hold(t.get("q_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"))
