@@ -41,6 +41,9 @@ from mechanism import parallel_paths
 DEFAULT_MAX_MOTOR_SPEED_RAD_S = 3000.0 * 2.0 * math.pi / 60.0
 GRID_POINTS = 151  # grid points of the path for the reachability analysis
 DIRECTIONS = 16  # support directions of each admissible (u, x) polygon
+# Half-width of the triangular average that makes the time-optimal s'' continuous
+# (TimedPath.smoothed); the pass grows by twice this.
+SMOOTHING_S = 0.05
 U_BOUND = 1.0e3  # |s''| bound (1/s^2) that keeps the LPs bounded; far above any admissible value
 
 
@@ -312,6 +315,27 @@ class TimedPath:
             raise TimingError(f"speed_factor = {speed_factor}: expected 0 < factor <= 1")
         return TimedPath(self.path, self.s_grid, tuple(float(v) * speed_factor for v in self.sd), self.start_s, self.senses, self.label)
 
+    def smoothed(self, window_s: float, step_s: float = 1.0e-3) -> "TimedPath":
+        """This timing with s(t) averaged over a triangular window of half-width
+        ``window_s`` (two moving averages): s'' becomes continuous (the time-optimal s''
+        jumps between its bounds, and each jump is a step of every drive's torque), the
+        pass longer by 2 ``window_s``, still from rest to rest. Not admissible by
+        construction: :func:`check_smoothed` verifies it."""
+        n_pad = int(math.ceil(2 * window_s / step_s)) + 1
+        t = np.arange(-n_pad, int(math.ceil(self.duration_s / step_s)) + n_pad + 1) * step_s + self.start_s
+        s = np.array([self.path_state(ti)[0] for ti in t])
+        box = np.ones(max(int(round(window_s / step_s)), 1))
+        kernel = np.convolve(box, box)
+        kernel /= kernel.sum()
+        smooth = np.convolve(s, kernel, mode="same")
+        rate = np.gradient(smooth, step_s)
+        inside = np.flatnonzero((smooth > 1e-12) & (smooth < 1 - 1e-12))
+        smooth = np.r_[0.0, smooth[inside], 1.0]
+        sd = np.r_[0.0, np.maximum(rate[inside], 1e-9), 0.0]
+        keep = np.r_[True, np.diff(smooth) > 1e-12]  # a strictly increasing grid
+        smooth, sd = smooth[keep], sd[keep]
+        return TimedPath(self.path, tuple(smooth.tolist()), tuple(sd.tolist()), self.start_s, self.senses, self.label + " smoothed")
+
     def path_state(self, t_s: float) -> tuple[float, float, float]:
         """(s, s', s'') at time t_s."""
         t = t_s - self.start_s
@@ -383,6 +407,18 @@ def _slack(c, u, x, senses, lines, limits, max_torque) -> float:
     cost[-1] = -1.0
     res = linprog(cost, A_ub=a_t, b_ub=b_ubf, A_eq=a_e, b_eq=b_eqf, bounds=bnds, method="highs")
     return float(res.x[-1]) if res.status == 0 else -math.inf
+
+
+def check_path_timing(c: PathCoefficients, trajectory: TimedPath, lines, limits: TimingLimits, max_torque) -> float:
+    """:func:`check_timing` of any TimedPath (e.g. a smoothed one) at the grid points of
+    ``c``: its s' and s'' interpolated there, the pattern ``trajectory.senses``."""
+    s_t, sd_t = np.asarray(trajectory.s_grid), np.asarray(trajectory.sd)
+    u_t = np.r_[trajectory._u, trajectory._u[-1]]
+    sd, u = np.interp(c.s, s_t, sd_t), np.interp(c.s, s_t, u_t)
+    senses = np.asarray(trajectory.senses, int)[np.asarray(lines, int)]
+    if np.any(sd * sd > c.x_max * (1 + 1e-9)):
+        return -math.inf
+    return _slack(c, u, sd * sd, senses, lines, limits, max_torque)
 
 
 def time_optimal(model, path: str, limits: TimingLimits, healthy: Sequence[bool] | None = None,
@@ -463,7 +499,7 @@ def resolve_timing(trajectory, model, preload_margin_nm: float, headroom: float 
         return trajectory
     limits = TimingLimits(preload_margin_nm=preload_margin_nm, headroom=headroom, cut_force_n=cut_force_n)
     best = _cached_time_optimal(model, trajectory.path, limits)
-    t = best.trajectory.scaled(trajectory.speed_factor)
+    t = best.trajectory.smoothed(SMOOTHING_S).scaled(trajectory.speed_factor)
     return TimedPath(t.path, t.s_grid, t.sd, trajectory.start_s, best.senses, f"time_optimal x{trajectory.speed_factor:g}")
 
 
@@ -477,3 +513,54 @@ def _cached_time_optimal(model, path: str, limits: TimingLimits) -> TimingResult
     if key not in _TIMINGS:
         _TIMINGS[key] = time_optimal(model, path, limits)
     return _TIMINGS[key]
+
+
+@dataclass(frozen=True)
+class SlowedDown:
+    """``base`` re-timed from ``from_s`` on (trajectory clock): its clock sigma(t) runs at
+    rate 1 until then, then changes to ``rate`` over ``ramp_s`` (quintic blend, so the
+    reference stays smooth) and keeps it. q(t) = base(sigma(t)),
+    q' = base'(sigma) sigma', q'' = base''(sigma) sigma'^2 + base'(sigma) sigma''."""
+
+    base: object
+    from_s: float
+    rate: float
+    ramp_s: float = 0.15
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.rate <= 1.0 or self.ramp_s <= 0.0:
+            raise ValueError(f"SlowedDown: rate = {self.rate}, ramp_s = {self.ramp_s}: expected 0 < rate <= 1, ramp_s > 0")
+
+    def clock(self, t_s: float) -> tuple[float, float, float]:
+        """(sigma, sigma', sigma'') at t_s."""
+        t0, r, T = self.from_s, self.rate, self.ramp_s
+        if t_s <= t0:
+            return t_s, 1.0, 0.0
+        w = min((t_s - t0) / T, 1.0)
+        e = w**3 * (10 - 15 * w + 6 * w * w)
+        integral = T * (2.5 * w**4 - 3 * w**5 + w**6) + max(t_s - t0 - T, 0.0)
+        de = 30 * w * w * (1 - w) ** 2 / T if w < 1.0 else 0.0
+        return t0 + (t_s - t0) + (r - 1.0) * integral, 1.0 + (r - 1.0) * e, (r - 1.0) * de
+
+    def time_at(self, sigma: float) -> float:
+        """The time t at which sigma(t) = ``sigma`` (sigma is increasing)."""
+        if sigma <= self.from_s:
+            return sigma
+        lo, hi = self.from_s, self.from_s + self.ramp_s + (sigma - self.from_s) / self.rate + 1.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.clock(mid)[0] < sigma else (lo, mid)
+        return 0.5 * (lo + hi)
+
+    @property
+    def end_s(self):
+        end = getattr(self.base, "end_s", None)
+        return None if end is None else self.time_at(end)
+
+    def sample(self, t_s: float):
+        sigma, rate, accel = self.clock(t_s)
+        q, qd, qdd = self.base.sample(sigma)
+        return q, qd * rate, qdd * rate * rate + qd * accel
+
+    def process_wrench(self, t_s: float, force_n: float) -> np.ndarray:
+        return self.base.process_wrench(self.clock(t_s)[0], force_n)
