@@ -249,6 +249,16 @@ class ParallelTransmission:
         q1 = self._ref + _wrap(lead - self._ref)  # eq. (B-14)
         return np.concatenate([q1, rho])
 
+    def leg_singularity(self, q) -> np.ndarray:
+        """Per leg, how far it is from a type-I (serial) singularity, where its joints lose
+        a direction of the wrist: |sin q2| of a 3-RRR elbow (0 folded or stretched), a
+        3-RPR leg's length over the link length (0 when the wrist reaches its base joint,
+        whose angle is then undefined). (3,), dimensionless."""
+        th = self.joint_coordinates(q)
+        if self.kind == "RRR":
+            return np.abs(np.sin(th[3:]))
+        return th[3:] / LINK_M
+
     def joint_jacobian(self, q) -> np.ndarray:
         """d theta / d q, 6 x 3 (joint order), from the leg Jacobians: v_W = J_leg theta_dot."""
         q, offsets, d = self._legs(q)

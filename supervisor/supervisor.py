@@ -13,7 +13,6 @@ The per-cycle code counts the lines of a mask with ``np.count_nonzero``: on arra
 """
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -24,6 +23,8 @@ import numpy as np
 from mechanism import LinearTransmission, Mechanism, MechanismError
 from protocol import cia402, units
 
+from . import patterns
+from .patterns import PlannedMotion
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
 from .fdir import (FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LINE_STATE_ROWS, STUCK_CYCLES, Detection, FdirConfig, MomentumObserver,
@@ -105,6 +106,11 @@ class SupervisorConfig:
     # and the run ends (LinkLost). None: one more than fdir.max_tpdo_age_syncs -- a latency
     # that all drives share starts with that many silent SYNCs and is tolerated up to there.
     link_lost_syncs: int | None = None
+    # Type-I (leg) singularity: stop under control when the smallest leg index
+    # (ParallelTransmission.leg_singularity: |sin| of a 3-RRR elbow, a 3-RPR leg length
+    # over the link length) of the estimate falls below this; a plan that goes below it
+    # is refused at boot. Mao's arc reaches 0.049 on leg 2 of both machines.
+    min_leg_index: float = 0.02
 
 
 class CycleTimes:
@@ -128,25 +134,6 @@ class CycleTimes:
             return self._ring[:n].copy()
         i = n % cap
         return np.concatenate([self._ring[i:], self._ring[:i]])
-
-
-@dataclass(frozen=True)
-class PlannedMotion:
-    """Samples of the planned motion for a sign-pattern decision (Supervisor.planned_motion)."""
-
-    lines: np.ndarray  # indices of the healthy lines the columns belong to
-    t_s: np.ndarray  # supervisor clock of each sample
-    a: list  # A_H per sample, (n, len(lines))
-    tau: list  # wrench the drives produce per sample (n,)
-    rotor_nm: np.ndarray  # each drive's rotor share per sample, (samples, len(lines))
-    conditioning: np.ndarray  # sigma_min / sigma_max of A_H per sample
-
-    def every(self, stride: int) -> "PlannedMotion":
-        """Every ``stride``-th sample (and the last): a cheap screen, since a pattern
-        infeasible on some samples is infeasible on all."""
-        idx = sorted(set(range(0, len(self.a), stride)) | {len(self.a) - 1})
-        return PlannedMotion(self.lines, self.t_s[idx], [self.a[i] for i in idx], [self.tau[i] for i in idx],
-                             self.rotor_nm[idx], self.conditioning[idx])
 
 
 @dataclass
@@ -194,6 +181,9 @@ class Supervisor:
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._pattern_search_s = -math.inf  # last sign-pattern search (rate limit while saturated)
         self._booted = False
+        self.trajectory = config.trajectory  # re-timed (patterns.SlowedDown) by a failure plan
+        self.failure_plans: dict = {}  # line -> patterns.FailurePlan, made at boot
+        self._legs = getattr(model.transmission, "leg_singularity", None)
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
         self.events: list[ModeEvent] = [ModeEvent(0.0, self.mode, "start", None, None)]
         self.detections: list[Detection] = []
@@ -257,6 +247,13 @@ class Supervisor:
             # the plan = refused at the start (SAFE_STOP with the cause), never driven.
             end = getattr(self.config.trajectory, "end_s", None)
             self._choose_sign_pattern("planned trajectory", horizon_s=end)
+            legs = patterns.planned_motion(self, end).leg_index
+            if self.mode != SAFE_STOP and self._legs is not None and np.min(legs) < self.config.min_leg_index:
+                self._enter_safe_stop(None, "leg singularity ahead", f"the plan brings a leg to index {np.min(legs):.3f} "
+                                      f"(type-I singularity at 0), below min_leg_index = {self.config.min_leg_index}")
+        if self.k - self.n >= 2 and self.mode != SAFE_STOP:
+            # Every single failure's reaction decided now, not in the cycle (patterns.failure_plans).
+            self.failure_plans = patterns.failure_plans(self)
         windows, maxima, cpr = {}, {}, {}
         for i, nid in enumerate(self.nodes):
             line = self.model.lines[i]
@@ -573,89 +570,37 @@ class Supervisor:
         note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
         self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
         if spare > 0:
-            self._choose_sign_pattern(f"{self.model.lines[det.line].name} lost")
+            plan = self.failure_plans.get(det.line) if np.count_nonzero(~self.healthy) == 1 else None
+            if plan is None:
+                self._choose_sign_pattern(f"{self.model.lines[det.line].name} lost")
+            else:
+                self._apply_failure_plan(plan)
+
+    def _apply_failure_plan(self, plan) -> None:
+        """The reaction made at boot (patterns.failure_plans): new senses and, when the plan
+        needs it, the rest of the trajectory re-timed slower; no pattern search here."""
+        why = f"{self.model.lines[plan.line].name} lost (plan made at boot)"
+        if plan.senses is None:
+            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: {plan.detail}")
+            return
+        lines = np.flatnonzero(self.healthy)
+        extra = ""
+        if plan.rate < 1.0:
+            t_traj = max(self.t_s - self.config.startup_s, 0.0)
+            self.trajectory = patterns.SlowedDown(self.trajectory, t_traj, plan.rate, patterns.RETIME_RAMP_S)
+            extra = f"; re-timed: the rest of the motion at {plan.rate:g} x the planned speed"
+        patterns.apply_senses(self, lines, plan.senses[lines], why, plan.margin_nm, plan.detail, extra=extra)
 
     def planned_motion(self, horizon_s: float | None = None) -> PlannedMotion:
-        """The next ``horizon_s`` (default ``pattern_horizon_s``) of the trajectory from now,
-        at ``pattern_points`` points, for the healthy lines: structure matrix, the wrench the
-        drives produce (reflected inertia and bias + the planned load) and each drive's
-        rotor share of it."""
-        cfg = self.config
-        live = np.flatnonzero(self.healthy)
-        t0 = max(self.t_s - cfg.startup_s, 0.0)
-        times = np.linspace(t0, t0 + (cfg.pattern_horizon_s if horizon_s is None else horizon_s), cfg.pattern_points)
-        a_list, tau_list, rotor_list, cond = [], [], [], []
-        for t in times:
-            q, qd, qdd = cfg.trajectory.sample(t)
-            a, m, bias = self.model.reflected_model(q, qd)
-            tau = m @ qdd + bias
-            if cfg.planned_load is not None:
-                tau = tau + np.asarray(cfg.planned_load(t + cfg.startup_s), float)
-            a_list.append(a[:, live])
-            tau_list.append(tau)
-            rotor_list.append(self._rotor_share_nm(q, qd, qdd)[live])
-            cond.append(self.conditioning(a, self.healthy))
-        return PlannedMotion(live, times + cfg.startup_s, a_list, tau_list, np.asarray(rotor_list), np.asarray(cond))
+        """The planned motion ahead (``patterns.planned_motion``)."""
+        return patterns.planned_motion(self, horizon_s)
 
     def pattern_margin(self, plan: PlannedMotion, senses) -> float:
-        """Largest uniform margin t of a sign pattern (of ``plan.lines``) over the plan, on
-        xi (the drive's window) *and* on the mesh torque xi - rotor share, as every cycle
-        holds them: s xi >= t + d with d = max(0, s rotor); xi shifted by s d has a uniform
-        margin t and the upper bound headroom * xi_max - d (one LP, mechanism.parallel)."""
-        from mechanism.parallel import pattern_margin
-
-        sv = np.asarray(senses, float)
-        d = np.maximum(0.0, sv * plan.rotor_nm)
-        shifted = [tau - a @ (sv * di) for a, tau, di in zip(plan.a, plan.tau, d)]
-        return pattern_margin(plan.a, shifted, sv, self.config.pattern_headroom * self.max_torque[plan.lines] - d)
+        """A sign pattern's margin over a plan (``patterns.pattern_margin``)."""
+        return patterns.pattern_margin(self, plan, senses)
 
     def _choose_sign_pattern(self, why: str, report_kept: bool = True, horizon_s: float | None = None) -> None:
-        """Re-choose the preload senses of the healthy lines on the planned motion
-        (:meth:`planned_motion`): among the patterns whose :meth:`pattern_margin` reaches the
-        preload margin, the one with the fewest sign flips, then the largest margin; the
-        current pattern, when feasible, is kept. A flipped line gets its new torque window
-        over SDO and crosses its gap once. No feasible pattern: a controlled SAFE_STOP with
-        that cause -- never a machine that keeps switching or runs with open windows. The
-        event reports the worst conditioning of A_H ahead and the largest rotor torque
-        (what grows near a folded (3-RRR) or short (3-RPR) leg)."""
-        cfg = self.config
-        self._pattern_search_s = self.t_s
-        plan = self.planned_motion(horizon_s)
-        current = self.sense[plan.lines]
-        best = None  # (flips, -margin, senses)
-        # Fewest flips first: the first flip count with a feasible pattern is the answer
-        # (one LP when the current pattern holds), the largest margin among its patterns.
-        patterns = sorted(itertools.product((1, -1), repeat=plan.lines.size),
-                          key=lambda senses: int(np.count_nonzero(np.asarray(senses) != current)))
-        screen = plan.every(6)
-        for senses in patterns:
-            flips = int(np.count_nonzero(np.asarray(senses) != current))
-            if best is not None and flips > best[0]:
-                break
-            if self.pattern_margin(screen, senses) < cfg.preload_margin_nm:
-                continue
-            margin = self.pattern_margin(plan, senses)
-            if margin >= cfg.preload_margin_nm and (best is None or -margin < best[1]):
-                best = (flips, -margin, np.asarray(senses))
-        names = [self.model.lines[i].name for i in plan.lines]
-        p, j = np.unravel_index(int(np.argmax(np.abs(plan.rotor_nm))), plan.rotor_nm.shape)
-        w = int(np.argmin(plan.conditioning))
-        ahead = (f"worst sigma_min/sigma_max ahead {plan.conditioning[w]:.3f} at t = {plan.t_s[w]:.3f} s; "
-                 f"largest rotor torque {abs(plan.rotor_nm[p, j]):.2f} N m on {names[j]} at t = {plan.t_s[p]:.3f} s")
-        if best is None:
-            horizon = plan.t_s[-1] - plan.t_s[0]
-            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: no sign pattern of the healthy lines {names} holds the preload margin within {cfg.pattern_headroom:.0%} of max torque over the next {horizon:g} s of the plan; {ahead}")
-            return
-        label = "".join("+" if v > 0 else "-" for v in best[2])
-        if best[0] == 0:
-            if report_kept:
-                self._set_mode(self.mode, "sign pattern kept", None, f"{why}: {names} {label} stays feasible, margin {-best[1]:.3f} N m; {ahead}")
-            return
-        flipped = [int(i) for i, v in zip(plan.lines, best[2]) if v != self.sense[i]]
-        for i in flipped:
-            self.sense[i] = int(-self.sense[i])
-            self._send_window(i)
-        self._set_mode(self.mode, "sign pattern re-chosen", None, f"{why}: {names} -> {label} (flipped {[self.model.lines[i].name for i in flipped]}), margin {-best[1]:.3f} N m; {ahead}")
+        patterns.choose_sign_pattern(self, why, report_kept, horizon_s)
 
     def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
         self.safe_stop_since = self.t_s
@@ -740,7 +685,7 @@ class Supervisor:
                 xi = self._allocate(self.tau, a) * (self.t_s / cfg.startup_s)
             else:
                 self._started = True
-                q_ref, qd_ref, qdd_ref = cfg.trajectory.sample(t_traj)
+                q_ref, qd_ref, qdd_ref = self.trajectory.sample(t_traj)
                 self.q_ref = q_ref
                 self._filter_deviation(q_ref, qd_ref)
                 preload = None
@@ -826,6 +771,11 @@ class Supervisor:
                 # A force-uncertainty pose (Mao ch. 3): never drive into it blindly.
                 self._enter_safe_stop(None, f"near-singular pose: sigma_min/sigma_max = {c:.3f} at q = {np.round(self.q, 4).tolist()}")
                 return self._safe_stop_torque(a)
+            if self._legs is not None:
+                legs = self._legs(self.q)
+                if np.min(legs) < self.config.min_leg_index:
+                    self._enter_safe_stop(None, "leg singularity", f"leg {int(np.argmin(legs)) + 1} at index {np.min(legs):.3f} (type-I singularity at 0) at q = {np.round(self.q, 4).tolist()}")
+                    return self._safe_stop_torque(a)
         sense = self.allocation_sense()
         res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
         if (res.status == STATUS_SATURATED and self.mode == DEGRADED and np.count_nonzero(self.healthy) > self.n
