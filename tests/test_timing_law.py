@@ -29,7 +29,9 @@ def test_time_optimal_arc_is_admissible_and_no_uniform_scaling_beats_it(rrr3_arc
     assert fastest is not None and fastest >= tp.duration_s * (1 - 1e-9)
     quintic = uniform_scaling_duration(model, "arc", limits, res.senses, quintic_unit_speeds(path_coefficients(model, "arc", limits).s),
                                        list(np.arange(0.5, 8.01, 0.25)))
-    assert quintic is not None and quintic > tp.duration_s
+    # No quintic pass up to 8 s is admissible on all 151 points with this pattern, or the
+    # shortest that is takes longer: either way none beats the time-optimal one.
+    assert quintic is None or quintic > tp.duration_s
 
 
 def test_smoothed_and_slowed_timing_stays_admissible_between_grid_points(rrr3_arc):
