@@ -7,7 +7,9 @@
   signals are the mapped objects (little endian, signedness from the OD,
   units from ``protocol.od.SIGNAL_UNITS``; torques stay in per mille of the
   rated torque as on the wire).  Also NMT, SYNC and per node EMCY, heartbeat,
-  with value tables for NMT commands and states.
+  with value tables for NMT commands and states, and the master's own
+  heartbeat (``master_node_id``, 0x7F by default as the supervisor's master;
+  None leaves it out).
 - ``dbc_string(node_ids, ...) -> str`` and ``write_dbc(path, node_ids, ...)``.
 
 The DBC text is produced by cantools (``Database.as_dbc_string``).
@@ -72,12 +74,23 @@ def _pdo_messages(od, node_id: int, is_rx: bool, numbers: Optional[Iterable[int]
     return out
 
 
+MASTER_NODE_ID = 0x7F  # supervisor.master.MasterConfig.master_node_id
+
+
+def _heartbeat(node_id: int, name: str, sender: str, choices: dict) -> Message:
+    return Message(frame_id=cob_heartbeat(node_id), name=name, length=1, senders=[sender],
+                   signals=[_signal("NmtState", 0, 7, choices=choices)])
+
+
 def build_database(node_ids: Iterable[int], od=None, rpdo_numbers: Optional[Iterable[int]] = None,
-                   tpdo_numbers: Optional[Iterable[int]] = None) -> Database:
+                   tpdo_numbers: Optional[Iterable[int]] = None,
+                   master_node_id: Optional[int] = MASTER_NODE_ID) -> Database:
     node_ids = sorted(set(int(n) for n in node_ids))
     for n in node_ids:
         if not 1 <= n <= 127:
             raise ValueError(f"node id {n} out of range 1..127")
+    if master_node_id is not None and (not 1 <= master_node_id <= 127 or master_node_id in node_ids):
+        raise ValueError(f"master node id {master_node_id}: must be 1..127 and not a drive's")
     nmt_choices = {int(c): c.name for c in NmtCommand}
     state_choices = {int(s): name.replace("-", "_").replace(" ", "_")
                      for s, name in NMT_STATE_NAMES.items()}
@@ -99,9 +112,9 @@ def build_database(node_ids: Iterable[int], od=None, rpdo_numbers: Optional[Iter
                                     _signal("EmcyErrorCode", 0, 16),
                                     _signal("EmcyErrorRegister", 16, 8),
                                     _signal("EmcyManufacturer", 24, 40)]))
-        messages.append(Message(frame_id=cob_heartbeat(node_id), name=f"Heartbeat_node{node_id}",
-                                length=1, senders=[drive], signals=[
-                                    _signal("NmtState", 0, 7, choices=state_choices)]))
+        messages.append(_heartbeat(node_id, f"Heartbeat_node{node_id}", drive, state_choices))
+    if master_node_id is not None:
+        messages.append(_heartbeat(master_node_id, "Heartbeat_master", MASTER, state_choices))
     nodes = [Node(MASTER)] + [Node(_drive_node(n)) for n in node_ids]
     return Database(messages=messages, nodes=nodes, version="")
 

@@ -510,6 +510,7 @@ def _vcan_available(name: str = "vcan0") -> str | None:
     return None
 
 
+@pytest.mark.vcan
 def test_vcan_tier_socketcan_on_vcan0():
     reason = _vcan_available()
     if reason is not None:

@@ -1,15 +1,14 @@
 """The cross-process tier: `hil rig` and `hil supervisor` as two processes on one bus.
 
 Lockstep over the `hil bus` hub (socketcand) must give the in-process verdict: the same
-criteria pass, the same isolated actuator, the same mode sequence. The vcan tier runs the
-same over socketcan where ``vcan0`` exists or can be created. The real-time smoke test
+criteria pass, the same isolated actuator, the same mode sequence (over socketcan on ``vcan0``:
+tests/test_vcan_tier.py). The real-time smoke test
 runs 1.5 s at 1 kHz and checks completion, the overrun count and the plant criteria; it
 asserts no timing numbers (those are `hil bench`'s, from ``realtime_crossprocess``).
 """
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -102,34 +101,6 @@ def test_lockstep_with_the_rig_hosting_the_bus_gives_the_in_process_verdict(tmp_
     cross = json.loads(sv.stdout)
     _assert_same_verdict(cross, local)
     assert cross["metrics"]["contact_losses"] == local.metrics["contact_losses"]
-
-
-def _vcan0_or_reason() -> str | None:
-    """None when socketcan vcan0 is usable (created with ip link if needed), else why not."""
-    if not Path("/sys/class/net/vcan0").exists():
-        for cmd in (["ip", "link", "add", "vcan0", "type", "vcan"], ["ip", "link", "set", "vcan0", "up"]):
-            try:
-                r = subprocess.run(cmd, capture_output=True, text=True, timeout=10)
-            except (OSError, subprocess.TimeoutExpired) as exc:
-                return f"vcan tier: `{' '.join(cmd)}` failed: {exc}"
-            if r.returncode != 0:
-                return f"vcan tier: `{' '.join(cmd)}` failed: {r.stderr.strip() or r.returncode}"
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except (AttributeError, OSError) as exc:
-        return f"vcan tier: the kernel has no SocketCAN (socket(AF_CAN) failed: {exc})"
-    return None
-
-
-def test_lockstep_over_vcan0_gives_the_in_process_verdict(tmp_path):
-    reason = _vcan0_or_reason()
-    if reason is not None:
-        print(reason)
-        pytest.skip(reason)
-    path = _short_power_loss(tmp_path)
-    local = run_scenario(load_scenario(path))
-    cross, _ = _run_two_processes(path, ["-i", "socketcan", "-c", "vcan0"], tmp_path)
-    _assert_same_verdict(cross, local)
 
 
 def test_supervisor_side_needs_no_drive_emulation():

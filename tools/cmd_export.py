@@ -1,4 +1,4 @@
-"""``hil export dbc [-o FILE] [--nodes 1,2,3]``: DBC of the drives' CANopen traffic."""
+"""``hil export dbc [-o FILE] [--nodes 1,2,3] [--master 127]``: DBC of the drives' CANopen traffic."""
 from __future__ import annotations
 
 import sys
@@ -16,7 +16,11 @@ def _parse_nodes(text: str) -> list[int]:
 
 def _run_dbc(args) -> int:
     from protocol.dbc import dbc_string
-    text = dbc_string(_parse_nodes(args.nodes))
+    nodes = _parse_nodes(args.nodes)
+    master = None if args.master == 0 else args.master
+    if master is not None and (not 1 <= master <= 127 or master in nodes):
+        raise SystemExit(f"hil export dbc: --master must be 1..127 and not a drive's node id, got {args.master}")
+    text = dbc_string(nodes, master_node_id=master)
     if args.output in (None, "-"):
         sys.stdout.write(text)
     else:
@@ -33,4 +37,6 @@ def register(subparsers) -> None:
     dbc = sub.add_parser("dbc", help="DBC built from the drives' PDO mapping")
     dbc.add_argument("-o", "--output", default=None, help="output file (default: stdout)")
     dbc.add_argument("--nodes", default="1,2,3", help="comma list of drive node ids (default 1,2,3)")
+    dbc.add_argument("--master", type=int, default=127, metavar="ID",
+                     help="node id of the master's heartbeat (default 127, the supervisor's; 0: leave it out)")
     dbc.set_defaults(func=_run_dbc)
