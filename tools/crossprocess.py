@@ -227,7 +227,8 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
             reason = f"bus lost ({errors - tx_errors} frames could not be sent)"
             lose_master("bus lost", now)
         tx_errors = errors
-        if msg is None and last_sync is not None and now - last_sync > idle_timeout_s:
+        # Checked on every frame: other traffic (a flood on an ID no drive uses) must not keep it alive.
+        if reason is None and last_sync is not None and now - last_sync > idle_timeout_s:
             reason = f"supervisor gone (no SYNC for {idle_timeout_s:g} s)"
     if master_loss is not None:  # finish the drives' reactions before reporting (bounded)
         for _ in range(int(round(1.0 / sc.period_s))):
@@ -476,7 +477,7 @@ def hosted_bus_args(port: int, channel: str = "vcan0") -> list[str]:
     return ["-i", "hil-host", "-c", channel, "--bus-kwargs", "host=127.0.0.1", f"port={port}"]
 
 
-TOPOLOGIES = ("hub", "rig-hosted")
+TOPOLOGIES = ("hub", "rig-hosted", "socketcan")
 
 
 def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = None, time_scale: float = 1.0,
@@ -484,7 +485,8 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
     """The real-time closed loop across processes for ``seconds``, the supervisor in this
     process at the scenario's period (1 kHz for the shipped ones). ``topology`` "hub": `hil bus`
     and `hil rig` as subprocesses (three processes); "rig-hosted": `hil rig` hosting the bus
-    itself (``hil-host``, two processes and one hop fewer each way, as a drive on a real bus).
+    itself (``hil-host``, two processes and one hop fewer each way, as a drive on a real bus);
+    "socketcan": `hil rig` and this process on the kernel's ``vcan0`` (Linux SocketCAN).
     Returns achieved rate, cycle-time p50/p99/max (SYNC time -> RPDOs sent, i.e. compute +
     bus I/O including the drives' answer), compute time, overruns, deadline misses, and
     whether the scenario's plant criteria held. ``rt_priority``: SCHED_FIFO for the
@@ -499,6 +501,9 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
     if topology == "hub":
         hub, port = start_hub_process()
         rig_bus = socketcand_args(port)
+    elif topology == "socketcan":
+        hub, port = None, None
+        rig_bus = ["-i", "socketcan", "-c", "vcan0"]
     else:
         hub, port = None, free_tcp_port()
         rig_bus = hosted_bus_args(port)
@@ -513,8 +518,11 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
                 pids = ([hub.pid] if hub is not None else []) + [0]  # 0: this process
                 priority_notes = [n for n in (set_rt_priority(rt_priority, pid) for pid in pids) if n]
             try:
-                quiet_python_can_socketcand_logging()
-                bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0", tcp_tune=True)
+                if port is None:
+                    bus = can.Bus(interface="socketcan", channel="vcan0")
+                else:
+                    quiet_python_can_socketcand_logging()
+                    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0", tcp_tune=True)
                 try:
                     sup = run_supervisor(sc, bus, "realtime", time_scale=time_scale, spin=spin)
                 finally:
