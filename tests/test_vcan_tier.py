@@ -192,7 +192,7 @@ def test_nmt_stop_by_cansend_isolates_the_drive_as_a_power_loss(tmp_path):
     # The drive stops its TPDOs at once; the frame reaches the rig within a few cycles of
     # SYNC 800 (cansend starts while the lockstep loop goes on), then silent_cycles.
     assert stopped_after * sc.period_s <= detected["t_s"] <= stopped_after * sc.period_s + 0.1, detected
-    assert detected["kind"] in ("silent", "drive_fault"), detected
+    assert detected["kind"] == reference.metrics["detections"][0]["kind"] == "silent", detected  # the silence detector
     for name in ("wrong_sign_setpoints", "mode_sequence"):  # isolated_actuators expects the scenario's faults: none
         assert result["criteria"][name]["passed"], (name, result["criteria"][name])
 
