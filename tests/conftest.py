@@ -40,16 +40,17 @@ def pytest_collection_modifyitems(config, items):
     if reason is None:
         return
     if REQUIRED:
-        mark = pytest.mark.usefixtures("_vcan_required_but_missing")
-    else:
-        mark = pytest.mark.skip(reason=f"vcan tier not run in this process: {reason}; `bash .ci/vcan` runs it")
+        return  # pytest_runtest_setup fails them, one line each
+    mark = pytest.mark.skip(reason=f"vcan tier not run in this process: {reason}; `bash .ci/vcan` runs it")
     for item in vcan_items:
         item.add_marker(mark)
 
 
-@pytest.fixture
-def _vcan_required_but_missing():
-    pytest.fail(f"vcan tier required (HIL_VCAN_REQUIRED=1) but {socketcan_unavailable()}", pytrace=False)
+def pytest_runtest_setup(item):
+    if REQUIRED and item.get_closest_marker("vcan") is not None:
+        reason = socketcan_unavailable()
+        if reason is not None:
+            pytest.fail(f"vcan tier required (HIL_VCAN_REQUIRED=1) but {reason}", pytrace=False)
 
 
 @pytest.hookimpl(hookwrapper=True)
