@@ -33,7 +33,7 @@ import pytest
 from tools.crossprocess import start_rig_process
 from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
-from test_crossprocess import _assert_same_verdict, _run_two_processes, _short_power_loss
+from test_crossprocess import _assert_same_verdict, _short_power_loss
 
 pytestmark = pytest.mark.vcan
 
@@ -41,6 +41,9 @@ REPO = Path(__file__).resolve().parents[1]
 VCAN = ["-i", "socketcan", "-c", "vcan0"]
 PROBE_ID = 0x7F0  # outside CANopen's predefined connection set: no node uses it
 FLOOD_ID = 0x123  # likewise unused by the drives and the master
+# Lockstep's first-TPDO wait: a user-mode guest with one CPU on a loaded host stalls the rig
+# for longer than the default 0.25 s now and then (a stall is not a lost link here).
+SV_WAITS = ["--rig-timeout", "1.0"]
 
 
 def _tool(name: str) -> str:
@@ -102,6 +105,23 @@ def _scenario_variant(source: str, tmp_path: Path, name: str, duration_s: float,
     return path
 
 
+def _run_two_processes(scenario: Path, tmp_path: Path) -> tuple[dict, str]:
+    """`hil rig` then `hil supervisor --json --rig-report` on vcan0 (lockstep); the combined result and the rig's output."""
+    report = tmp_path / "rig.json"
+    rig = start_rig_process(scenario, VCAN, "lockstep", report)
+    try:
+        sv = subprocess.run([sys.executable, "-m", "tools.cli", "supervisor", str(scenario), *VCAN, "--timing", "lockstep",
+                             *SV_WAITS, "--json", "--rig-report", str(report)], capture_output=True, text=True, timeout=180, cwd=REPO)
+        rig_out, _ = rig.communicate(timeout=30)
+    finally:
+        if rig.poll() is None:
+            rig.kill()
+            rig.wait(timeout=10)
+    assert sv.returncode in (0, 1), f"hil supervisor failed ({sv.returncode}): {sv.stderr.strip()}"
+    assert rig.returncode == 0, f"hil rig exit code {rig.returncode}: {rig_out}"
+    return json.loads(sv.stdout), rig_out
+
+
 def _cob_class(can_id: int) -> str | None:
     if 0x181 <= can_id <= 0x57F:
         return "PDO"  # TPDO1..4 and RPDO1..4 of nodes 1..127
@@ -121,7 +141,7 @@ def test_fault_scenario_across_processes_recorded_by_candump_and_decoded_by_the_
     log = tmp_path / "candump.log"
     with log.open("w") as out, _peer([candump, "-L", "vcan0"], stdout=out) as dump:
         _candump_listening(log)
-        cross, rig_out = _run_two_processes(path, VCAN, tmp_path)
+        cross, rig_out = _run_two_processes(path, tmp_path)
     assert dump.returncode == 0, dump.stderr.read()
     assert "stopped (NMT stop)" in rig_out
     _assert_same_verdict(cross, local)
@@ -166,7 +186,7 @@ def test_nmt_stop_by_cansend_isolates_the_drive_as_a_power_loss(tmp_path):
     with can.Bus(interface="socketcan", channel="vcan0", can_filters=[{"can_id": 0x080, "can_mask": 0x7FF}]) as watch:
         rig = start_rig_process(path, VCAN, "lockstep", report)
         sv = subprocess.Popen([sys.executable, "-m", "tools.cli", "supervisor", str(path), *VCAN, "--timing", "lockstep",
-                               "--json", "--rig-report", str(report)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               *SV_WAITS, "--json", "--rig-report", str(report)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True, cwd=REPO)
         try:
             syncs, deadline = 0, time.monotonic() + 120
@@ -207,7 +227,7 @@ def test_cangen_flood_on_an_unused_id_raises_no_false_alarm(tmp_path):
     with count.open("w") as out, _peer([candump, "-L", f"vcan0,{FLOOD_ID:03X}:7FF"], stdout=out), \
             _peer([cangen, "vcan0", "-I", f"{FLOOD_ID:03X}", "-L", "8", "-D", "r", "-g", "1"]) as gen:
         _wait_for(lambda: count.stat().st_size > 0, 10.0, "cangen flooding vcan0")
-        cross, _ = _run_two_processes(path, VCAN, tmp_path)
+        cross, _ = _run_two_processes(path, tmp_path)
         assert gen.poll() is None, f"cangen ended early: {gen.stderr.read()}"
     flood = sum(1 for _ in count.open())
     print(f"cangen on {FLOOD_ID:03X}: {flood} frames during the run; criteria {({k: c['passed'] for k, c in cross['criteria'].items()})}")
@@ -241,7 +261,7 @@ def test_rig_behind_slcand_routed_by_cangw_runs_the_baseline(tmp_path):
                 _run([cangw, "-A", "-s", src, "-d", dst, "-e"])
             routes = True
             sv = subprocess.run([sys.executable, "-m", "tools.cli", "supervisor", str(path), *VCAN, "--timing", "lockstep",
-                                 "--json", "--rig-report", str(report)], capture_output=True, text=True, timeout=180, cwd=REPO)
+                                 *SV_WAITS, "--json", "--rig-report", str(report)], capture_output=True, text=True, timeout=180, cwd=REPO)
             rig_out, rig_err = rig.communicate(timeout=30)
     finally:
         if routes:
