@@ -2,7 +2,8 @@
 
 Detectors (each debounced, each names the actuator it isolates):
 
-* ``silent``        TPDO missing on ``silent_cycles`` consecutive SYNCs (power loss).
+* ``silent``        TPDO missing on ``silent_cycles`` consecutive SYNCs (power loss), more
+                    on a bus seen to lose frames (see ``SilenceDetector``).
                     If two or more drives miss the same SYNC the bus is suspected,
                     not a drive: no isolation (a single-failure assumption), counted.
 * ``drive_fault``   EMCY with a device error code (classes 0x2..0x7), or the
@@ -12,8 +13,9 @@ Detectors (each debounced, each names the actuator it isolates):
                     torque passed through the drive's known torque-loop lag, at
                     the TPDO age the other lines agree on (see ``update_line_detectors``).
 * ``encoder_frozen`` a motor encoder does not move for ``frozen_cycles`` while the
-                    other lines (redundant: they alone determine q) say it should
-                    have moved by more than ``frozen_counts``.
+                    other lines (redundant: they alone determine q) say it has left
+                    the frozen reading by more than their own prediction noise
+                    allows (see ``update_line_detectors``).
 * ``torque_loss``   generalized-momentum observer: r -> A f_actual - A xi_reported.
                     A line that silently delivers no torque leaves a residual along
                     -A_j xi_j; the line whose column explains r best, with the sign
@@ -52,11 +54,46 @@ class FdirConfig:
     settle_cycles: int = 20
     max_unmonitored_s: float = 0.25
     frozen_cycles: int = 6
+    # Encoder frozen (update_line_detectors): the other lines' prediction of a still encoder
+    # must leave the frozen reading (less the prediction's running bias) by more than
+    # max(frozen_counts, frozen_sigmas x its running standard deviation) on frozen_confirm_cycles
+    # cycles in a row. The deviation is learnt per line over frozen_noise_cycles (exponential
+    # window) from the start-up on, starting from frozen_counts: at a standstill the
+    # prediction of arm2's m3 through 24 / 5.12 carries +-40 counts from the encoder noise
+    # of m1 + m2 (0.5 counts x 4.7) and from their deflection estimates (a 5 % stiffness
+    # error on 0.1 N m torque steps), so a fixed 30 counts falsely isolated m3 in ~6 % of
+    # noisy start-ups.
     frozen_counts: float = 30.0
+    frozen_sigmas: float = 8.0
+    frozen_confirm_cycles: int = 3
+    frozen_noise_cycles: float = 500.0
+    # Silence: a bus that loses TPDOs at random (rate p per frame) silences a healthy drive
+    # for n SYNCs in a row with probability p^n per cycle; n is raised above silent_cycles
+    # until p^n <= silent_false_alarm_per_cycle, p the rate of lost frames seen so far (TPDOs
+    # of one drive missing and then back: a drive that stays silent does not count), the
+    # posterior mean (lost + 1) / (drive-cycles + silent_prior_cycles) from a clean bus, 1 in
+    # silent_prior_cycles, as the prior; at most silent_max_cycles.
+    # At 1 % loss: 5 SYNCs instead of 3 (p^3 = 1e-6 per drive-cycle would isolate a healthy
+    # drive about once in 130 runs of arm2's 2.5 s).
+    silent_false_alarm_per_cycle: float = 1e-9
+    silent_prior_cycles: float = 1000.0
+    silent_max_cycles: int = 8
     observer_gain_per_s: float = 100.0
     torque_residual_threshold: float = 0.25  # relative: |r| / |A| per unit line torque, see TorqueResidual
     torque_residual_floor: float = 0.008  # floor of the threshold, as a fraction of sigma_max(A) x mean max drive torque
-    torque_cycles: int = 8
+    torque_cycles: int = 6  # debounce on top of the observer's own 10 ms filter (gain 100 /s)
+    # Torque loss, decision rules beside the relative threshold and floor above
+    # (Supervisor._detect_torque_loss): (1) the residual must exceed what an error of the
+    # model's inertia and bias of model_error_bound (the +-5 % the model is specified to)
+    # can leave, model_error_residual_factor x model_error_bound x the decayed peak (at the
+    # observer's bandwidth) of |M qdd_cmd| + |bias| -- on the 3-RRR circle a 5 % inertia
+    # error alone left 0.26 x that peak while the platform accelerates into the circle,
+    # and fitted b2's column; (2) a loss takes the line's whole torque: the fitted torque
+    # error must reach loss_fraction of the line's command seen through the observer's
+    # bandwidth (the same lag), where the 3-RRR transient fitted only 20-45 %.
+    model_error_bound: float = 0.05
+    model_error_residual_factor: float = 7.0
+    loss_fraction: float = 0.4
     fit_tolerance: float = 0.35  # max relative misfit of r to one column
     min_conditioning: float = 0.1  # sigma_min / sigma_max of A(q) below which a pose-dependent machine stops (force-uncertainty pose)
     # sigma_min / sigma_max of the remaining columns after a failure below which degraded
@@ -73,29 +110,56 @@ class Detection:
 
 
 class SilenceDetector:
-    def __init__(self, k: int, cycles: int):
+    """Power loss: a drive's TPDOs missing on ``cycles`` consecutive SYNCs -- more on a bus
+    that loses frames (decision rule at FdirConfig.silent_false_alarm_per_cycle): with the
+    rate p of lost frames seen so far (``loss_rate``), ``cycles`` is raised to the least n
+    with p^n <= the allowed false isolations per drive-cycle."""
+
+    def __init__(self, k: int, cycles: int, false_alarm_per_cycle: float = 1e-9, prior_cycles: float = 1000.0,
+                 max_cycles: int = 8):
         self.missing = np.zeros(k, int)
-        self.cycles = cycles
+        self.min_cycles = self.cycles = cycles
+        self.max_cycles = max(cycles, max_cycles)
+        self.log_false_alarm = math.log(false_alarm_per_cycle)
+        self.prior_cycles = prior_cycles
+        self.drive_cycles = 0  # healthy drive-cycles seen (not in bus gaps)
+        self.lost = 0  # frames lost: a drive's TPDOs missing, then back
         self.bus_suspect_cycles = 0
+
+    def loss_rate(self) -> float:
+        """Per-frame loss rate seen (posterior mean from the clean-bus prior)."""
+        return (self.lost + 1.0) / (self.drive_cycles + self.prior_cycles)
 
     def update(self, alive: np.ndarray, healthy: np.ndarray) -> list[int]:
         """``alive``: the lines that sent a TPDO since the last SYNC (late ones count)."""
         missing_now = healthy & ~alive
         silent = np.count_nonzero(missing_now)
+        back = alive & (self.missing > 0)
+        if np.count_nonzero(back):  # lost frames, the drive alive: raise the count needed
+            self.lost += int(self.missing[back].sum())
+            p = min(self.loss_rate(), 0.5)
+            self.cycles = min(self.max_cycles, max(self.min_cycles, math.ceil(self.log_false_alarm / math.log(p) - 1e-9)))
         if not silent:  # the common cycle: every healthy drive answered
+            self.drive_cycles += np.count_nonzero(healthy)
             self.missing[:] = 0
             return []
         if silent >= 2:
             # Several drives silent on the same SYNC: a bus problem, not one actuator.
             self.bus_suspect_cycles += 1
             return []
+        self.drive_cycles += np.count_nonzero(healthy)
         self.missing = np.where(missing_now, self.missing + 1, 0)
         return [int(i) for i in np.flatnonzero(self.missing >= self.cycles)]
 
 
 # Rows of the per-line detector state (``update_line_detectors``), one column per line.
-STUCK_CYCLES, FROZEN_CYCLES, FROZEN_FROM_COUNTS, FROZEN_MOTION_COUNTS, PREVIOUS_COUNTS = range(5)
-LINE_STATE_ROWS = 5
+(STUCK_CYCLES, FROZEN_CYCLES, FROZEN_OVER_CYCLES, FROZEN_MOTION_COUNTS, PREVIOUS_COUNTS, PREDICTION_BIAS,
+ PREDICTION_VARIANCE) = range(7)
+LINE_STATE_ROWS = 7
+# Entries of the kernel's ``limits`` (Supervisor._detector_limits).
+(LIM_STUCK_QUANTA, LIM_STUCK_STEP, LIM_STUCK_CYCLES, LIM_FROZEN_CYCLES, LIM_FROZEN_COUNTS, LIM_AGE_MARGIN,
+ LIM_AGE_CYCLES, LIM_FROZEN_SIGMAS, LIM_FROZEN_CONFIRM, LIM_FROZEN_NOISE_CYCLES, LIM_FROZEN_ARMED) = range(11)
+DETECTOR_LIMITS = 11
 # The TPDO-age state: the age taken (-1: being acquired), cycles spent acquiring, and the
 # provisional age meanwhile (the best fit so far).
 AGE_TAKEN, AGE_ACQUIRING_CYCLES, AGE_PROVISIONAL = range(3)
@@ -125,9 +189,19 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
     one SYNC either side: the lag model is not exact to the sample) by more than the
     threshold, ``limits[0]`` TPDO quanta plus ``limits[1]`` x the last command step, for
     ``limits[2]`` cycles in a row. Two or more lines off at once are not one actuator
-    failure: the age is acquired anew and the counters hold. Encoder frozen: the counts
-    stand still while the other lines predict (``predicted_counts``, NaN: no prediction)
-    that the shaft moved, for ``limits[3]`` cycles and by more than ``limits[4]`` counts."""
+    failure: the age is acquired anew and the counters hold.
+
+    Encoder frozen: e = ``predicted_counts`` - counts is the other lines' prediction error
+    (NaN: no prediction); its bias b and variance s^2 are learnt per line over an
+    exponential window of ``limits[9]`` cycles once armed (from s = ``limits[4]``; each
+    sample clipped to the threshold, none taken while the line is over it); before, while
+    the start-up closes the gaps and ramps the preload, b follows e over ~20 cycles. The threshold is
+    T = max(``limits[4]``, ``limits[7]`` s). A frozen encoder holds its counts while the
+    prediction moves with the shaft, so |e - b| grows with the motion since it froze:
+    alarm when the counts stand still for ``limits[3]`` cycles and |e - b| > T on the last
+    ``limits[8]`` of them (a single outlier of the prediction -- a lost TPDO, a torque
+    step -- does not make it). Alarms only while ``limits[10]`` (armed: after start-up);
+    the statistics learn from the start."""
     k = live.size
     rows = expected_by_age_nm.shape[0]
     ages = rows - 1  # the last row only widens the oldest age's window
@@ -186,18 +260,40 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
             alarms += 1
         predicted = predicted_counts[i]
         if not math.isnan(predicted):
+            err = predicted - counts[i]
+            if state[PREDICTION_VARIANCE, i] <= 0.0:  # first prediction: the prior
+                state[PREDICTION_BIAS, i] = err
+                state[PREDICTION_VARIANCE, i] = limits[LIM_FROZEN_COUNTS] ** 2
+            threshold = max(limits[LIM_FROZEN_COUNTS], limits[LIM_FROZEN_SIGMAS] * math.sqrt(state[PREDICTION_VARIANCE, i]))
+            dev = err - state[PREDICTION_BIAS, i]
+            over = abs(dev) > threshold
             if counts[i] == state[PREVIOUS_COUNTS, i]:
-                if state[FROZEN_CYCLES, i] == 0.0:
-                    state[FROZEN_FROM_COUNTS, i] = predicted
                 state[FROZEN_CYCLES, i] += 1.0
-                state[FROZEN_MOTION_COUNTS, i] = max(state[FROZEN_MOTION_COUNTS, i], abs(predicted - state[FROZEN_FROM_COUNTS, i]))
+                state[FROZEN_OVER_CYCLES, i] = state[FROZEN_OVER_CYCLES, i] + 1.0 if over else 0.0
+                state[FROZEN_MOTION_COUNTS, i] = abs(dev)
             else:
                 state[FROZEN_CYCLES, i] = 0.0
+                state[FROZEN_OVER_CYCLES, i] = 0.0
                 state[FROZEN_MOTION_COUNTS, i] = 0.0
-            if state[FROZEN_CYCLES, i] >= limits[3] and state[FROZEN_MOTION_COUNTS, i] > limits[4]:
+            if limits[LIM_FROZEN_ARMED] <= 0.0:
+                # Start-up: the gaps close and the preload ramps, the bias moves by hundreds of
+                # counts; it is followed closely and the deviation stays at its prior.
+                state[PREDICTION_BIAS, i] += 0.05 * dev
+            elif not over:
+                d = min(max(dev, -threshold), threshold)
+                beta = 1.0 / limits[LIM_FROZEN_NOISE_CYCLES]
+                state[PREDICTION_BIAS, i] += beta * d
+                state[PREDICTION_VARIANCE, i] += beta * (d * d - state[PREDICTION_VARIANCE, i])
+            if (limits[LIM_FROZEN_ARMED] > 0.0 and state[FROZEN_CYCLES, i] >= limits[LIM_FROZEN_CYCLES]
+                    and state[FROZEN_OVER_CYCLES, i] >= limits[LIM_FROZEN_CONFIRM]):
                 alarms += 1
         state[PREVIOUS_COUNTS, i] = counts[i]
     return alarms
+
+
+def frozen_threshold_counts(state, limits) -> np.ndarray:
+    """Per line, the encoder-frozen threshold T of ``update_line_detectors`` now (counts)."""
+    return np.maximum(limits[LIM_FROZEN_COUNTS], limits[LIM_FROZEN_SIGMAS] * np.sqrt(np.maximum(state[PREDICTION_VARIANCE], 0.0)))
 
 
 class TpdoTiming:

@@ -26,8 +26,9 @@ from protocol import cia402, units
 
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
-from .fdir import (FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LINE_STATE_ROWS, STUCK_CYCLES, Detection, FdirConfig, MomentumObserver,
-                   SilenceDetector, TorqueLagModel, TpdoTiming, isolate_by_column, update_line_detectors)
+from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LIM_FROZEN_ARMED, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES, Detection,
+                   FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TpdoTiming, frozen_threshold_counts,
+                   isolate_by_column, update_line_detectors)
 from .jit import compiled_lazily
 from .master import CanopenMaster
 from . import small_linalg
@@ -193,7 +194,8 @@ class Supervisor:
         self.detections: list[Detection] = []
         self.on_event: Callable[[ModeEvent], None] | None = None
         fd = config.fdir
-        self.silence = SilenceDetector(self.k, fd.silent_cycles)
+        self.silence = SilenceDetector(self.k, fd.silent_cycles, fd.silent_false_alarm_per_cycle, fd.silent_prior_cycles,
+                                       fd.silent_max_cycles)
         self.lag = TorqueLagModel(self.k, config.drive_torque_bandwidth_hz, config.period_s, fd.tpdo_age_range_syncs)
         self.timing = TpdoTiming(fd)
         self._tpdos_received = [0] * self.k  # per line, at the last cycle (or boot)
@@ -203,12 +205,17 @@ class Supervisor:
         self._line_state = np.zeros((LINE_STATE_ROWS, self.k))
         self.stuck_count = self._line_state[STUCK_CYCLES]
         self.frozen_count = self._line_state[FROZEN_CYCLES]
-        self.frozen_motion = self._line_state[FROZEN_MOTION_COUNTS]  # counts the prediction moved since the encoder stood still
+        self.frozen_motion = self._line_state[FROZEN_MOTION_COUNTS]  # counts the prediction is off the still encoder (less its bias)
+        self.frozen_over = self._line_state[FROZEN_OVER_CYCLES]
         self._detector_limits = np.array([fd.torque_stuck_quanta, fd.torque_stuck_step_fraction, fd.torque_stuck_cycles,
-                                          fd.frozen_cycles, fd.frozen_counts, fd.tpdo_age_margin, fd.tpdo_age_max_acquire_cycles], float)
+                                          fd.frozen_cycles, fd.frozen_counts, fd.tpdo_age_margin, fd.tpdo_age_max_acquire_cycles,
+                                          fd.frozen_sigmas, fd.frozen_confirm_cycles, fd.frozen_noise_cycles, 0.0], float)
+        assert self._detector_limits.size == DETECTOR_LIMITS
         self._no_prediction = np.full(self.k, np.nan)
         self.residual_count = 0
         self.residual_line = -1
+        self._dynamic_peak_nm = 0.0  # decayed peak of |M qdd_cmd| + |bias| (torque-loss threshold)
+        self._xi_seen = np.zeros(self.k)  # the command through the observer's bandwidth
         self.unexplained_residual_cycles = 0  # residuals that no lost line explains (unmodelled loads)
         self.device_faults: dict[int, str] = {}
         master.on_emcy = self._on_emcy
@@ -383,7 +390,7 @@ class Supervisor:
         cycle = self.master.cycle
         found: list[Detection] = []
         for i in self.silence.update(alive, self.healthy):
-            found.append(Detection(i, "silent", cycle, f"no TPDO for {self.config.fdir.silent_cycles} SYNCs"))
+            found.append(Detection(i, "silent", cycle, f"no TPDO for {self.silence.cycles} SYNCs"))
         for i, why in list(self.device_faults.items()):
             if self.healthy[i]:
                 found.append(Detection(i, "drive_fault", cycle, why))
@@ -398,10 +405,12 @@ class Supervisor:
         # the TPDO age the lines agree on. Encoder frozen: counts still while the other
         # lines say it moved.
         n_live = np.count_nonzero(live)
-        if self._started and n_live > self.n:
+        # Predictions from the start (the frozen detector learns their noise), alarms after it.
+        if n_live > self.n:
             predicted_counts = self._leave_one_out_phi(live) * self.counts_per_rad
         else:
             predicted_counts = self._no_prediction
+        self._detector_limits[LIM_FROZEN_ARMED] = 1.0 if self._started else 0.0
         alarms = update_line_detectors(live, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
                                        predicted_counts, self.counts, self._line_state, self._detector_limits,
                                        self.timing.state, self.timing.score, self.timing.monitored)
@@ -413,8 +422,11 @@ class Supervisor:
                     err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
                     found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m "
                                                                      f"(TPDOs {age} SYNCs old)"))
-                if self.frozen_count[i] >= fd.frozen_cycles and self.frozen_motion[i] > fd.frozen_counts and not math.isnan(predicted_counts[i]):
-                    found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, expected {self.frozen_motion[i]:.0f} counts"))
+                threshold = self.frozen_threshold_counts()[i]
+                if (self.frozen_count[i] >= fd.frozen_cycles and self.frozen_over[i] >= fd.frozen_confirm_cycles
+                        and not math.isnan(predicted_counts[i])):
+                    found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, the other lines "
+                                                                       f"say {self.frozen_motion[i]:.0f} counts off (threshold {threshold:.0f})"))
         return found
 
     def _stop_on_untrusted_timing(self) -> None:
@@ -432,8 +444,33 @@ class Supervisor:
             self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {t.unmonitored_s:.3f} s for steady TPDO timing "
                                   f"({t.gaps_unmonitored} measurement gaps since): the bus, the drives or this host miss the cycle")
 
+    def frozen_threshold_counts(self) -> np.ndarray:
+        """Per line, the counts the other lines' prediction must be off a still encoder
+        before it counts as frozen (fdir.update_line_detectors)."""
+        return frozen_threshold_counts(self._line_state, self._detector_limits)
+
+    def torque_loss_threshold_nm(self, a: np.ndarray) -> float:
+        """The joint residual |r| a torque loss must exceed now (FdirConfig, torque loss):
+        the floor (joint torque per unit drive torque x drive size), the share of the
+        commanded wrench, and what a model error of ``model_error_bound`` can leave."""
+        fd = self.config.fdir
+        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
+        floor = fd.torque_residual_floor * a_norm * self._mean_max_torque_nm
+        commanded = a @ self.xi_cmd
+        model = fd.model_error_residual_factor * fd.model_error_bound * self._dynamic_peak_nm
+        return max(floor, fd.torque_residual_threshold * math.sqrt(commanded @ commanded), model)
+
+    def _track_torque_loss_bounds(self) -> None:
+        """Per cycle: the decayed peak of the model's dynamic torque |M qdd_cmd| + |bias| and
+        the command through the observer's first-order bandwidth (what r can show of it)."""
+        fd, period = self.config.fdir, self.config.period_s
+        dynamic = float(np.linalg.norm(self._m @ self.tracker.accel)) + float(np.linalg.norm(self._bias))
+        self._dynamic_peak_nm = max(dynamic, self._dynamic_peak_nm * math.exp(-fd.observer_gain_per_s * period))
+        self._xi_seen += (1.0 - math.exp(-fd.observer_gain_per_s * period)) * (self.xi_cmd - self._xi_seen)
+
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
         fd = self.config.fdir
+        self._track_torque_loss_bounds()
         # Needs redundancy: with n bidirectional drives every torque reversal crosses a
         # gap, during which the mesh carries nothing -- indistinguishable from a loss.
         if not self._started or self.mode != REDUNDANT:
@@ -442,16 +479,12 @@ class Supervisor:
             self.residual_count = 0
             return []
         a = self._a
-        # The floor scales with the machine: joint torque per unit drive torque times drive size.
-        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
-        floor = fd.torque_residual_floor * a_norm * self._mean_max_torque_nm
-        commanded = a @ self.xi_cmd
-        scale = max(floor, fd.torque_residual_threshold * math.sqrt(commanded @ commanded))
+        scale = self.torque_loss_threshold_nm(a)
         if math.sqrt(r @ r) < scale:
             self.residual_count = 0
             return []
         live = np.flatnonzero(self.healthy).tolist()
-        if np.any((self.frozen_count >= 2) & (self.frozen_motion > fd.frozen_counts / 4)):
+        if np.any((self.frozen_count >= 2) & (self.frozen_over >= 1)):
             # An encoder that stands still while the others move explains the residual
             # better than a torque loss: let the encoder detector decide.
             self.residual_count = 0
@@ -461,6 +494,10 @@ class Supervisor:
             self.residual_count = 0
             return []
         j, alpha, misfit = best
+        if abs(alpha) < fd.loss_fraction * abs(self._xi_seen[j]):
+            # Only part of line j's torque missing: a model error or a transient, not a loss.
+            self.residual_count = 0
+            return []
         self.residual_count = self.residual_count + 1 if j == self.residual_line else 1
         self.residual_line = j
         if self.residual_count >= fd.torque_cycles:

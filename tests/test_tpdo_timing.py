@@ -62,7 +62,7 @@ def _line_detector_inputs(rng, k=3, rows=6):
     predicted = np.where(rng.random(k) < 0.5, np.nan, rng.normal(0.0, 50.0, k))
     counts = rng.integers(0, 3, k).astype(float)
     state = rng.integers(0, 3, (fdir.LINE_STATE_ROWS, k)).astype(float)
-    limits = np.array([3.0, 0.05, 2.0, 6.0, 30.0, 4.0, 50.0])
+    limits = np.array([3.0, 0.05, 2.0, 6.0, 30.0, 4.0, 50.0, 8.0, 3.0, 500.0, 1.0])
     age = np.array([rng.integers(-1, rows - 1), rng.integers(0, 5), 0], np.int64)
     score = rng.random(rows - 1) * 5.0
     return live, torque, expected, applied, quantum, predicted, counts, state, limits, age, score, bool(rng.random() < 0.8)
@@ -90,7 +90,7 @@ def test_one_line_alone_cannot_make_the_tpdos_look_older():
     torque[0] = expected[3, 0]  # line 0 still reports what it had 3 SYNCs ago
     state = np.zeros((fdir.LINE_STATE_ROWS, k))
     age = np.zeros(3, np.int64)
-    limits = np.array([3.0, 0.05, 2.0, 6.0, 30.0, 4.0, 50.0])
+    limits = np.array([3.0, 0.05, 2.0, 6.0, 30.0, 4.0, 50.0, 8.0, 3.0, 500.0, 1.0])
     args = (np.ones(k, bool), torque, expected, expected[0], np.full(k, 0.001), np.full(k, np.nan), np.zeros(k), state, limits,
             age, np.zeros(rows - 1), True)
     fdir.update_line_detectors(*args)

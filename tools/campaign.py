@@ -13,6 +13,16 @@ from a sweep file::
     fault_kind = ["torque_loss", "power_loss"]
     seed = [1, 2]
 
+``seed`` may also be a range, ``seed = {first = 1, count = 1000}`` (seeds chosen by the
+sweep, not by hand). ``disturbance`` names tables of the sweep file's ``[disturbances]``,
+each merged into the base scenario (tables key by key, values replaced)::
+
+    [disturbances.noise]
+    noise = {motor_counts = 0.5}
+    [disturbances.all]
+    noise = {motor_counts = 0.5, tpdo_loss = 0.01}
+    model_error = {inertia_scale = 1.05, stiffness_scale = 0.95}
+
 When any fault axis is given, each run's faults are replaced by one fault
 (``at_s`` = fault_time_s, ``target`` = drive, ``kind`` = fault_kind; an axis left
 out takes its value from the base's first fault; the base fault's extra, kind-specific
@@ -43,12 +53,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
-from .scenario import ScenarioError, parse_scenario, run_scenario
+from .campaign_quality import ObservabilityProbe, quality_markdown, write_quality
+from .scenario import ScenarioError, _run, build, parse_scenario, run_scenario
 
 from mechanism.files import read_toml
 
-SWEEP_KEYS = ("base", "name", "description", "sweep")
-SWEEP_AXES = ("fault_time_s", "drive", "fault_kind", "seed")
+SWEEP_KEYS = ("base", "name", "description", "sweep", "disturbances")
+SWEEP_AXES = ("disturbance", "fault_time_s", "drive", "fault_kind", "seed")
+MAX_SEED_COUNT = 1_000_000
 FAULT_AXES = {"fault_time_s": "at_s", "drive": "target", "fault_kind": "kind"}
 # Which scenario key an axis writes, to name the axis in a validation error.
 AXIS_OF_KEY = {"faults[0].at_s": "fault_time_s", "faults[0].target": "drive", "faults[0].kind": "fault_kind", "noise.seed": "seed"}
@@ -56,7 +68,7 @@ DASK_CONNECT_TIMEOUT_S = 10
 RESULTS_JSONL, RESULTS_CSV, RESULTS_JSON = "results.jsonl", "results.csv", "results.json"
 MODES = ("REDUNDANT", "DEGRADED", "SAFE_STOP")
 CSV_FIELDS = [
-    "run_id", "name", "source", "fault_time_s", "drive", "fault_kind", "seed", "passed", "failed_criteria",
+    "run_id", "name", "source", "disturbance", "fault_time_s", "drive", "fault_kind", "seed", "passed", "failed_criteria",
     "detection_latency_s", "tracking_error_before_fault_rad", "tracking_error_after_fault_rad",
     *(f"contact_losses_{m}" for m in MODES), "final_mode", "wall_s", "error",
 ]  # fmt: skip
@@ -86,6 +98,7 @@ class CampaignResult:
     ran: int  # runs finished by this invocation
     skipped: int  # runs already finished before it
     interrupted: bool = False
+    quality: dict | None = None  # tools.campaign_quality.quality_report of the finished runs
 
     @property
     def passed(self) -> int:
@@ -176,6 +189,16 @@ def expand_sweep(sweep_path: Path) -> list[Variant]:
     unknown = sorted(set(axes) - set(SWEEP_AXES))
     if unknown:
         raise CampaignError(f"{sweep_path}: [sweep] unknown axis/axes {unknown}; known: {list(SWEEP_AXES)}")
+    axes = dict(axes)
+    if isinstance(axes.get("seed"), dict):
+        axes["seed"] = _seed_range(sweep_path, axes["seed"])
+    disturbances = spec.get("disturbances", {})
+    if not isinstance(disturbances, dict) or not all(isinstance(v, dict) for v in disturbances.values()):
+        raise CampaignError(f"{sweep_path}: disturbances = {disturbances!r}: expected tables [disturbances.NAME] of scenario keys")
+    for name in axes.get("disturbance", []) if isinstance(axes.get("disturbance"), list) else []:
+        if name not in disturbances:
+            raise CampaignError(f"{sweep_path}: sweep.disturbance = {name!r}: no [disturbances.{name}] table; "
+                                f"defined: {sorted(disturbances)}")
     for axis, values in axes.items():
         if not isinstance(values, list) or not values:
             raise CampaignError(f"{sweep_path}: sweep.{axis} = {values!r}: expected a non-empty array of values")
@@ -200,6 +223,8 @@ def expand_sweep(sweep_path: Path) -> list[Variant]:
     for combo in itertools.product(*(axes[a] for a in names)):
         params = dict(zip(names, combo))
         data = copy.deepcopy(base)
+        if "disturbance" in params:
+            _merge(data, disturbances[params["disturbance"]])
         if any(a in params for a in FAULT_AXES):
             fault = {key: params.get(axis, base_fault.get(key)) for axis, key in FAULT_AXES.items()}
             data["faults"] = [fault]
@@ -214,6 +239,24 @@ def expand_sweep(sweep_path: Path) -> list[Variant]:
         variants.append(Variant(run_id_of(name, data), name, data, str(base_path), str(sweep_path), {**_describe(sc), **params}))
     _check_unique(variants, sweep_path)
     return variants
+
+
+def _seed_range(sweep_path: Path, spec: dict) -> list[int]:
+    first, count = spec.get("first"), spec.get("count")
+    if set(spec) != {"first", "count"} or not isinstance(first, int) or not isinstance(count, int) or isinstance(first, bool) \
+            or isinstance(count, bool) or first < 0 or not 1 <= count <= MAX_SEED_COUNT:
+        raise CampaignError(f"{sweep_path}: sweep.seed = {spec!r}: expected an array of seeds or "
+                            f"{{first = N >= 0, count = 1..{MAX_SEED_COUNT}}}")
+    return list(range(first, first + count))
+
+
+def _merge(data: dict, overlay: dict) -> None:
+    """Merge a disturbance table into scenario data: tables key by key, values replaced."""
+    for key, value in overlay.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            _merge(data[key], value)
+        else:
+            data[key] = copy.deepcopy(value)
 
 
 def _label(axis: str, value) -> str:
@@ -243,8 +286,15 @@ def run_variant(variant: Variant) -> dict:
     entry = {"run_id": variant.run_id, "name": variant.name, "source": variant.source, "params": variant.params,
              "worker": f"{socket.gethostname()}:{os.getpid()}"}  # fmt: skip
     try:
-        result = run_scenario(parse_scenario(variant.data, Path(variant.path))).as_dict()
-        entry.update(passed=bool(result["passed"]), error=None, result=result)
+        sc = parse_scenario(variant.data, Path(variant.path))
+        rig, master, sv, buses = build(sc)
+        try:  # run_scenario, with the observability probe (tools.campaign_quality) as its recorder
+            probe = ObservabilityProbe(sc, sv, rig)
+            result = _run(sc, rig, master, sv, probe, None).as_dict()
+        finally:
+            for b in buses:
+                b.shutdown()
+        entry.update(passed=bool(result["passed"]), error=None, result=result, observability=probe.summary())
     except Exception as exc:  # a crash is a failed run, kept with its reason; rerun on resume
         entry.update(passed=False, error=f"{type(exc).__name__}: {exc}", result=None)
     entry["wall_s"] = round(time.perf_counter() - t0, 3)
@@ -491,6 +541,7 @@ def write_outputs(result: CampaignResult) -> None:
     tmp = result.out_dir / (RESULTS_JSON + ".tmp")
     tmp.write_text(json.dumps(ordered, indent=1, default=str) + "\n")
     tmp.replace(result.out_dir / RESULTS_JSON)
+    result.quality = write_quality(result.out_dir, ordered, result.variants)
 
 
 def summary_rows(result: CampaignResult) -> list[dict]:

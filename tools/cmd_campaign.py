@@ -1,7 +1,8 @@
 """`hil campaign DIR_OR_SWEEP [--workers N] [--scheduler ADDRESS] [--out DIR] [--json]`.
 
 Runs every scenario of a folder, or the runs of a sweep file, on a local process
-pool (or a Dask cluster), resumable from the output folder. Exit 0 only when every
+pool (or a Dask cluster), resumable from the output folder, and reports detection
+quality (false alarms, isolation, latency, confusion; tools/campaign_quality.py). Exit 0 only when every
 run finished and passed; 1 when a run failed or some are still pending; 2 for bad
 input; 130 when interrupted.
 """
@@ -13,6 +14,7 @@ import sys
 from pathlib import Path
 
 from .campaign import CampaignError, csv_row, expand, run_campaign, summary_rows, summary_text
+from .campaign_quality import QUALITY_MD
 
 
 def register(sub) -> None:
@@ -47,12 +49,15 @@ def run(args) -> int:
         doc = {
             "out": str(result.out_dir), "runs": len(result.variants), "passed": result.passed, "failed": result.failed,
             "pending": result.pending, "ran": result.ran, "skipped": result.skipped, "interrupted": result.interrupted,
-            "by_fault_kind_and_drive": summary_rows(result),
+            "by_fault_kind_and_drive": summary_rows(result), "detection_quality": result.quality,
             "results": [csv_row(result.entries[v.run_id]) for v in result.variants if v.run_id in result.entries],
         }  # fmt: skip
         print(json.dumps(doc, indent=1, default=str))
     else:
         print(summary_text(result))
+        if result.quality is not None and result.quality["runs"]:
+            print()
+            print((result.out_dir / QUALITY_MD).read_text(), end="")
     if result.interrupted:
         print("hil campaign: interrupted; finished runs are kept, rerun the same command to resume", file=sys.stderr)
         return 130
