@@ -12,6 +12,7 @@ import pytest
 
 from tools.campaign import CampaignError, expand, run_campaign
 from tools.campaign_quality import CONFUSION_PNG, QUALITY_JSON, QUALITY_MD, classify, quality_report, toml_text
+from supervisor.fdir import FdirConfig
 from tools.scenario import SCENARIO_DIR, parse_scenario
 
 SWEEPS = SCENARIO_DIR / "sweeps"
@@ -115,10 +116,11 @@ def test_small_sweeps_hold_the_rates(tmp_path):
     rows = [r for r in report["faults"] if r["mechanism"] == "arm2"]
     assert sum(r["runs"] for r in rows) == 15
     for r in rows:
-        # Power loss under 1 % TPDO loss needs 5 silent SYNCs (SilenceDetector): its budget on
-        # a lossy bus is checked apart below.
+        # Power loss under 1 % TPDO loss needs 5-6 silent SYNCs, not 3 (SilenceDetector: the
+        # count holds p^n <= 1e-9 at the loss rate seen): checked apart below.
         if r["kind"] != "power_loss":
             assert r["within_budget"] + r["not_observable"] == r["runs"], (r, report["worst"])
         assert r["early"] == r["missed"] == 0, (r, report["worst"])
     power = [r for r in rows if r["kind"] == "power_loss"]
-    assert all(r["right_class"] == r["runs"] and r["latency_max_ms"] <= 5.0 for r in power), power
+    max_ms = FdirConfig().silent_max_cycles * 1.0  # arm2: 1 ms per cycle
+    assert all(r["right_class"] == r["runs"] and r["latency_max_ms"] <= max_ms for r in power), json.dumps(power)
