@@ -365,6 +365,28 @@ class TorqueLagModel:
         self.applied = xi_nm.copy()
 
 
+class TorqueLossBounds:
+    """What the torque-loss decision compares with (FdirConfig, torque loss), per cycle: the
+    residual a model error of ``model_error_bound`` can leave (the decayed peak, at the
+    observer's bandwidth, of the model's dynamic torque |M qdd_cmd| + |bias|), and each
+    line's command as the observer sees it (through the same first-order bandwidth)."""
+
+    def __init__(self, k: int, fd: FdirConfig, period_s: float):
+        self.decay = math.exp(-fd.observer_gain_per_s * period_s)
+        self.factor = fd.model_error_residual_factor * fd.model_error_bound
+        self.dynamic_peak_nm = 0.0
+        self.xi_seen = np.zeros(k)
+
+    @property
+    def model_error_nm(self) -> float:
+        return self.factor * self.dynamic_peak_nm
+
+    def update(self, m: np.ndarray, accel: np.ndarray, bias: np.ndarray, xi_cmd: np.ndarray) -> None:
+        dynamic = float(np.linalg.norm(m @ accel)) + float(np.linalg.norm(bias))
+        self.dynamic_peak_nm = max(dynamic, self.dynamic_peak_nm * self.decay)
+        self.xi_seen += (1.0 - self.decay) * (xi_cmd - self.xi_seen)
+
+
 class MomentumObserver:
     """r' = K (p' - (tau - bias + M' qd)), p = M(q) qd: r estimates the joint torque
     that the model does not explain (first-order filtered with bandwidth K)."""

@@ -26,9 +26,9 @@ from protocol import cia402, units
 
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
-from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, LIM_FROZEN_ARMED, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES, Detection,
-                   FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TpdoTiming, frozen_threshold_counts,
-                   isolate_by_column, update_line_detectors)
+from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LIM_FROZEN_ARMED, LINE_STATE_ROWS,
+                   STUCK_CYCLES, Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds,
+                   TpdoTiming, frozen_threshold_counts, isolate_by_column, update_line_detectors)
 from .jit import compiled_lazily
 from .master import CanopenMaster
 from . import small_linalg
@@ -214,8 +214,7 @@ class Supervisor:
         self._no_prediction = np.full(self.k, np.nan)
         self.residual_count = 0
         self.residual_line = -1
-        self._dynamic_peak_nm = 0.0  # decayed peak of |M qdd_cmd| + |bias| (torque-loss threshold)
-        self._xi_seen = np.zeros(self.k)  # the command through the observer's bandwidth
+        self.loss_bounds = TorqueLossBounds(self.k, fd, config.period_s)
         self.unexplained_residual_cycles = 0  # residuals that no lost line explains (unmodelled loads)
         self.device_faults: dict[int, str] = {}
         master.on_emcy = self._on_emcy
@@ -457,20 +456,11 @@ class Supervisor:
         a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
         floor = fd.torque_residual_floor * a_norm * self._mean_max_torque_nm
         commanded = a @ self.xi_cmd
-        model = fd.model_error_residual_factor * fd.model_error_bound * self._dynamic_peak_nm
-        return max(floor, fd.torque_residual_threshold * math.sqrt(commanded @ commanded), model)
-
-    def _track_torque_loss_bounds(self) -> None:
-        """Per cycle: the decayed peak of the model's dynamic torque |M qdd_cmd| + |bias| and
-        the command through the observer's first-order bandwidth (what r can show of it)."""
-        fd, period = self.config.fdir, self.config.period_s
-        dynamic = float(np.linalg.norm(self._m @ self.tracker.accel)) + float(np.linalg.norm(self._bias))
-        self._dynamic_peak_nm = max(dynamic, self._dynamic_peak_nm * math.exp(-fd.observer_gain_per_s * period))
-        self._xi_seen += (1.0 - math.exp(-fd.observer_gain_per_s * period)) * (self.xi_cmd - self._xi_seen)
+        return max(floor, fd.torque_residual_threshold * math.sqrt(commanded @ commanded), self.loss_bounds.model_error_nm)
 
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
         fd = self.config.fdir
-        self._track_torque_loss_bounds()
+        self.loss_bounds.update(self._m, self.tracker.accel, self._bias, self.xi_cmd)
         # Needs redundancy: with n bidirectional drives every torque reversal crosses a
         # gap, during which the mesh carries nothing -- indistinguishable from a loss.
         if not self._started or self.mode != REDUNDANT:
@@ -494,7 +484,7 @@ class Supervisor:
             self.residual_count = 0
             return []
         j, alpha, misfit = best
-        if abs(alpha) < fd.loss_fraction * abs(self._xi_seen[j]):
+        if abs(alpha) < fd.loss_fraction * abs(self.loss_bounds.xi_seen[j]):
             # Only part of line j's torque missing: a model error or a transient, not a loss.
             self.residual_count = 0
             return []
