@@ -90,9 +90,16 @@ class FdirConfig:
     # error alone left 0.26 x that peak while the platform accelerates into the circle,
     # and fitted b2's column; (2) a loss takes the line's whole torque: the fitted torque
     # error must reach loss_fraction of the line's command seen through the observer's
-    # bandwidth (the same lag), where the 3-RRR transient fitted only 20-45 %.
+    # bandwidth (the same lag), where the 3-RRR transient fitted only 20-45 %. With a
+    # pose-dependent A(q) the residual also carries the error of A at the estimated pose and
+    # the rotor terms through it (J_m (A^T qdd + dA^T qd), large near a folded leg): the
+    # factor is model_error_residual_factor_pose_dependent there (0.26 x the peak measured on
+    # the circle needs more than 7 x 0.05 = 0.35 of margin: 3 in 1000 seeds still fitted b2);
+    # on a constant-A machine 7 keeps arm2's smallest loss (m3 at its 0.02 N m preload, 0.48 N m
+    # at the elbow) within 20 ms, 10 would not (29 ms).
     model_error_bound: float = 0.05
     model_error_residual_factor: float = 7.0
+    model_error_residual_factor_pose_dependent: float = 10.0
     loss_fraction: float = 0.4
     fit_tolerance: float = 0.35  # max relative misfit of r to one column
     min_conditioning: float = 0.1  # sigma_min / sigma_max of A(q) below which a pose-dependent machine stops (force-uncertainty pose)
@@ -371,9 +378,10 @@ class TorqueLossBounds:
     observer's bandwidth, of the model's dynamic torque |M qdd_cmd| + |bias|), and each
     line's command as the observer sees it (through the same first-order bandwidth)."""
 
-    def __init__(self, k: int, fd: FdirConfig, period_s: float):
+    def __init__(self, k: int, fd: FdirConfig, period_s: float, pose_dependent: bool = False):
         self.decay = math.exp(-fd.observer_gain_per_s * period_s)
-        self.factor = fd.model_error_residual_factor * fd.model_error_bound
+        factor = fd.model_error_residual_factor_pose_dependent if pose_dependent else fd.model_error_residual_factor
+        self.factor = factor * fd.model_error_bound
         self.dynamic_peak_nm = 0.0
         self.xi_seen = np.zeros(k)
 

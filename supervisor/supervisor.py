@@ -214,7 +214,7 @@ class Supervisor:
         self._no_prediction = np.full(self.k, np.nan)
         self.residual_count = 0
         self.residual_line = -1
-        self.loss_bounds = TorqueLossBounds(self.k, fd, config.period_s)
+        self.loss_bounds = TorqueLossBounds(self.k, fd, config.period_s, self._pose_dependent)
         self.unexplained_residual_cycles = 0  # residuals that no lost line explains (unmodelled loads)
         self.device_faults: dict[int, str] = {}
         master.on_emcy = self._on_emcy

@@ -463,6 +463,9 @@ def run_campaign(
     finally:  # also when a worker died (BrokenProcessPool) or the cluster went away: keep the outputs
         bar.close()
         results_file.close()
+        # The results file is the record: an interruption between a run's append and its
+        # bookkeeping here must not leave it out of results.csv / results.json.
+        entries.update({rid: e for rid, e in load_results(out / RESULTS_JSONL).items() if rid in ids and rid not in entries})
         result = CampaignResult(out, variants, entries, ran, skipped, interrupted)
         write_outputs(result)
     return result
