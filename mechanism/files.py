@@ -28,18 +28,13 @@ Every error names the file, the key and what was expected; unknown keys are erro
 from __future__ import annotations
 
 import dataclasses
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from . import schema
 from .model import DiagonalInertia, LinearTransmission, Mechanism, MechanismError, Planar2R, TransmissionLine, structure_matrix_from_stages
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 LINE_FIELDS = {f.name for f in dataclasses.fields(TransmissionLine)}
 LINE_GEOMETRY_KEYS = {"first_joint", "stages", "motor_axis", "column"}
@@ -54,23 +49,10 @@ def _fail(path: Path, key: str, message: str) -> MechanismError:
     return MechanismError(f"{path}: [{key}] {message}")
 
 
-def _check_keys(path: Path, where: str, table: dict, allowed: set[str]) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise _fail(path, where, f"unknown key(s) {unknown}; expected some of {sorted(allowed)}")
-
-
 def read_toml(path: Path, what: str, error: type[Exception] = MechanismError) -> dict[str, Any]:
-    """The table of a TOML file; a missing, folder or malformed file raises ``error``
-    naming it (``what`` says which file it is, e.g. "mechanism file")."""
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise error(f"{path}: {what} not found") from None
-    except IsADirectoryError:
-        raise error(f"{path}: {what} is a folder, expected a file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise error(f"{path}: not valid TOML: {exc}") from None
+    """The table of a TOML file; a missing, folder, non-UTF-8, oversized, too deeply nested or
+    malformed file raises ``error`` naming it (``what`` says which file it is, e.g. "mechanism file")."""
+    return schema.read_toml(path, what, error)
 
 
 def load_file(path: str | Path) -> Mechanism:
@@ -80,14 +62,11 @@ def load_file(path: str | Path) -> Mechanism:
 
 def from_dict(data: dict[str, Any], path: Path | str = "<mechanism>") -> Mechanism:
     path = Path(path)
-    _check_keys(path, "top level", data, TOP_KEYS)
+    top = schema.validate(schema.MechanismTop, data, path, "", MechanismError)
     lines_data = data.get("lines")
-    if not isinstance(lines_data, list) or not lines_data:
-        raise _fail(path, "lines", "expected an array of tables [[lines]] with at least one line")
-    defaults = data.get("line_defaults", {})
-    if not isinstance(defaults, dict):
-        raise _fail(path, "line_defaults", "expected a table")
-    _check_keys(path, "line_defaults", defaults, LINE_FIELDS - {"name"})
+    if not isinstance(lines_data, list) or not lines_data or len(lines_data) > 32:
+        raise _fail(path, "lines", "expected an array of tables [[lines]] with at least one line (at most 32)")
+    defaults = schema.validate(schema.LineDefaults, data.get("line_defaults", {}), path, "line_defaults", MechanismError).given()
     body = _body(path, data.get("body"))
     n = body.n
 
@@ -97,8 +76,8 @@ def from_dict(data: dict[str, Any], path: Path | str = "<mechanism>") -> Mechani
         where = f"lines[{i}]"
         if not isinstance(entry, dict):
             raise _fail(path, where, "expected a table")
-        _check_keys(path, where, entry, LINE_FIELDS | LINE_GEOMETRY_KEYS)
-        params = {**defaults, **{k: v for k, v in entry.items() if k in LINE_FIELDS}}
+        given = schema.validate(schema.LineEntry, entry, path, where, MechanismError)
+        params = {**defaults, **given.model_dump(exclude_none=True, include=LINE_FIELDS)}
         params.setdefault("name", f"m{i + 1}")
         try:
             lines.append(TransmissionLine(**params))
@@ -106,19 +85,21 @@ def from_dict(data: dict[str, Any], path: Path | str = "<mechanism>") -> Mechani
             raise _fail(path, where, str(exc)) from None
         columns.append(_line_column(path, where, entry, n, "structure_matrix" in data))
 
+    if top.joint_names and len(top.joint_names) != n:
+        raise MechanismError(f"{path}: joint_names = {list(top.joint_names)!r}: expected {n} joint names, one per joint")
     if "structure_matrix" in data:
         a = _matrix(path, data["structure_matrix"], n, len(lines))
     else:
         a = np.column_stack(columns)
     try:
         return Mechanism(
-            name=str(data.get("name", path.stem)),
+            name=top.name or path.stem,
             transmission=LinearTransmission(tuple(tuple(float(v) for v in row) for row in a)),
             body=body,
             lines=tuple(lines),
-            joint_names=tuple(data.get("joint_names", ())),
-            substep_s=float(data.get("substep_s", 1.0e-4)),
-            source=str(data.get("source", f"user file {path}")),
+            joint_names=tuple(top.joint_names),
+            substep_s=top.substep_s,
+            source=top.source or f"user file {path}",
         )
     except MechanismError as exc:
         raise MechanismError(f"{path}: {exc}") from None
@@ -128,16 +109,12 @@ def _body(path: Path, body: Any):
     if not isinstance(body, dict) or "kind" not in body:
         raise _fail(path, "body", f"expected a table with kind = one of {sorted(BODY_KINDS)}")
     kind = body["kind"]
-    if kind not in BODY_KINDS:
+    if not isinstance(kind, str) or kind not in BODY_KINDS:
         raise _fail(path, "body.kind", f"{kind!r}: expected one of {sorted(BODY_KINDS)}")
-    cls, allowed = BODY_KINDS[kind]
-    params = {k: v for k, v in body.items() if k != "kind"}
-    _check_keys(path, "body", params, allowed)
+    cls, _ = BODY_KINDS[kind]
+    params = schema.validate(schema.BODY_MODELS[kind], body, path, "body", MechanismError).model_dump(exclude={"kind"})
     if kind == "diagonal":
-        inertia = params.get("inertia_kgm2")
-        if not isinstance(inertia, list) or not inertia or not all(isinstance(v, (int, float)) for v in inertia):
-            raise _fail(path, "body.inertia_kgm2", f"{inertia!r}: expected a non-empty list of numbers (kg m^2), one per joint")
-        params["inertia_kgm2"] = tuple(float(v) for v in inertia)
+        params["inertia_kgm2"] = tuple(params["inertia_kgm2"])
     try:
         return cls(**params)
     except TypeError as exc:

@@ -47,6 +47,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except (OSError, ValueError, RecursionError, OverflowError) as exc:
+        # Bad input a command did not catch itself: one line, never a traceback
+        # (HIL_TRACEBACK=1 shows it, for a bug report).
+        if os.environ.get("HIL_TRACEBACK"):
+            raise
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"hil {args.command}: error: {text}", file=sys.stderr)
+        return 2
     if getattr(args, "exit_at_once", False) and argv is None:
         # `hil rig` / `hil supervisor` have closed their bus and files: leave now. The
         # interpreter's own teardown of the numeric stack (numba, cvxpy, scipy) takes 0.1 s

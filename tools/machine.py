@@ -18,14 +18,17 @@ from pathlib import Path
 
 import mechanism
 from mechanism.files import read_toml
+from mechanism.schema import MAX_TORQUE_NM
 from protocol.profiles import SHIPPED as PROFILES
 from supervisor.boot import DriveExpectation
 from supervisor.control import Hold
 from supervisor.master import ABORT_CONNECTION_QUICK_STOP
 
-from .scenario import Scenario, ScenarioError, _Table, _positive, _vector, load_mechanism_key
+from . import schema
+from .scenario import Scenario, ScenarioError, _angles, _Table, load_mechanism_key
 
 FOREVER_S = 1.0e7  # a machine runs until it is stopped
+_torque = schema.bounded(0.0, MAX_TORQUE_NM, lo_open=True)
 
 
 class MachineError(ScenarioError):
@@ -78,8 +81,8 @@ def _parse(data: dict, path: Path | None) -> Machine:
     top = _Table(data, "", path)
     name = top.get("name", path.stem if path else "machine", lambda v: v if isinstance(v, str) and v else None, "a non-empty string")
     mech = load_mechanism_key(top, path)
-    period_s = top.get("period_s", 1e-3, lambda v: _positive(v) if _positive(v) and v <= 0.1 else None, "a period in seconds, 0 < period <= 0.1")
-    home = top.get("home_rad", None, _vector(mech.n), f"{mech.n} joint angles (rad): the pose the machine is homed at")
+    period_s = top.get("period_s", 1e-3, schema.period, schema.PERIOD_EXPECTED)
+    home = top.get("home_rad", None, _angles(mech.n), f"{mech.n} joint angles (rad): the pose the machine is homed at")
 
     bus_t = top.table("bus")
     bus = {
@@ -124,8 +127,8 @@ def _parse(data: dict, path: Path | None) -> Machine:
             raise t.fail("node_id", nid, f"a node ID other than the master's ({nid})")
         nodes.append(nid)
         sense = t.get("sense", line.preload_sense, lambda v: v if v in (-1, 0, 1) and not isinstance(v, bool) else None, "-1, 0 or +1")
-        max_nm = t.get("max_torque_nm", line.max_torque_nm, _positive, "a motor torque in N m > 0")
-        rated = t.get("rated_torque_nm", None, _positive, "a motor torque in N m > 0 (left out: read from 0x6076)")
+        max_nm = t.get("max_torque_nm", line.max_torque_nm, _torque, f"a motor torque in N m, 0 < T <= {MAX_TORQUE_NM:g}")
+        rated = t.get("rated_torque_nm", None, _torque, f"a motor torque in N m, 0 < T <= {MAX_TORQUE_NM:g} (left out: read from 0x6076)")
         cpr = t.get("encoder_counts_per_rev", None, _int(1, 2**31), "encoder increments per motor revolution (left out: read from 0x608F)")
         polarity = t.get("polarity", 0, lambda v: v if isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 0xFF and not v & 0x3F else None,
                          "a 0x607E value: 0, 0x40 (torque and velocity inverted), 0x80 (position inverted) or 0xC0")

@@ -28,7 +28,10 @@ import mechanism
 from mechanism import DiagonalInertia, Mechanism, MechanismError, Planar2R
 from mechanism import parallel_paths
 from mechanism.files import read_toml
+from mechanism.schema import MAX_DURATION_S, MAX_PLANT_SUBSTEPS
 from protocol import lockstep_bus
+
+from . import schema
 from protocol.busload import check_load, cyclic_load_fraction
 from plant import SensorConfig
 from supervisor.control import CuttingPath, Hold, Piecewise, Quintic, Sine
@@ -50,6 +53,8 @@ DETECTOR_OF = {"power_loss": "silent", "internal": "drive_fault", "torque_loss":
 
 # Ends a scenario may expect (criteria.expected_stop): the system failures of supervisor.stops.
 SYSTEM_STOP_CAUSES = tuple(cause for cause, code in EXIT_OF_CAUSE.items() if code == 4)
+MAX_FAULTS = 64
+MAX_SEGMENTS = 1000
 
 
 class ScenarioError(ValueError):
@@ -155,34 +160,22 @@ class _Table:
             raise ScenarioError(f"{self.path}: [{self.where or 'top level'}] unknown key(s) {unknown}; known: {sorted(self.used)}")
 
 
-def _number(v):
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+# The value kinds of the table readers: tools.schema's typed, bounded checks.
+_number = schema.number
+_positive = schema.positive
+_nonneg = schema.nonneg
+_probability = schema.probability
+_count = schema.integer(0, 10**9)
+_scale = schema.bounded(0.0, 100.0, lo_open=True)
+ANGLE_LIMIT_RAD = 1000.0
 
 
-def _positive(v):
-    x = _number(v)
-    return x if x is not None and x > 0 else None
+def _vector(n: int, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
+    return schema.vector(n, lo, hi, lo_open)
 
 
-def _nonneg(v):
-    x = _number(v)
-    return x if x is not None and x >= 0 else None
-
-
-def _probability(v):
-    x = _number(v)
-    return x if x is not None and 0 <= x <= 1 else None
-
-
-def _vector(n: int):
-    def check(v):
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            v = [v] * n
-        if not isinstance(v, list) or len(v) != n or any(_number(x) is None for x in v):
-            return None
-        return tuple(float(x) for x in v)
-
-    return check
+def _angles(n: int):
+    return schema.vector(n, -ANGLE_LIMIT_RAD, ANGLE_LIMIT_RAD)
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -199,16 +192,19 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
 
     bus_t = top.table("bus")
     bus = {
-        "interface": bus_t.get("interface", "virtual", lambda v: v if isinstance(v, str) else None, "a python-can interface name"),
-        "channel": bus_t.get("channel", None, lambda v: v if isinstance(v, (str, int)) else None, "a channel name"),
-        "bitrate": bus_t.get("bitrate", 1_000_000, lambda v: int(v) if isinstance(v, int) and 10_000 <= v <= 1_000_000 else None, "an integer bitrate 10000..1000000"),
+        "interface": bus_t.get("interface", "virtual", lambda v: v if v in schema.INTERFACES else None, f"a python-can interface, one of {list(schema.INTERFACES)}"),
+        "channel": bus_t.get("channel", None, lambda v: v if isinstance(v, str) and len(v) <= 256 or schema.integer(0, 2**31)(v) is not None else None, "a channel name"),
+        "bitrate": bus_t.get("bitrate", 1_000_000, schema.integer(10_000, 1_000_000), "an integer bitrate 10000..1000000"),
     }
     bus_t.finish()
 
     timing = top.table("timing")
-    period_s = timing.get("period_s", 1e-3, lambda v: _positive(v) if _positive(v) and v <= 0.1 else None, "a period in seconds, 0 < period <= 0.1")
+    period_s = timing.get("period_s", 1e-3, schema.period, schema.PERIOD_EXPECTED)
     timing_mode = timing.get("mode", "lockstep", lambda v: v if v in ("lockstep", "realtime") else None, '"lockstep" or "realtime"')
-    duration_s = timing.get("duration_s", 3.0, _positive, "a duration in seconds > 0")
+    duration_s = timing.get("duration_s", 3.0, schema.duration, schema.DURATION_EXPECTED)
+    if duration_s / mech.substep_s > MAX_PLANT_SUBSTEPS:
+        raise timing.fail("duration_s", duration_s, f"at most {MAX_PLANT_SUBSTEPS:g} plant sub-steps of {mech.substep_s:g} s (the mechanism's substep_s), "
+                          f"a duration <= {MAX_PLANT_SUBSTEPS * mech.substep_s:g} s")
     timing.finish()
     # Bit-accurate worst-case load of SYNC + k RPDO + k TPDO + heartbeats: a scenario the
     # bus cannot carry is an error, one near the limit a warning (issue 8's thresholds).
@@ -221,24 +217,27 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     traj = _trajectory(top.table("trajectory"), n)
 
     control = top.table("control")
-    kp = control.get("kp_per_s2", (400.0,) * n, _vector(n), f"{n} numbers (1/s^2)")
-    kd = control.get("kd_per_s", (40.0,) * n, _vector(n), f"{n} numbers (1/s)")
-    ki = control.get("ki_per_s3", None, _vector(n), f"{n} numbers (1/s^3)")
-    preload = control.get("preload_margin_nm", 0.02, _nonneg, "a torque margin in N m >= 0")
-    q0 = control.get("q0_rad", None, _vector(n), f"{n} joint angles (rad)")
+    kp = control.get("kp_per_s2", (400.0,) * n, _vector(n, 0.0, schema.MAX_GAIN, lo_open=True), f"{n} numbers (1/s^2), each 0 < kp <= {schema.MAX_GAIN:g}")
+    kd = control.get("kd_per_s", (40.0,) * n, _vector(n, 0.0, schema.MAX_GAIN), f"{n} numbers (1/s), each 0 <= kd <= {schema.MAX_GAIN:g}")
+    ki = control.get("ki_per_s3", None, _vector(n, 0.0, schema.MAX_GAIN), f"{n} numbers (1/s^3), each 0 <= ki <= {schema.MAX_GAIN:g}")
+    max_torque = min(line.max_torque_nm for line in mech.lines)
+    preload = control.get("preload_margin_nm", 0.02, lambda v: x if (x := _nonneg(v)) is not None and x < max_torque else None,
+                          f"a torque margin in N m, 0 <= margin < {max_torque:g} (the smallest max_torque_nm of {mech.name})")
+    q0 = control.get("q0_rad", None, _angles(n), f"{n} joint angles (rad)")
     feedforward_load = control.get("feedforward_load", False, lambda v: v if isinstance(v, bool) else None, "true or false")
     if q0 is None and isinstance(traj, CuttingPath):
         q0 = tuple(float(v) for v in traj.sample(0.0)[0])  # a platform path starts where it is homed
     control.finish()
 
     load = top.table("load")
-    load_constant = load.get("constant_nm", None, _vector(n), f"{n} joint torques (N m)")
-    load_sine = load.get("sine_amplitude_nm", None, _vector(n), f"{n} joint torque amplitudes (N m)")
-    load_hz = load.get("sine_frequency_hz", 1.0, _positive, "a frequency in Hz > 0")
-    load_phase = load.get("sine_phase_rad", None, _vector(n), f"{n} phases (rad)")
-    load_start = load.get("start_s", 0.0, _nonneg, "a time in s >= 0")
-    load_ramp = load.get("ramp_s", 0.0, _nonneg, "a fade-in time in s >= 0")
-    path_force = load.get("path_force_n", 0.0, _nonneg, "a force in N >= 0")
+    lim = schema.MAX_LOAD_NM
+    load_constant = load.get("constant_nm", None, _vector(n, -lim, lim), f"{n} joint torques (N m), each |tau| <= {lim:g}")
+    load_sine = load.get("sine_amplitude_nm", None, _vector(n, -lim, lim), f"{n} joint torque amplitudes (N m), each |tau| <= {lim:g}")
+    load_hz = load.get("sine_frequency_hz", 1.0, schema.bounded(0.0, 1000.0, lo_open=True), "a frequency in Hz, 0 < f <= 1000")
+    load_phase = load.get("sine_phase_rad", None, _angles(n), f"{n} phases (rad)")
+    load_start = load.get("start_s", 0.0, schema.time_s, f"a time in s, 0 <= t <= {MAX_DURATION_S:g}")
+    load_ramp = load.get("ramp_s", 0.0, schema.time_s, f"a fade-in time in s, 0 <= t <= {MAX_DURATION_S:g}")
+    path_force = load.get("path_force_n", 0.0, schema.bounded(0.0, 1.0e5), "a force in N, 0 <= F <= 1e5")
     if path_force and not isinstance(traj, CuttingPath):
         raise load.fail("path_force_n", path_force, 'a force along a [trajectory] of kind "path" (it is tangent to that path)')
     load.finish()
@@ -247,8 +246,8 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
 
     noise = top.table("noise")
     sensors = SensorConfig(
-        motor_noise_counts=noise.get("motor_counts", 0.0, _nonneg, "a standard deviation in counts >= 0"),
-        seed=noise.get("seed", 0, lambda v: v if isinstance(v, int) and not isinstance(v, bool) else None, "an integer seed"),
+        motor_noise_counts=noise.get("motor_counts", 0.0, schema.bounded(0.0, 1.0e6), "a standard deviation in counts, 0 <= sigma <= 1e6"),
+        seed=noise.get("seed", 0, schema.integer(0, 2**32 - 1), "an integer seed 0..2^32-1"),
     )
     tpdo_loss = noise.get("tpdo_loss", 0.0, _probability, "a probability 0..1")
     noise.finish()
@@ -256,9 +255,9 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     err = top.table("model_error")
     model = _with_model_errors(
         mech,
-        err.get("inertia_scale", 1.0, _positive, "a positive scale factor"),
-        err.get("stiffness_scale", 1.0, _positive, "a positive scale factor"),
-        err.get("clearance_scale", 1.0, _positive, "a positive scale factor"),
+        err.get("inertia_scale", 1.0, _scale, "a positive scale factor <= 100"),
+        err.get("stiffness_scale", 1.0, _scale, "a positive scale factor <= 100"),
+        err.get("clearance_scale", 1.0, _scale, "a positive scale factor <= 100"),
     )
     err.finish()
 
@@ -267,13 +266,14 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     faults = []
     top.used.add("faults")
     raw_faults = data.get("faults", [])
-    if not isinstance(raw_faults, list):
-        raise top.fail("faults", raw_faults, "an array of tables [[faults]]")
+    if not isinstance(raw_faults, list) or len(raw_faults) > MAX_FAULTS:
+        raise top.fail("faults", raw_faults, f"an array of at most {MAX_FAULTS} tables [[faults]]")
     for i, raw in enumerate(raw_faults):
         ft = _Table(raw, f"faults[{i}]", path)
-        at_s = ft.get("at_s", None, _nonneg, "a time in seconds >= 0")
+        within = f"a time in seconds within the run, 0 <= at_s < duration_s = {duration_s:g}"
+        at_s = ft.get("at_s", None, lambda v: x if (x := _nonneg(v)) is not None and x < duration_s else None, within)
         if at_s is None:
-            raise ft.fail("at_s", None, "a time in seconds >= 0")
+            raise ft.fail("at_s", None, within)
         target = ft.get("target", None, lambda v: v if v == "bus" or v in line_names else None, f'"bus" or one of {line_names}')
         if target is None:
             raise ft.fail("target", None, f'"bus" or one of {line_names}')
@@ -281,14 +281,9 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         kind = ft.get("kind", None, lambda v: v if v in kinds else None, f"one of {sorted(kinds)} for target {target!r}")
         if kind is None:
             raise ft.fail("kind", None, f"one of {sorted(kinds)}")
-        params = {}
-        for key in [k for k in raw if k not in ("at_s", "target", "kind")]:
-            params[key] = ft.get(key, None, lambda v: v if isinstance(v, (int, float, str)) and not isinstance(v, bool) else None, "a number")
-        if target == "bus":
-            allowed = {"duration_s", "delay_cycles", "probability", "seed"}
-            bad = sorted(set(params) - allowed)
-            if bad:
-                raise ft.fail(bad[0], params[bad[0]], f"a bus-fault parameter, one of {sorted(allowed)}")
+        raw_params = {key: v for key, v in raw.items() if key not in ("at_s", "target", "kind")}
+        params = schema.fault_params(kind, raw_params, path, ft.where, ScenarioError)
+        ft.used |= set(raw_params)
         ft.finish()
         faults.append(Fault(at_s, target, kind, params))
 
@@ -297,12 +292,12 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     criteria = Criteria(
         max_tracking_error_rad=crit.get("max_tracking_error_rad", 0.02, _positive, "an angle in rad > 0"),
         max_tracking_error_after_fault_rad=crit.get("max_tracking_error_after_fault_rad", 0.1, _positive, "an angle in rad > 0"),
-        max_contact_losses_redundant=crit.get("max_contact_losses_redundant", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
+        max_contact_losses_redundant=crit.get("max_contact_losses_redundant", 0, _count, "an integer >= 0"),
         expected_modes=modes,
         max_detection_latency_s=crit.get("max_detection_latency_s", None, _positive, "a time in seconds > 0"),
-        max_overruns=crit.get("max_overruns", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
-        min_contact_losses=crit.get("min_contact_losses", 0, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
-        max_contact_losses_degraded_healthy=crit.get("max_contact_losses_degraded_healthy", None, lambda v: v if isinstance(v, int) and v >= 0 else None, "an integer >= 0"),
+        max_overruns=crit.get("max_overruns", 0, _count, "an integer >= 0"),
+        min_contact_losses=crit.get("min_contact_losses", 0, _count, "an integer >= 0"),
+        max_contact_losses_degraded_healthy=crit.get("max_contact_losses_degraded_healthy", None, _count, "an integer >= 0"),
         expected_stop=crit.get("expected_stop", None, lambda v: v if v in SYSTEM_STOP_CAUSES else None, f"one of {list(SYSTEM_STOP_CAUSES)}"),
     )
     crit.finish()
@@ -347,7 +342,8 @@ def load_mechanism_key(top: _Table, path: Path | None) -> Mechanism:
 
 def _trajectory(t: _Table, n: int):
     kind = t.get("kind", "hold", lambda v: v if v in ("hold", "sine", "quintic", "path", "piecewise") else None, '"hold", "sine", "quintic", "path" or "piecewise"')
-    vec = _vector(n)
+    vec = _angles(n)
+    dur = schema.duration
     if kind == "path":
         if n != 3:
             raise t.fail("kind", kind, "a joint-space kind: \"path\" is a planar platform path (x, y, psi) for the 3-RRR / 3-RPR")
@@ -356,8 +352,8 @@ def _trajectory(t: _Table, n: int):
             raise t.fail("path", None, f"one of {list(parallel_paths.ALL_PATHS)}")
         traj = CuttingPath(
             path=name,
-            duration_s=t.get("duration_s", 1.0, _positive, "a duration in s > 0"),
-            start_s=t.get("start_s", 0.0, _nonneg, "a start time in s >= 0"),
+            duration_s=t.get("duration_s", 1.0, dur, schema.DURATION_EXPECTED),
+            start_s=t.get("start_s", 0.0, schema.time_s, f"a start time in s, 0 <= t <= {MAX_DURATION_S:g}"),
         )
     elif kind == "hold":
         traj = Hold(t.get("q_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"))
@@ -365,25 +361,26 @@ def _trajectory(t: _Table, n: int):
         traj = Sine(
             offset_rad=t.get("offset_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
             amplitude_rad=t.get("amplitude_rad", (0.1,) * n, vec, f"{n} amplitudes (rad)"),
-            frequency_hz=t.get("frequency_hz", (0.5,) * n, vec, f"{n} frequencies (Hz)"),
+            frequency_hz=t.get("frequency_hz", (0.5,) * n, _vector(n, 0.0, 1000.0), f"{n} frequencies (Hz), each 0 <= f <= 1000"),
             phase_rad=t.get("phase_rad", None, vec, f"{n} phases (rad)"),
-            ramp_s=t.get("ramp_s", 0.5, _nonneg, "a ramp time in s >= 0"),
+            ramp_s=t.get("ramp_s", 0.5, schema.time_s, f"a ramp time in s, 0 <= t <= {MAX_DURATION_S:g}"),
         )
     elif kind == "quintic":
         traj = Quintic(
             q0_rad=t.get("q0_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
             q1_rad=t.get("q1_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
-            duration_s=t.get("duration_s", 1.0, _positive, "a duration in s > 0"),
-            start_s=t.get("start_s", 0.0, _nonneg, "a start time in s >= 0"),
+            duration_s=t.get("duration_s", 1.0, dur, schema.DURATION_EXPECTED),
+            start_s=t.get("start_s", 0.0, schema.time_s, f"a start time in s, 0 <= t <= {MAX_DURATION_S:g}"),
         )
     else:
-        raw = t.get("segments", None, lambda v: v if isinstance(v, list) and v else None, "a non-empty array of tables [[trajectory.segments]]")
+        segs = f"a non-empty array of at most {MAX_SEGMENTS} tables [[trajectory.segments]]"
+        raw = t.get("segments", None, lambda v: v if isinstance(v, list) and 0 < len(v) <= MAX_SEGMENTS else None, segs)
         if raw is None:
-            raise t.fail("segments", None, "a non-empty array of tables [[trajectory.segments]]")
+            raise t.fail("segments", None, segs)
         segments = []
         for i, seg in enumerate(raw):
             st = _Table(seg, f"{t.where}.segments[{i}]", t.path)
-            start = st.get("start_s", 0.0, _nonneg, "a start time in s >= 0")
+            start = st.get("start_s", 0.0, schema.time_s, f"a start time in s, 0 <= t <= {MAX_DURATION_S:g}")
             inner = _Table({k: v for k, v in seg.items() if k != "start_s"}, st.where, t.path)
             if inner.data.get("kind") == "piecewise":
                 raise st.fail("kind", "piecewise", "a non-piecewise trajectory kind")
