@@ -42,12 +42,13 @@ from __future__ import annotations
 import math
 import random
 import struct
+from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Callable, Optional
 
 import can
 import numpy as np
-from canopen.sdo import SdoAbortedError, SdoServer
+from canopen.sdo import SdoAbortedError
 
 from protocol import cia402 as p402
 from protocol import units
@@ -59,10 +60,14 @@ from protocol.od import load_object_dictionary
 from protocol.pdo import PDO_NOT_VALID, MappingEntry, PdoCodec
 
 from drive.config import DriveConfig
+from drive.sdo_server import SdoServer
 
 S = State402
 FAULT_KINDS = ("power_loss", "internal", "torque_loss", "torque_stuck", "encoder_frozen",
                "tpdo_loss", "tpdo_delay", "babbling")
+EMCY_LOG_LENGTH = 256      # emcy_log keeps the newest EMCYs sent
+EMCY_PENDING_CODES = 8     # distinct error codes waiting for the EMCY inhibit time
+
 INTERNAL_FAULT_CODES = (ErrorCode.CONTINUOUS_OVERCURRENT, ErrorCode.EXCESS_TEMPERATURE_DRIVE,
                         ErrorCode.INCREMENTAL_SENSOR_1)
 
@@ -100,6 +105,7 @@ class DriveCounters:
     sdo_aborts_sent: int = 0
     sdo_bad_length: int = 0
     emcy_sent: int = 0
+    emcy_inhibited: int = 0            # EMCYs merged into one already waiting for the inhibit time
     tpdo_sent: int = 0
     tpdo_dropped: int = 0
     tpdo_delayed: int = 0
@@ -141,33 +147,6 @@ class _Pdo:
         self.next_event_s = 0.0
 
 
-class _SdoNetwork:
-    """What canopen's SdoServer needs from a network: send_message()."""
-
-    def __init__(self, drive: "EmulatedDrive"):
-        self._drive = drive
-
-    def send_message(self, can_id: int, data) -> None:
-        data = bytes(data)
-        if data[0] & 0xE0 == 0x80:
-            self._drive.counters.sdo_aborts_sent += 1
-        self._drive._tx(frame(can_id, data))
-
-
-class _SdoNode:
-    """What canopen's SdoServer needs from a node: the OD and get/set_data."""
-
-    def __init__(self, drive: "EmulatedDrive"):
-        self._drive = drive
-        self.object_dictionary = drive.object_dictionary
-
-    def get_data(self, index: int, subindex: int, check_readable: bool = False) -> bytes:
-        return self._drive._sdo_read(index, subindex)
-
-    def set_data(self, index: int, subindex: int, data: bytes, check_writable: bool = False):
-        self._drive._sdo_write(index, subindex, bytes(data))
-
-
 def _abort(code: int) -> SdoAbortedError:
     return SdoAbortedError(int(code))
 
@@ -183,9 +162,13 @@ class EmulatedDrive:
         self._send = send
         self.object_dictionary = load_object_dictionary(config.node_id)
         self.counters = DriveCounters()
-        self.emcy_log: list[tuple[float, int]] = []   # (time s, error code) of EMCYs sent
-        self._sdo = SdoServer(0x600 + self.node_id, 0x580 + self.node_id, _SdoNode(self))
-        self._sdo.network = _SdoNetwork(self)
+        self.emcy_log: deque[tuple[float, int]] = deque(maxlen=EMCY_LOG_LENGTH)  # (time s, error code), newest last
+        self._emcy_inhibit_s = 0.0
+        self._emcy_last_s = -math.inf
+        self._emcy_pending: dict[int, bytes] = {}   # code -> frame data, held back by the inhibit time 0x1015
+        self._sdo_tx_cob = 0x580 + self.node_id
+        self._sdo = SdoServer(lambda data: self._tx(frame(self._sdo_tx_cob, data)), self._sdo_read, self._sdo_write,
+                              self._sdo_download_size, on_abort=self._count_sdo_abort)
         self._sdo_rx_cob = 0x600 + self.node_id
         self.on_cob_ids_changed: Optional[Callable[[], None]] = None
         self._rated_torque_nm = config.rated_torque_nm
@@ -241,6 +224,8 @@ class EmulatedDrive:
         if self._powered_off:
             self.counters.rx_while_powered_off += 1
             return
+        if self._emcy_pending:
+            self._release_emcy()
         c = self.counters
         c.rx_frames += 1
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
@@ -301,12 +286,15 @@ class EmulatedDrive:
             self.on_cob_ids_changed()
 
     def tick(self, now_s: float) -> None:
-        """Timers: heartbeat producer (0x1017), consumer (0x1016), event TPDOs."""
+        """Timers: heartbeat producer (0x1017), consumer (0x1016), event TPDOs, EMCYs held
+        back by the inhibit time (0x1015)."""
         if not self._started:
             self.start(now_s)
         self._time(now_s)
         if self._powered_off:
             return
+        if self._emcy_pending:
+            self._release_emcy()
         if self._state is S.NOT_READY_TO_SWITCH_ON and not self._faults.get("internal") and \
                 now_s >= self._ready_at_s:
             self._set_state(S.SWITCH_ON_DISABLED)             # transition 1
@@ -623,6 +611,7 @@ class EmulatedDrive:
             (0x1017, 0): self._on_heartbeat_producer,
             (0x1005, 0): self._on_sync_cob,
             (0x1014, 0): self._on_emcy_cob,
+            (0x1015, 0): self._on_emcy_inhibit,
             (0x1003, 0): self._on_error_history,
         }
         for sub in (1, 2):
@@ -641,6 +630,8 @@ class EmulatedDrive:
         self._sync_cob = v[(0x1005, 0)] & 0x7FF
         emcy = v[(0x1014, 0)]
         self._emcy_cob = None if emcy & PDO_NOT_VALID else emcy & 0x7FF
+        self._emcy_inhibit_s = v[(0x1015, 0)] * 1e-4
+        self._emcy_pending.clear()
         self._hb_period_s = v[(0x1017, 0)] / 1000.0
         self._hb_consumers: dict[int, list] = {}
         for sub in (1, 2):
@@ -717,6 +708,13 @@ class EmulatedDrive:
         value = getter() if getter is not None else self._values[(index, subindex)]
         return var.encode_raw(value)
 
+    def _sdo_download_size(self, index: int, subindex: int) -> int:
+        """The most bytes a download to this object may carry (aborts a missing or read-only one)."""
+        var = self._find(index, subindex)
+        if not var.writable:
+            raise _abort(SdoAbort.READ_ONLY)
+        return max(1, len(var) // 8)
+
     def _sdo_write(self, index: int, subindex: int, data: bytes) -> None:
         var = self._find(index, subindex)
         if not var.writable:
@@ -785,6 +783,10 @@ class EmulatedDrive:
         self._values[(0x1005, 0)] = value
         self._sync_cob = value & 0x7FF
         self._communication_changed()
+
+    def _on_emcy_inhibit(self, value: int) -> None:
+        self._values[(0x1015, 0)] = value
+        self._emcy_inhibit_s = value * 1e-4
 
     def _on_emcy_cob(self, value: int) -> None:
         if value & (1 << 29):
@@ -898,30 +900,15 @@ class EmulatedDrive:
             c.rx_garbage += 1
             return
         c.sdo_requests += 1
-        _, index, subindex = struct.unpack_from("<BHB", data)
-        sdo = self._sdo
-        ccs = data[0] & 0xE0
-        if ccs in (0x00, 0x60):                       # segment: continue the transfer
-            index, subindex = sdo._index or 0, sdo._subindex or 0
-            if sdo._buffer is None:                   # none in progress
-                sdo._index, sdo._subindex = index, subindex
-                sdo.abort(SdoAbort.INVALID_COMMAND_SPECIFIER)
-                return
-        elif ccs in (0x20, 0x40, 0xA0):
-            sdo._buffer = None                        # a new transfer starts
-        elif ccs in (0xC0, 0xE0):                     # block download / invalid
-            sdo._index, sdo._subindex = index, subindex
-            sdo.abort(SdoAbort.INVALID_COMMAND_SPECIFIER)
-            return
-        if ccs != 0x00 and ccs != 0x60:
-            sdo._index, sdo._subindex = index, subindex   # canopen aborts with these
         try:
-            sdo.on_request(msg.arbitration_id, data, self._now_s)
-        except Exception:      # a bad sequence inside the library: answer, never crash
-            try:
-                sdo.abort(SdoAbort.GENERAL_ERROR)
-            except Exception:
-                pass
+            self._sdo.on_request(data)
+        except Exception:      # a hook's own bug: answer, never crash
+            self._sdo.on_request(bytes([0x80]) + bytes(7))  # the transfer ends
+            self._tx(frame(self._sdo_tx_cob, struct.pack("<BHBL", 0x80, *struct.unpack_from("<HB", data, 1), SdoAbort.GENERAL_ERROR)))
+            self._count_sdo_abort(SdoAbort.GENERAL_ERROR)
+
+    def _count_sdo_abort(self, code: int) -> None:
+        self.counters.sdo_aborts_sent += 1
 
     # ------------------------------------------------------------ PDO
     def _on_rpdo(self, pdo: _Pdo, msg: can.Message) -> None:
@@ -1218,12 +1205,35 @@ class EmulatedDrive:
             return
         register = self._error_register if latch else \
             self._error_register | p402.error_register_bits(code)
-        self._tx(frame(self._emcy_cob, struct.pack("<HB5s", int(code), register, b"")))
-        self.counters.emcy_sent += 1
-        self.emcy_log.append((self._now_s, int(code)))
         if code:
             self._error_history.insert(0, int(code))
             del self._error_history[8:]
+        data = struct.pack("<HB5s", int(code), register, b"")
+        if self._emcy_pending or self._now_s - self._emcy_last_s < self._emcy_inhibit_s:
+            # CiA 301 0x1015: held back; one frame per code waits (a newer one replaces it)
+            if int(code) in self._emcy_pending or len(self._emcy_pending) >= EMCY_PENDING_CODES:
+                self.counters.emcy_inhibited += 1
+                if int(code) not in self._emcy_pending:
+                    return
+            self._emcy_pending[int(code)] = data
+            return
+        self._send_emcy(int(code), data)
+
+    def _send_emcy(self, code: int, data: bytes) -> None:
+        self._tx(frame(self._emcy_cob, data))
+        self._emcy_last_s = self._now_s
+        self.counters.emcy_sent += 1
+        self.emcy_log.append((self._now_s, code))
+
+    def _release_emcy(self) -> None:
+        """The oldest EMCY held back, once the inhibit time since the last one has passed."""
+        if self._now_s - self._emcy_last_s < self._emcy_inhibit_s:
+            return
+        if self._nmt is NmtState.STOPPED or self._emcy_cob is None:
+            self._emcy_pending.clear()
+            return
+        code = next(iter(self._emcy_pending))
+        self._send_emcy(code, self._emcy_pending.pop(code))
 
     # ------------------------------------------------------------ faults
     @staticmethod

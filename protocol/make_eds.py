@@ -44,6 +44,10 @@ def _pdo_map(index: int, rx: bool, entries: list[str]):
 
 
 # 0x2100 sub 1.. (manufacturer specific): drive counters, readable over SDO.
+# 0x1015 in 100 us units: at most one EMCY per millisecond (a bad-frame flood cannot
+# turn into an EMCY flood); 0 sends every EMCY at once.
+EMCY_INHIBIT_DEFAULT = 10
+
 COUNTER_OBJECTS = ("clamp_max_torque", "clamp_positive_limit", "clamp_negative_limit",
                    "clamp_output", "rx_garbage", "rpdo_bad_length", "rx_not_for_me",
                    "sdo_aborts_sent", "emcy_sent", "tpdo_sent", "controlword_rejected",
@@ -65,6 +69,7 @@ OBJECTS = [
     (0x100A, "Manufacturer software version", 0x7,
      [_var("Manufacturer software version", VSTR, "const", "0.1.0")]),
     (0x1014, "COB-ID EMCY", 0x7, [_var("COB-ID EMCY", U32, "rw", "$NODEID+0x80")]),
+    (0x1015, "Inhibit time EMCY", 0x7, [_var("Inhibit time EMCY", U16, "rw", str(EMCY_INHIBIT_DEFAULT))]),
     (0x1016, "Consumer heartbeat time", 0x8,
      [(0, "Highest sub-index supported", U8, "const", 0, "2", None, None),
       (1, "Consumer heartbeat time 1", U32, "rw", 0, "0", None, None),

@@ -23,6 +23,9 @@ BEL = error), matching python-can's can/interfaces/slcan.py:
     rIIIL      RIIIIIIIIL      standard / extended remote frame (reply z / Z)
     dIIIL.. DIIIIIIIIL.. bIIIL.. BIIIIIIIIL..  CAN FD frames, L = DLC code in hex
 
+A remote or FD frame the bridged bus cannot carry (``carries_remote``, ``carries_fd``:
+from the bus, or given) is answered with BEL and counted in ``bad_commands``.
+
 Received frames go out in the same t/T/r/R/d/D/b/B format.  The bitrate is
 recorded (``.bitrate``) but does not change the bridged bus.  The slave side
 is put in raw mode (no echo, no CR/LF translation); the endpoint keeps it
@@ -121,7 +124,7 @@ class SlcanEndpoint:
     """
 
     def __init__(self, bus: can.BusABC, *, version: str = "1013", serial_number: str = "HIL0",
-                 link: str | None = None, own_bus: bool = False):
+                 link: str | None = None, own_bus: bool = False, fd: bool | None = None, remote: bool | None = None):
         if len(version) != 4 or not version.isdigit():
             raise ValueError("version must be 4 decimal digits (hardware hh, software ss)")
         self.bus = bus
@@ -129,6 +132,9 @@ class SlcanEndpoint:
         self.serial_number = serial_number
         self.link = link
         self.own_bus = own_bus
+        # What the bridged bus carries: a frame it cannot is answered with BEL, not dropped.
+        self.carries_fd = _carries_fd(bus) if fd is None else fd
+        self.carries_remote = _carries_remote(bus) if remote is None else remote
 
         self.is_open = False
         self.listen_only = False
@@ -240,9 +246,13 @@ class SlcanEndpoint:
             if not self.is_open or self.listen_only:
                 raise SlcanError(f"transmit {cmd!r} while the channel is {'listen-only' if self.is_open else 'closed'}")
             msg = parse_frame(cmd)
+            if msg.is_fd and not self.carries_fd:
+                raise SlcanError(f"{cmd!r}: the bridged bus carries no CAN FD frames")
+            if msg.is_remote_frame and not self.carries_remote:
+                raise SlcanError(f"{cmd!r}: the bridged bus carries no remote frames")
             try:
                 self.bus.send(msg)
-            except can.CanError as exc:
+            except (can.CanError, ValueError, TypeError) as exc:
                 raise SlcanError(f"bus send failed: {exc}") from None
             self.frames_to_bus += 1
             return (b"Z" if msg.is_extended_id else b"z") + OK
@@ -338,6 +348,19 @@ class SlcanEndpoint:
         except OSError as exc:
             log.debug("pty write: %s", exc)
             return 0
+
+
+_NO_REMOTE_BUSES = ("SocketCanDaemonBus", "HostedBus")  # the socketcand text protocol has no RTR
+
+
+def _carries_fd(bus: can.BusABC) -> bool:
+    protocol = getattr(bus, "protocol", None)
+    return protocol in (can.CanProtocol.CAN_FD, getattr(can.CanProtocol, "CAN_FD_NON_ISO", None)) or \
+        bool(getattr(bus, "fd", False)) or type(bus).__name__ == "VirtualBus"
+
+
+def _carries_remote(bus: can.BusABC) -> bool:
+    return type(bus).__name__ not in _NO_REMOTE_BUSES
 
 
 def _is_hex(text: str) -> bool:

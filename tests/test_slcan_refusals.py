@@ -1,0 +1,53 @@
+"""slcan answers a remote or FD frame the bridged bus cannot carry with BEL, never silence."""
+from __future__ import annotations
+
+import os
+import select
+import time
+
+import can
+
+from protocol.slcan_endpoint import SlcanEndpoint
+
+
+def _cmd(fd: int, text: str) -> bytes:
+    os.write(fd, text.encode() + b"\r")
+    out = b""
+    deadline = time.monotonic() + 2
+    while not out.endswith((b"\r", b"\a")) and time.monotonic() < deadline:
+        if select.select([fd], [], [], 0.05)[0]:
+            out += os.read(fd, 100)
+    return out
+
+
+def test_frames_the_bus_cannot_carry_are_refused_with_bel():
+    channel = f"slcan-refuse-{os.getpid()}-{time.monotonic_ns()}"
+    bridged = can.Bus(interface="virtual", channel=channel)
+    peer = can.Bus(interface="virtual", channel=channel)
+    endpoint = SlcanEndpoint(bridged, fd=False, remote=False).start()
+    fd = os.open(endpoint.device_path, os.O_RDWR | os.O_NOCTTY)
+    try:
+        assert _cmd(fd, "O") == b"\r"
+        assert _cmd(fd, "r1231") == b"\a"
+        assert _cmd(fd, "R123456788") == b"\a"
+        assert _cmd(fd, "d1232AABB") == b"\a"
+        assert _cmd(fd, "b12300") == b"\a"
+        assert _cmd(fd, "t1231AA") == b"z\r"
+        got = peer.recv(1.0)
+        assert got is not None and bytes(got.data) == b"\xaa" and not got.is_remote_frame
+        assert peer.recv(0.1) is None  # nothing else reached the bus
+        assert endpoint.bad_commands == 4 and endpoint.frames_to_bus == 1
+    finally:
+        os.close(fd)
+        endpoint.stop()
+        bridged.shutdown()
+        peer.shutdown()
+
+
+def test_a_socketcand_style_bus_is_known_to_carry_no_remote_frames():
+    from protocol.slcan_endpoint import _carries_fd, _carries_remote
+
+    hosted = type("HostedBus", (), {"protocol": can.CanProtocol.CAN_20})()
+    assert not _carries_remote(hosted) and not _carries_fd(hosted)
+    virtual = type("VirtualBus", (), {})()
+    assert _carries_remote(virtual) and _carries_fd(virtual)
