@@ -40,7 +40,8 @@ mode they are answered with ``< error ... >``, which python-can's handshake
 turns into an exception on its side); a client that sends an over-long
 command without ``>`` is dropped.  Each client has its own bounded send
 queue: a slow or stalled client loses frames (counted as drops), it never
-blocks the hub or the other clients.
+blocks the hub or the other clients. Limits on clients, queues, total buffered
+bytes, input rate and accept failures: protocol/hub_limits.py (the policy).
 
 One thread, one ``selectors`` loop, non-blocking sockets, TCP_NODELAY (and
 TCP_QUICKACK after every read, on Linux) for latency.  Use it in-process
@@ -57,6 +58,8 @@ from collections import deque
 from dataclasses import dataclass, asdict
 
 import can
+
+from .hub_limits import BACKLOGGED, COMMANDS_PER_TURN, HubLimits, RateLimitedLog, TokenBucket
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +83,8 @@ def parse_send(tokens: list[str]) -> tuple[int, bool, bytes]:
     """Parse the arguments of ``< send ID LEN B0 B1 ... >`` (all hex).
 
     Returns (arbitration_id, is_extended_id, data).  An id written with 8 hex
-    digits, or larger than 0x7FF, is extended (socketcand's rule).
+    digits is extended, any shorter one standard (python-can writes 3 and 8): a
+    standard id above 0x7FF is refused, never widened to an extended frame.
     """
     if len(tokens) < 2:
         raise CommandError("send needs an id and a length")
@@ -95,9 +99,9 @@ def parse_send(tokens: list[str]) -> tuple[int, bool, bytes]:
         raise CommandError(f"length {length} not in 0..8")
     if len(data) != length:
         raise CommandError(f"length {length} but {len(data)} data bytes")
-    extended = len(id_text) >= 8 or can_id > 0x7FF
+    extended = len(id_text) >= 8
     if can_id < 0 or can_id > (0x1FFFFFFF if extended else 0x7FF):
-        raise CommandError(f"id {id_text} out of range")
+        raise CommandError(f"id {id_text} out of range for a{'n extended' if extended else ' standard'} frame")
     return can_id, extended, data
 
 
@@ -123,7 +127,7 @@ class ClientStats:
 
 
 class _Client:
-    def __init__(self, sock: socket.socket, name: str):
+    def __init__(self, sock: socket.socket, name: str, max_rate: float):
         self.sock = sock
         self.stats = ClientStats(name=name)
         self.inbuf = bytearray()
@@ -131,6 +135,12 @@ class _Client:
         self.events = _READ
         self.receive_from = float("inf")  # monotonic time it starts receiving frames
         self.closed = False
+        self.reading = True              # False while throttled or with commands left to serve
+        self.bucket = TokenBucket(max_rate)
+        self.stalled_since: float | None = None  # its queue is full: it gets no frames (counted as drops)
+        self.stalled_at = 0              # the channel's frame count when it stalled
+        self.own_since_stall = 0         # frames it sent itself since (not drops)
+        self.blocked = False             # its socket took less than offered at the last write
 
 
 class _LocalEndpoint:
@@ -166,6 +176,11 @@ class SocketcandHub:
         join_settle: float = 0.05,
         max_command_bytes: int = 4096,
         client_sndbuf: int | None = 256 * 1024,
+        max_clients: int = HubLimits.max_clients,
+        max_total_bytes: int = HubLimits.max_total_bytes,
+        max_rate: float = HubLimits.max_rate,
+        stall_timeout_s: float = HubLimits.stall_timeout_s,
+        accept_backoff_s: float = HubLimits.accept_backoff_s,
     ):
         self.host = host
         self.requested_port = port
@@ -174,6 +189,19 @@ class SocketcandHub:
         self.join_settle = join_settle
         self.max_command_bytes = max_command_bytes
         self.client_sndbuf = client_sndbuf
+        self.max_clients = max_clients
+        self.max_total_bytes = max_total_bytes
+        self.max_rate = max_rate
+        self.stall_timeout_s = stall_timeout_s
+        self.accept_backoff_s = accept_backoff_s
+        self._buffered = 0                       # bytes queued for all clients
+        self._backlog: set[_Client] = set()      # clients with commands left to serve
+        self._throttled: dict[_Client, float] = {}  # client -> when it may send again
+        self._listener_paused_until = 0.0
+        self._receivers: dict[str | None, list[_Client]] | None = None  # per channel, not stalled
+        self._channel_frames: dict[str | None, int] = {}
+        self._next_housekeeping = 0.0
+        self._rlog = RateLimitedLog(log, 1.0)
 
         self._listener: socket.socket | None = None
         self._address: tuple[str, int] | None = None  # kept after stop()
@@ -193,7 +221,10 @@ class SocketcandHub:
         self.frames_dropped = 0
         self.bad_commands = 0
         self.clients_total = 0
-        self.clients_dropped = 0   # disconnected by the hub for protocol abuse
+        self.clients_dropped = 0   # disconnected by the hub for protocol abuse or not reading
+        self.clients_refused = 0   # over max_clients
+        self.accept_failures = 0
+        self.clients_throttled = 0  # times a client was held to max_rate
         self.past_clients: list[ClientStats] = []
 
     # ------------------------------------------------------------- lifecycle
@@ -279,6 +310,15 @@ class SocketcandHub:
         """One turn of the event loop: wait up to ``timeout`` s for sockets, serve them,
         flush what is pending. ``serve_forever`` runs it in a loop; :class:`HostedBus`
         runs it from its ``recv`` (no thread)."""
+        now = time.monotonic()
+        if self._backlog:
+            timeout = 0.0
+        else:
+            wake_at = min(self._throttled.values(), default=float("inf"))
+            if self._listener_paused_until:
+                wake_at = min(wake_at, self._listener_paused_until)
+            if wake_at < float("inf"):
+                timeout = max(0.0, wake_at - now) if timeout is None else max(0.0, min(timeout, wake_at - now))
         for key, mask in self._sel.select(timeout=timeout):
             if key.data == "listener":
                 self._accept()
@@ -286,8 +326,45 @@ class SocketcandHub:
                 self._drain_wake()
             else:
                 self._guarded(key.data, mask)
+        now = time.monotonic()
+        if self._throttled:
+            for client in [c for c, t in self._throttled.items() if t <= now]:
+                del self._throttled[client]
+                self._backlog.add(client)
+        if self._backlog:
+            for client in list(self._backlog):  # one turn each: no client holds the others back
+                self._backlog.discard(client)
+                if not client.closed:
+                    self._guarded_input(client)
+        if now >= self._next_housekeeping:
+            self._housekeeping(now)
+        self._flush_dirty()
+
+    def _flush_dirty(self) -> None:
+        """Write out what was queued this turn; a client whose socket was full at its last
+        write waits for the selector to say it is writable (no send() into a full socket)."""
         while self._dirty:
-            self._guarded(self._dirty.pop(), _WRITE)
+            client = self._dirty.pop()
+            if not client.blocked:
+                self._guarded(client, _WRITE)
+
+    def _housekeeping(self, now: float) -> None:
+        self._next_housekeeping = now + 0.25
+        if self._listener_paused_until and now >= self._listener_paused_until:
+            self._listener_paused_until = 0.0
+            if self._listener is not None:
+                self._sel.register(self._listener, _READ, "listener")
+        for client in list(self._clients.values()):
+            if client.stalled_since is not None and now - client.stalled_since > self.stall_timeout_s:
+                self.clients_dropped += 1
+                self._close(client, f"not reading for {self.stall_timeout_s:g} s")
+
+    def _guarded_input(self, client: _Client) -> None:
+        try:
+            self._serve_input(client)
+        except Exception:
+            log.exception("client %s: internal error, disconnecting it", client.stats.name)
+            self._close(client, "internal error")
 
     # ------------------------------------------------------------- local endpoint
 
@@ -302,8 +379,7 @@ class SocketcandHub:
     def send_local(self, can_id: int, extended: bool, data: bytes) -> None:
         """A frame from the local endpoint to every raw-mode TCP client, written out now."""
         self._forward(self._local, can_id, extended, data)
-        while self._dirty:
-            self._guarded(self._dirty.pop(), _WRITE)
+        self._flush_dirty()
 
     def _guarded(self, client: _Client, mask: int) -> None:
         """Serve one client event; a bug triggered by one client drops that client, not the hub."""
@@ -311,6 +387,7 @@ class SocketcandHub:
             if mask & _READ and not client.closed:
                 self._on_readable(client)
             if mask & _WRITE and not client.closed:
+                client.blocked = False
                 self._flush(client)
         except Exception:
             log.exception("client %s: internal error, disconnecting it", client.stats.name)
@@ -338,11 +415,17 @@ class SocketcandHub:
             "bad_commands": self.bad_commands,
             "clients_total": self.clients_total,
             "clients_dropped": self.clients_dropped,
+            "clients_refused": self.clients_refused,
+            "clients_throttled": self.clients_throttled,
+            "accept_failures": self.accept_failures,
+            "buffered_bytes": self._buffered,
         }
 
     def stats(self) -> dict:
         """Snapshot: hub totals, ``clients`` (connected) and ``past_clients``."""
         with self._lock:
+            for c in self._clients.values():
+                self._settle_drops(c)
             out = self._totals()
             out["clients"] = [asdict(c.stats) for c in self._clients.values()]
             out["past_clients"] = [asdict(s) for s in self.past_clients]
@@ -375,14 +458,30 @@ class SocketcandHub:
                 sock, addr = self._listener.accept()
             except (BlockingIOError, InterruptedError):
                 return
-            except OSError as exc:  # e.g. EMFILE: log, keep serving
-                log.warning("accept failed: %s", exc)
+            except OSError as exc:  # e.g. EMFILE: pause the listener, log once per interval
+                self.accept_failures += 1
+                self._rlog.warning("accept", "accept failed: %s; not accepting for %g s", exc, self.accept_backoff_s)
+                self._listener_paused_until = time.monotonic() + self.accept_backoff_s
+                try:
+                    self._sel.unregister(self._listener)
+                except (KeyError, ValueError):
+                    pass
                 return
+            if len(self._clients) >= self.max_clients:
+                self.clients_refused += 1
+                self._rlog.warning("refused", "client %s:%d refused: %d clients connected (--max-clients)", addr[0], addr[1], len(self._clients))
+                try:
+                    sock.setblocking(False)
+                    sock.send(b"< error too many clients >")
+                except OSError:
+                    pass
+                sock.close()
+                continue
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             if self.client_sndbuf:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.client_sndbuf)
-            client = _Client(sock, f"{addr[0]}:{addr[1]}")
+            client = _Client(sock, f"{addr[0]}:{addr[1]}", self.max_rate)
             with self._lock:
                 self._clients[sock.fileno()] = client
                 self.clients_total += 1
@@ -393,8 +492,14 @@ class SocketcandHub:
     def _close(self, client: _Client, reason: str) -> None:
         if client.closed:
             return
+        self._settle_drops(client)
         client.closed = True
         self._dirty.discard(client)
+        self._backlog.discard(client)
+        self._throttled.pop(client, None)
+        self._buffered -= len(client.outbuf)
+        client.outbuf.clear()
+        self._receivers = None
         try:
             self._sel.unregister(client.sock)
         except (KeyError, ValueError):
@@ -433,15 +538,22 @@ class SocketcandHub:
                 client.sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
             except OSError:
                 pass
+        client.inbuf += data
+        self._serve_input(client)
+
+    def _serve_input(self, client: _Client) -> None:
+        """Serve the complete commands in ``client.inbuf``: at most COMMANDS_PER_TURN, and
+        its frames at most at ``max_rate``; the rest waits (the socket is not read meanwhile)."""
         buf = client.inbuf
-        buf += data
+        served = 0
+        now = time.monotonic()
         while not client.closed:
             start = buf.find(b"<")
             if start < 0:
                 if buf.strip():
                     self._bad(client, f"text outside < >: {bytes(buf[:60])!r}")
                 buf.clear()
-                return
+                break
             if buf[:start].strip():
                 self._bad(client, f"text outside < >: {bytes(buf[:min(start, 60)])!r}")
             end = buf.find(b">", start)
@@ -450,10 +562,22 @@ class SocketcandHub:
                 if len(buf) > self.max_command_bytes:
                     self.clients_dropped += 1
                     self._close(client, f"command longer than {self.max_command_bytes} bytes")
+                break
+            if served >= COMMANDS_PER_TURN:
+                self._backlog.add(client)
+                self._set_reading(client, False)
+                return
+            if buf[start + 1:end].lstrip().startswith(b"send") and not client.bucket.take(now):
+                self.clients_throttled += 1
+                self._throttled[client] = client.bucket.ready_at()
+                self._set_reading(client, False)
                 return
             command = bytes(buf[start + 1:end])
             del buf[:end + 1]
+            served += 1
             self._on_command(client, command)
+        if not client.closed:
+            self._set_reading(client, True)
 
     def _bad(self, client: _Client, what: str) -> None:
         client.stats.bad_commands += 1
@@ -492,15 +616,18 @@ class SocketcandHub:
             else:
                 client.stats.channel = args[0]
                 client.stats.mode = "bcm"
+                self._receivers = None
                 self._reply(client, b"< ok >")
         elif verb == "rawmode" and mode in ("bcm", "raw"):
             if mode != "raw":
                 client.stats.mode = "raw"
                 client.receive_from = time.monotonic() + self.join_settle
+                self._receivers = None
             self._reply(client, b"< ok >")
         elif verb == "bcmmode" and mode in ("bcm", "raw"):
             client.stats.mode = "bcm"
             client.receive_from = float("inf")
+            self._receivers = None
             self._reply(client, b"< ok >")
         else:
             # In raw mode an "< error ... >" line would be misparsed by python-can
@@ -526,26 +653,81 @@ class SocketcandHub:
             else:
                 local.stats.drops += 1
                 self.frames_dropped += 1
-        for client in self._clients.values():
-            if (client is sender or client.stats.mode != "raw"
-                    or client.stats.channel != sender.stats.channel
-                    or client.receive_from > now):
+        channel = sender.stats.channel
+        self._channel_frames[channel] = self._channel_frames.get(channel, 0) + 1
+        if isinstance(sender, _Client) and sender.stalled_since is not None:
+            sender.own_since_stall += 1
+        receivers = self._receivers_of(channel)
+        size = len(line)
+        for client in receivers:
+            if client is sender or client.receive_from > now:
                 continue
-            if len(client.outbuf) + len(line) > self.max_queue_bytes:
-                client.stats.drops += 1
-                self.frames_dropped += 1
-                if client.stats.drops == 1 or client.stats.drops % 1000 == 0:
-                    log.warning("client %s is not reading: %d frames dropped",
-                                client.stats.name, client.stats.drops)
+            queued = len(client.outbuf)
+            if queued + size > self.max_queue_bytes or (self._buffered > self.max_total_bytes and queued >= BACKLOGGED):
+                self._stall(client, now)
                 continue
             client.outbuf += line
+            self._buffered += size
             client.stats.frames_out += 1
             self.frames_forwarded += 1
             self._dirty.add(client)
 
+    def _receivers_of(self, channel: str | None) -> list[_Client]:
+        if self._receivers is None:
+            self._receivers = {}
+            for c in self._clients.values():
+                if c.stats.mode == "raw" and c.stalled_since is None:
+                    self._receivers.setdefault(c.stats.channel, []).append(c)
+        return self._receivers.get(channel, ())
+
+    def _stall(self, client: _Client, now: float) -> None:
+        """``client``'s queue is full: it gets no frames until it has read some (each one it
+        misses is a drop, counted when it is back or gone)."""
+        client.stats.drops += 1
+        self.frames_dropped += 1
+        client.stalled_since = now
+        client.stalled_at = self._channel_frames.get(client.stats.channel, 0)
+        client.own_since_stall = 0
+        self._receivers = None
+        self._rlog.warning("stall", "client %s is not reading: frames for it are dropped", client.stats.name)
+
+    def _settle_drops(self, client: _Client, resume: bool = False) -> None:
+        if client.stalled_since is None:
+            return
+        count = self._channel_frames.get(client.stats.channel, 0)
+        missed = count - client.stalled_at - client.own_since_stall
+        client.stats.drops += missed
+        self.frames_dropped += missed
+        client.stalled_at, client.own_since_stall = count, 0
+        if resume:
+            client.stalled_since = None
+            self._receivers = None
+
     def _reply(self, client: _Client, line: bytes) -> None:
+        if len(client.outbuf) + len(line) > self.max_queue_bytes:
+            self.clients_dropped += 1
+            self._close(client, "not reading its replies")
+            return
         client.outbuf += line
+        self._buffered += len(line)
         self._flush(client)
+
+    def _set_reading(self, client: _Client, on: bool) -> None:
+        if client.reading != on:
+            client.reading = on
+            self._update_events(client)
+
+    def _update_events(self, client: _Client) -> None:
+        wanted = (_READ if client.reading else 0) | (_WRITE if client.outbuf else 0)
+        if wanted == client.events:
+            return
+        if client.events == 0:
+            self._sel.register(client.sock, wanted, client)
+        elif wanted == 0:
+            self._sel.unregister(client.sock)
+        else:
+            self._sel.modify(client.sock, wanted, client)
+        client.events = wanted
 
     def _flush(self, client: _Client) -> None:
         if client.outbuf:
@@ -556,11 +738,12 @@ class SocketcandHub:
             except OSError as exc:
                 self._close(client, f"send failed: {exc}")
                 return
+            client.blocked = sent < len(client.outbuf)
             del client.outbuf[:sent]
-        wanted = _READ | _WRITE if client.outbuf else _READ
-        if wanted != client.events:
-            self._sel.modify(client.sock, wanted, client)
-            client.events = wanted
+            self._buffered -= sent
+            if sent and client.stalled_since is not None and len(client.outbuf) <= self.max_queue_bytes // 2:
+                self._settle_drops(client, resume=True)
+        self._update_events(client)
 
 
 # --------------------------------------------------------------------------- hosted bus

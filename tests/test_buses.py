@@ -142,7 +142,8 @@ def test_parse_send_accepts_python_can_syntax_and_rejects_garbage():
                 ["123", "1", "100"], ["800", "0"][:1], ["FFFFFFFFF", "0"], ["123", "1", "zz"]):
         with pytest.raises(CommandError):
             parse_send(bad)
-    assert parse_send(["800", "0"]) == (0x800, True, b"")  # > 0x7FF can only be extended
+    with pytest.raises(CommandError):
+        parse_send(["800", "0"])  # a standard id above 0x7FF: refused, not widened
 
 
 # ----------------------------------------------------------------- hub

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
+from . import campaign_folder
 from .scenario import ScenarioError, parse_scenario, run_scenario
 
 from mechanism.files import read_toml
@@ -387,6 +388,8 @@ def run_campaign(
     variants = expand(source) if isinstance(source, (str, Path)) else list(source)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    folder_lock = campaign_folder.acquire(out, CampaignError)  # one campaign per folder
+    campaign_folder.repair(out / RESULTS_JSONL)
     ids = {v.run_id for v in variants}
     entries = {rid: e for rid, e in load_results(out / RESULTS_JSONL).items() if rid in ids}
     pending = [v for v in variants if v.run_id not in entries]
@@ -415,6 +418,7 @@ def run_campaign(
         results_file.close()
         result = CampaignResult(out, variants, entries, ran, skipped, interrupted)
         write_outputs(result)
+        folder_lock.release()
     return result
 
 
@@ -453,6 +457,7 @@ def _warm_up(variant: Variant) -> None:
     """A 50 ms run of ``variant``: imports, JIT caches and first-call costs paid before the clock."""
     data = copy.deepcopy(variant.data)
     data.setdefault("timing", {})["duration_s"] = 0.05
+    data.pop("faults", None)  # its faults fall after these 50 ms: outside the run
     run_scenario(parse_scenario(data, Path(variant.path)))
     time.sleep(0.2)  # hold this worker so the next warm-up goes to another one
 

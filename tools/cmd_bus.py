@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 
+from protocol.hub_limits import HubLimits
 from protocol.socketcand_hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandHub
 
 
@@ -39,6 +40,14 @@ def register(subparsers) -> None:
     p.add_argument("--any-channel", action="store_true", help="accept any channel name clients open")
     p.add_argument("--max-queue", type=int, default=1 << 20, metavar="BYTES",
                    help="per-client send queue limit; beyond it frames to that client are dropped (default 1 MiB)")
+    p.add_argument("--max-clients", type=int, default=HubLimits.max_clients, metavar="N",
+                   help=f"connections served at once; more are refused (default {HubLimits.max_clients})")
+    p.add_argument("--max-total", type=int, default=HubLimits.max_total_bytes, metavar="BYTES",
+                   help="output queued for all clients; beyond it backlogged clients get no more frames (default 32 MiB)")
+    p.add_argument("--max-rate", type=float, default=HubLimits.max_rate, metavar="FRAMES_PER_S",
+                   help=f"frames/s one client may send; a faster one is throttled, not dropped (default {HubLimits.max_rate:g}; 0: no limit)")
+    p.add_argument("--stall-timeout", type=float, default=HubLimits.stall_timeout_s, metavar="S",
+                   help=f"a client whose queue stays full this long is disconnected (default {HubLimits.stall_timeout_s:g} s)")
     p.add_argument("--slcan", action="store_true",
                    help="also expose the (first) channel as an slcan device on a pseudo-terminal")
     p.add_argument("--stats-interval", type=float, default=0, metavar="S",
@@ -59,7 +68,9 @@ def run(args: argparse.Namespace) -> int:
     level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     channels = _channels(args)
-    hub = SocketcandHub(host=args.host, port=args.port, channels=channels, max_queue_bytes=args.max_queue)
+    hub = SocketcandHub(host=args.host, port=args.port, channels=channels, max_queue_bytes=args.max_queue,
+                        max_clients=args.max_clients, max_total_bytes=args.max_total, max_rate=args.max_rate,
+                        stall_timeout_s=args.stall_timeout)
     try:
         hub.bind()
     except OSError as exc:

@@ -111,118 +111,156 @@ def _short_scenario() -> dict:
 
 
 # --------------------------------------------------------------------- hub
-def soak_hub(idle: int, rate: float, seconds: float, good: int, max_clients: int | None) -> dict:
+def _flood(port: int, rate: float, seconds: float, sent) -> None:
+    """A client sending 8-byte frames at ``rate`` frames/s (its own process)."""
     import socket
+
+    s = _join(port)
+    frame = b"< send 123 8 11 22 33 44 55 66 77 88 >"
+    t0 = nxt = time.monotonic()
+    n = 0
+    while time.monotonic() - t0 < seconds:
+        burst = max(1, int((time.monotonic() - nxt) * rate) + 1)
+        try:
+            s.sendall(frame * burst)
+        except OSError:
+            break
+        n += burst
+        nxt += burst / rate
+        delay = nxt - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    sent.value = n
+    time.sleep(5.0)  # the hub may still be serving what it throttled: closing now would reset it
+    s.close()
+
+
+def _join(port: int, rcvbuf: int | None = None, read_handshake: bool = True):
+    import socket
+
+    s = socket.socket()
+    if rcvbuf:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    s.connect(("127.0.0.1", port))
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    if read_handshake:
+        for command in (b"", b"< open vcan0 >", b"< rawmode >"):
+            if command:
+                s.sendall(command)
+            got = b""
+            while not got.endswith(b">"):
+                got += s.recv(1)
+    else:
+        s.sendall(b"< open vcan0 >< rawmode >")
+    return s
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def soak_hub(idle: int, rate: float, seconds: float, good: int, max_clients: int | None) -> dict:
+    import multiprocessing
     import subprocess
     import threading
 
-    hub_cmd = [sys.executable, "-m", "tools.cli", "bus", "hub", "--port", "0", "--print-port"]
+    cmd = [sys.executable, "-m", "tools.cli", "bus", "--port", "0", "--json-stats"]
     if max_clients is not None:
-        hub_cmd += ["--max-clients", str(max_clients)]
-    hub = subprocess.Popen(hub_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cmd += ["--max-clients", str(max_clients)]
+    hub = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     try:
-        port = int(hub.stdout.readline().strip())
-        time.sleep(0.5)
-
-        def connect() -> socket.socket:
-            s = socket.create_connection(("127.0.0.1", port))
-            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            s.recv(64)  # < hi >
-            s.sendall(b"< open can0 >")
-            s.recv(64)  # < ok >
-            s.sendall(b"< rawmode >")
-            s.recv(64)
-            return s
-
-        good_socks = [connect() for _ in range(good)]
-        time.sleep(0.2)
+        port = int(hub.stdout.readline().split()[-3].rsplit(":", 1)[1])
+        receivers = [_join(port) for _ in range(good)]
+        prober = _join(port)
+        time.sleep(0.3)
         rss_idle = rss_mb(hub.pid)
-        idle_socks = []
-        for _ in range(idle):
-            s = socket.create_connection(("127.0.0.1", port))
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-            s.sendall(b"< open can0 >< rawmode >")
-            idle_socks.append(s)
-        flooder = connect()
-        stop = threading.Event()
-        flood_sent = [0]
-
-        def flood() -> None:
-            period = 1.0 / rate
-            frame = b"< send 123 8 11 22 33 44 55 66 77 88 >"
-            nxt = time.monotonic()
-            while not stop.is_set():
-                burst = max(1, int((time.monotonic() - nxt) / period) + 1)
-                try:
-                    flooder.sendall(frame * burst)
-                except OSError:
-                    return
-                flood_sent[0] += burst
-                nxt += burst * period
-                delay = nxt - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-
-        flood_thread = threading.Thread(target=flood, daemon=True)
-        flood_thread.start()
-        # probes: the first good client sends a probe id; every good client times its arrival
+        sent_at: dict[int, float] = {}
         latencies: list[float] = []
-        lost = 0
-        probes = int(seconds * 100)
-        sender, receivers = good_socks[0], good_socks[1:] or good_socks[:1]
-        bufs = {id(r): b"" for r in receivers}
-        for r in receivers:
-            r.settimeout(0.2)
-        rss_peak = rss_idle
-        for k in range(probes):
-            tag = f"{k & 0xFFFF:04X}"
-            t_send = time.monotonic()
-            sender.sendall(f"< send 7F0 2 {tag[:2]} {tag[2:]} >".encode())
-            want = f"7F0 {t_send:.0f}"[:0]  # arrival is matched by data bytes
-            for r in receivers:
-                got = False
-                deadline = t_send + 0.5
-                while time.monotonic() < deadline and not got:
-                    try:
-                        chunk = r.recv(65536)
-                    except socket.timeout:
-                        continue
-                    bufs[id(r)] += chunk
-                    data = bufs[id(r)]
-                    marker = f"< frame 7F0 ".encode()
-                    while marker in data:
-                        i = data.index(marker)
-                        j = data.find(b">", i)
-                        if j < 0:
-                            break
-                        line = data[i:j].decode()
-                        data = data[j + 1:]
-                        if line.split()[-2:] == [tag[:2], tag[2:]]:
-                            got = True
-                            latencies.append(time.monotonic() - t_send)
-                    # keep only the tail that may hold a partial frame
-                    bufs[id(r)] = data[-200:] if not got else data[-200:]
-                if not got:
-                    lost += 1
-            if k % 50 == 0:
+        frames_got = [0] * good
+        probes_got = [0] * good
+        stop = threading.Event()
+        lock = threading.Lock()
+
+        def receive(i: int, sock) -> None:
+            sock.settimeout(0.2)
+            tail = b""
+            while not stop.is_set():
+                try:
+                    chunk = sock.recv(1 << 16)
+                except OSError:
+                    continue
+                if not chunk:
+                    return
+                now = time.monotonic()
+                data = tail + chunk
+                cut = data.rfind(b">") + 1
+                tail, data = data[cut:], data[:cut]
+                frames_got[i] += data.count(b"< frame ")
+                k = data.find(b"< frame 7F0 ")
+                while k >= 0:
+                    end = data.index(b">", k)
+                    seq = int(data[k:end].split()[-1], 16)
+                    with lock:
+                        t = sent_at.get(seq)
+                    if t is not None:
+                        latencies.append(now - t)
+                        probes_got[i] += 1
+                    k = data.find(b"< frame 7F0 ", end)
+
+        threads = [threading.Thread(target=receive, args=(i, s), daemon=True) for i, s in enumerate(receivers)]
+        for t in threads:
+            t.start()
+        idle_socks = [_join(port, rcvbuf=4096, read_handshake=False) for _ in range(idle)]
+        time.sleep(0.5)
+        sent = multiprocessing.Value("q", 0)
+        flooder = multiprocessing.Process(target=_flood, args=(port, rate, seconds, sent), daemon=True)
+        cpu0 = _cpu_s(hub.pid)
+        flooder.start()
+        rss_peak = rss_mb(hub.pid)
+        probes = 0
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            with lock:
+                sent_at[probes] = time.monotonic()
+            prober.sendall(f"< send 7F0 4 {' '.join(f'{b:x}' for b in probes.to_bytes(4, 'big'))} >".encode())
+            probes += 1
+            if probes % 20 == 0:
                 rss_peak = max(rss_peak, rss_mb(hub.pid))
-            time.sleep(max(0.0, 0.01 - (time.monotonic() - t_send)))
+            time.sleep(0.01)
+        while sent.value == 0 and flooder.is_alive():
+            time.sleep(0.05)
+        drain_until = time.monotonic() + 4.0
+        expected = sent.value + probes
+        while time.monotonic() < drain_until and min(frames_got) < expected:
+            time.sleep(0.05)
+        cpu_s = _cpu_s(hub.pid) - cpu0
         stop.set()
-        rss_flood = rss_mb(hub.pid)
+        for t in threads:
+            t.join(2)
         latencies.sort()
         pct = lambda p: round(latencies[min(len(latencies) - 1, int(p * len(latencies)))] * 1e3, 2) if latencies else None  # noqa: E731
-        for s in idle_socks + good_socks + [flooder]:
-            s.close()
+        expected = sent.value + probes
+        for sock in idle_socks + receivers + [prober]:
+            sock.close()
+        flooder.join(10)
+        hub.terminate()
+        text = hub.communicate(timeout=10)[0]
+        stats = json.loads(text[text.index("{"):]) if "{" in text else {}
+        hub_stats = {k: v for k, v in stats.items() if not isinstance(v, list)}
         return {
-            "idle_clients": idle, "flood_rate_per_s": rate, "flood_frames_sent": flood_sent[0], "seconds": seconds,
-            "probes": probes * len(receivers), "probes_lost": lost, "latency_p50_ms": pct(0.5), "latency_p99_ms": pct(0.99),
-            "hub_rss_idle_mb": round(rss_idle, 1), "hub_rss_peak_mb": round(max(rss_peak, rss_flood), 1),
-            "rss_ratio": round(max(rss_peak, rss_flood) / rss_idle, 2),
+            "hub": hub_stats,
+            "idle_clients": idle, "flood_rate_per_s": rate, "seconds": seconds, "flood_frames_sent": sent.value, "probes_sent": probes,
+            "good_clients": good, "frames_expected_per_good_client": expected, "frames_received_per_good_client": frames_got,
+            "frames_lost_per_good_client": [expected - n for n in frames_got], "probes_received": probes_got,
+            "probe_latency_p50_ms": pct(0.5), "probe_latency_p99_ms": pct(0.99), "probe_latency_max_ms": pct(1.0),
+            "hub_cpu_s": round(cpu_s, 2), "hub_rss_idle_mb": round(rss_idle, 1), "hub_rss_peak_mb": round(rss_peak, 1), "rss_ratio": round(rss_peak / rss_idle, 2),
         }
     finally:
         hub.terminate()
         try:
-            hub.wait(5)
+            out, _ = hub.communicate(timeout=5)
         except subprocess.TimeoutExpired:
             hub.kill()
 
