@@ -9,6 +9,8 @@ afterwards and that the logs read to the end.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import signal
@@ -338,8 +340,9 @@ def test_wall_clock_drives_see_no_heartbeat_loss_in_a_baseline(hub, tmp_path):
 def test_a_non_finite_plant_never_passes_and_its_drives_stop(tmp_path):
     text = (SCENARIO_DIR / "arm2_baseline.toml").read_text().replace("duration_s = 2.5", "duration_s = 0.6")
     path = tmp_path / "arm2_nan.toml"
-    path.write_text(text + "\n[load]\nconstant_nm = [1e300, 0.0]\nstart_s = 0.3\n")
-    result = run_scenario(load_scenario(path))
+    path.write_text(text)
+    # A load no file may give (the schema bounds it), set on the loaded scenario: the plant overflows.
+    result = run_scenario(dataclasses.replace(load_scenario(path), load_constant_nm=(1e300, 0.0), load_start_s=0.3))
     assert not result.passed and result.exit_code() == 1
     assert result.criteria["finite_samples"]["passed"] is False
     assert "plant state not finite after t = 0.3" in result.criteria["finite_samples"]["value"]["plant"]

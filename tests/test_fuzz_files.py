@@ -1,7 +1,7 @@
 """Property tests of the file parsers: any value at any key of a valid scenario, mechanism or
 machine file gives either a checked model or the one error class of its file kind -- never
 another exception. Small for CI; `HYPOTHESIS_PROFILE=soak` runs many more examples
-(docs/failsafe.md, "Soak")."""
+(docs/robustness.md, "Soak")."""
 from __future__ import annotations
 
 import math

@@ -2,22 +2,12 @@
 from __future__ import annotations
 
 import os
-import select
 import time
 
 import can
 
+from bus_helpers import pty_command
 from protocol.slcan_endpoint import SlcanEndpoint
-
-
-def _cmd(fd: int, text: str) -> bytes:
-    os.write(fd, text.encode() + b"\r")
-    out = b""
-    deadline = time.monotonic() + 2
-    while not out.endswith((b"\r", b"\a")) and time.monotonic() < deadline:
-        if select.select([fd], [], [], 0.05)[0]:
-            out += os.read(fd, 100)
-    return out
 
 
 def test_frames_the_bus_cannot_carry_are_refused_with_bel():
@@ -27,12 +17,12 @@ def test_frames_the_bus_cannot_carry_are_refused_with_bel():
     endpoint = SlcanEndpoint(bridged, fd=False, remote=False).start()
     fd = os.open(endpoint.device_path, os.O_RDWR | os.O_NOCTTY)
     try:
-        assert _cmd(fd, "O") == b"\r"
-        assert _cmd(fd, "r1231") == b"\a"
-        assert _cmd(fd, "R123456788") == b"\a"
-        assert _cmd(fd, "d1232AABB") == b"\a"
-        assert _cmd(fd, "b12300") == b"\a"
-        assert _cmd(fd, "t1231AA") == b"z\r"
+        assert pty_command(fd, "O") == b"\r"
+        assert pty_command(fd, "r1231") == b"\a"
+        assert pty_command(fd, "R123456788") == b"\a"
+        assert pty_command(fd, "d1232AABB") == b"\a"
+        assert pty_command(fd, "b12300") == b"\a"
+        assert pty_command(fd, "t1231AA") == b"z\r"
         got = peer.recv(1.0)
         assert got is not None and bytes(got.data) == b"\xaa" and not got.is_remote_frame
         assert peer.recv(0.1) is None  # nothing else reached the bus

@@ -1,4 +1,4 @@
-"""Hostile-peer soaks, for users who want to see the bounds hold (docs/failsafe.md, "Soak").
+"""Hostile-peer soaks, for users who want to see the bounds hold (docs/robustness.md, "Soak").
 
     python -m tools.hostile drive [--frames 1000000] [--seed 1]
         1 M random and aimed frames into one emulated drive (SDO sequences, bad PDO
