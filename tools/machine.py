@@ -127,8 +127,8 @@ def _parse(data: dict, path: Path | None) -> Machine:
             raise t.fail("node_id", nid, f"a node ID other than the master's ({nid})")
         nodes.append(nid)
         sense = t.get("sense", line.preload_sense, lambda v: v if v in (-1, 0, 1) and not isinstance(v, bool) else None, "-1, 0 or +1")
-        max_nm = t.get("max_torque_nm", line.max_torque_nm, _torque, f"a motor torque in N m, 0 < T <= {MAX_TORQUE_NM:g}")
-        rated = t.get("rated_torque_nm", None, _torque, f"a motor torque in N m, 0 < T <= {MAX_TORQUE_NM:g} (left out: read from 0x6076)")
+        max_nm = t.get("max_torque_nm", line.max_torque_nm, _torque, f"a motor torque in N m > 0, at most {MAX_TORQUE_NM:g}")
+        rated = t.get("rated_torque_nm", None, _torque, f"a motor torque in N m > 0, at most {MAX_TORQUE_NM:g} (left out: read from 0x6076)")
         cpr = t.get("encoder_counts_per_rev", None, _int(1, 2**31), "encoder increments per motor revolution (left out: read from 0x608F)")
         polarity = t.get("polarity", 0, lambda v: v if isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 0xFF and not v & 0x3F else None,
                          "a 0x607E value: 0, 0x40 (torque and velocity inverted), 0x80 (position inverted) or 0xC0")

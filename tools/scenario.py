@@ -222,7 +222,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     ki = control.get("ki_per_s3", None, _vector(n, 0.0, schema.MAX_GAIN), f"{n} numbers (1/s^3), each 0 <= ki <= {schema.MAX_GAIN:g}")
     max_torque = min(line.max_torque_nm for line in mech.lines)
     preload = control.get("preload_margin_nm", 0.02, lambda v: x if (x := _nonneg(v)) is not None and x < max_torque else None,
-                          f"a torque margin in N m, 0 <= margin < {max_torque:g} (the smallest max_torque_nm of {mech.name})")
+                          f"a torque margin in N m >= 0, below {max_torque:g} (the smallest max_torque_nm of {mech.name})")
     q0 = control.get("q0_rad", None, _angles(n), f"{n} joint angles (rad)")
     feedforward_load = control.get("feedforward_load", False, lambda v: v if isinstance(v, bool) else None, "true or false")
     if q0 is None and isinstance(traj, CuttingPath):
@@ -233,11 +233,11 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     lim = schema.MAX_LOAD_NM
     load_constant = load.get("constant_nm", None, _vector(n, -lim, lim), f"{n} joint torques (N m), each |tau| <= {lim:g}")
     load_sine = load.get("sine_amplitude_nm", None, _vector(n, -lim, lim), f"{n} joint torque amplitudes (N m), each |tau| <= {lim:g}")
-    load_hz = load.get("sine_frequency_hz", 1.0, schema.bounded(0.0, 1000.0, lo_open=True), "a frequency in Hz, 0 < f <= 1000")
+    load_hz = load.get("sine_frequency_hz", 1.0, schema.bounded(0.0, 1000.0, lo_open=True), "a frequency in Hz > 0, at most 1000")
     load_phase = load.get("sine_phase_rad", None, _angles(n), f"{n} phases (rad)")
-    load_start = load.get("start_s", 0.0, schema.time_s, f"a time in s, 0 <= t <= {MAX_DURATION_S:g}")
-    load_ramp = load.get("ramp_s", 0.0, schema.time_s, f"a fade-in time in s, 0 <= t <= {MAX_DURATION_S:g}")
-    path_force = load.get("path_force_n", 0.0, schema.bounded(0.0, 1.0e5), "a force in N, 0 <= F <= 1e5")
+    load_start = load.get("start_s", 0.0, schema.time_s, f"a time in s >= 0, at most {MAX_DURATION_S:g}")
+    load_ramp = load.get("ramp_s", 0.0, schema.time_s, f"a fade-in time in s >= 0, at most {MAX_DURATION_S:g}")
+    path_force = load.get("path_force_n", 0.0, schema.bounded(0.0, 1.0e5), "a force in N >= 0, at most 1e5")
     if path_force and not isinstance(traj, CuttingPath):
         raise load.fail("path_force_n", path_force, 'a force along a [trajectory] of kind "path" (it is tangent to that path)')
     load.finish()
@@ -246,8 +246,8 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
 
     noise = top.table("noise")
     sensors = SensorConfig(
-        motor_noise_counts=noise.get("motor_counts", 0.0, schema.bounded(0.0, 1.0e6), "a standard deviation in counts, 0 <= sigma <= 1e6"),
-        seed=noise.get("seed", 0, schema.integer(0, 2**32 - 1), "an integer seed 0..2^32-1"),
+        motor_noise_counts=noise.get("motor_counts", 0.0, schema.bounded(0.0, 1.0e6), "a standard deviation in counts >= 0, at most 1e6"),
+        seed=noise.get("seed", 0, schema.integer(0, 2**32 - 1), "an integer seed, 0..2^32-1"),
     )
     tpdo_loss = noise.get("tpdo_loss", 0.0, _probability, "a probability 0..1")
     noise.finish()
@@ -270,7 +270,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         raise top.fail("faults", raw_faults, f"an array of at most {MAX_FAULTS} tables [[faults]]")
     for i, raw in enumerate(raw_faults):
         ft = _Table(raw, f"faults[{i}]", path)
-        within = f"a time in seconds within the run, 0 <= at_s < duration_s = {duration_s:g}"
+        within = f"a time in seconds >= 0, within the run (at_s < duration_s = {duration_s:g})"
         at_s = ft.get("at_s", None, lambda v: x if (x := _nonneg(v)) is not None and x < duration_s else None, within)
         if at_s is None:
             raise ft.fail("at_s", None, within)
@@ -353,7 +353,7 @@ def _trajectory(t: _Table, n: int):
         traj = CuttingPath(
             path=name,
             duration_s=t.get("duration_s", 1.0, dur, schema.DURATION_EXPECTED),
-            start_s=t.get("start_s", 0.0, schema.time_s, f"a start time in s, 0 <= t <= {MAX_DURATION_S:g}"),
+            start_s=t.get("start_s", 0.0, schema.time_s, f"a start time in s >= 0, at most {MAX_DURATION_S:g}"),
         )
     elif kind == "hold":
         traj = Hold(t.get("q_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"))
@@ -363,14 +363,14 @@ def _trajectory(t: _Table, n: int):
             amplitude_rad=t.get("amplitude_rad", (0.1,) * n, vec, f"{n} amplitudes (rad)"),
             frequency_hz=t.get("frequency_hz", (0.5,) * n, _vector(n, 0.0, 1000.0), f"{n} frequencies (Hz), each 0 <= f <= 1000"),
             phase_rad=t.get("phase_rad", None, vec, f"{n} phases (rad)"),
-            ramp_s=t.get("ramp_s", 0.5, schema.time_s, f"a ramp time in s, 0 <= t <= {MAX_DURATION_S:g}"),
+            ramp_s=t.get("ramp_s", 0.5, schema.time_s, f"a ramp time in s >= 0, at most {MAX_DURATION_S:g}"),
         )
     elif kind == "quintic":
         traj = Quintic(
             q0_rad=t.get("q0_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
             q1_rad=t.get("q1_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
             duration_s=t.get("duration_s", 1.0, dur, schema.DURATION_EXPECTED),
-            start_s=t.get("start_s", 0.0, schema.time_s, f"a start time in s, 0 <= t <= {MAX_DURATION_S:g}"),
+            start_s=t.get("start_s", 0.0, schema.time_s, f"a start time in s >= 0, at most {MAX_DURATION_S:g}"),
         )
     else:
         segs = f"a non-empty array of at most {MAX_SEGMENTS} tables [[trajectory.segments]]"
@@ -380,7 +380,7 @@ def _trajectory(t: _Table, n: int):
         segments = []
         for i, seg in enumerate(raw):
             st = _Table(seg, f"{t.where}.segments[{i}]", t.path)
-            start = st.get("start_s", 0.0, schema.time_s, f"a start time in s, 0 <= t <= {MAX_DURATION_S:g}")
+            start = st.get("start_s", 0.0, schema.time_s, f"a start time in s >= 0, at most {MAX_DURATION_S:g}")
             inner = _Table({k: v for k, v in seg.items() if k != "start_s"}, st.where, t.path)
             if inner.data.get("kind") == "piecewise":
                 raise st.fail("kind", "piecewise", "a non-piecewise trajectory kind")

@@ -70,8 +70,8 @@ duration = bounded(0.0, MAX_DURATION_S, lo_open=True)
 period = bounded(MIN_PERIOD_S, MAX_PERIOD_S)
 time_s = bounded(0.0, MAX_DURATION_S)
 
-DURATION_EXPECTED = f"a duration in seconds, 0 < duration <= {MAX_DURATION_S:g}"
-PERIOD_EXPECTED = f"a period in seconds, {MIN_PERIOD_S:g} <= period <= {MAX_PERIOD_S:g}"
+DURATION_EXPECTED = f"a duration in seconds > 0, at most {MAX_DURATION_S:g}"
+PERIOD_EXPECTED = f"a period in seconds, 0 < period <= {MAX_PERIOD_S:g} (at least {MIN_PERIOD_S:g})"
 
 
 # ------------------------------------------------------------------ fault parameters

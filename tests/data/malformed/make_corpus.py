@@ -80,7 +80,7 @@ SCENARIOS = {
     "kp_1e308": (sc_replace("kp_per_s2 = [400.0, 400.0]", "kp_per_s2 = [1e308, 400.0]"), "control.kp_per_s2 = [1e+308, 400.0]"),
     "kd_negative": (sc_replace("kd_per_s = [40.0, 40.0]", "kd_per_s = [-40.0, 40.0]"), "control.kd_per_s = [-40.0, 40.0]"),
     "ki_nan": (sc_add("control", "ki_per_s3 = [nan, 1.0]"), "control.ki_per_s3 = [nan, 1.0]"),
-    "preload_above_max_torque": (sc_replace("preload_margin_nm = 0.02", "preload_margin_nm = 5.0"), "control.preload_margin_nm = 5.0: expected a torque margin in N m, 0 <= margin < 0.3"),
+    "preload_above_max_torque": (sc_replace("preload_margin_nm = 0.02", "preload_margin_nm = 5.0"), "control.preload_margin_nm = 5.0: expected a torque margin in N m >= 0, below 0.3"),
     "preload_negative": (sc_replace("preload_margin_nm = 0.02", "preload_margin_nm = -1"), "control.preload_margin_nm = -1"),
     "q0_strings": (sc_replace("q0_rad = [0.0, 1.0]", 'q0_rad = ["a", "b"]'), "control.q0_rad = ['a', 'b']"),
     "q0_huge": (sc_replace("q0_rad = [0.0, 1.0]", "q0_rad = [1e308, 1.0]"), "control.q0_rad = [1e+308, 1.0]"),
@@ -117,7 +117,7 @@ SCENARIOS = {
     "traj_segment_start_negative": (sc_replace('kind = "sine"\noffset_rad = [0.0, 1.0]\namplitude_rad = [0.3, 0.2]\nfrequency_hz = [0.5, 0.7]', 'kind = "piecewise"\n[[trajectory.segments]]\nkind = "hold"\nstart_s = -1'), "trajectory.segments[0].start_s = -1"),
     "traj_unknown_key": (sc_add("trajectory", "speed = 2"), "unknown key(s) ['speed']"),
     # faults
-    "fault_after_the_run": (SCENARIO + FAULT.format(target="m1", kind="torque_loss", extra="").replace("at_s = 1.0", "at_s = 100.0"), "faults[0].at_s = 100.0: expected a time in seconds within the run"),
+    "fault_after_the_run": (SCENARIO + FAULT.format(target="m1", kind="torque_loss", extra="").replace("at_s = 1.0", "at_s = 100.0"), "faults[0].at_s = 100.0: expected a time in seconds >= 0, within the run"),
     "fault_at_negative": (SCENARIO + FAULT.format(target="m1", kind="torque_loss", extra="").replace("at_s = 1.0", "at_s = -1.0"), "faults[0].at_s = -1.0"),
     "fault_at_missing": (SCENARIO + FAULT.format(target="m1", kind="torque_loss", extra="").replace("at_s = 1.0\n", ""), "faults[0].at_s = None"),
     "fault_target_unknown": (sc_fault("torque_loss", target="m7"), "faults[0].target = 'm7'"),
