@@ -34,7 +34,8 @@ from protocol import lockstep_bus
 from . import schema
 from protocol.busload import check_load, cyclic_load_fraction
 from plant import SensorConfig
-from supervisor.control import CuttingPath, Hold, Piecewise, Quintic, Sine
+from supervisor.control import CUTTING_TIMINGS, CuttingPath, Hold, Piecewise, Quintic, Sine
+from supervisor.timing_law import TimedPath, TimingError, resolve_timing
 from supervisor.fdir import FdirConfig
 from supervisor.master import CanopenMaster, MasterConfig, WaitBounds
 from supervisor.operation import Operation
@@ -168,6 +169,7 @@ _probability = schema.probability
 _count = schema.integer(0, 10**9)
 _scale = schema.bounded(0.0, 100.0, lo_open=True)
 ANGLE_LIMIT_RAD = 1000.0
+TRAJECTORY_DURATION = f"a duration in s > 0, at most {MAX_DURATION_S:g}"
 
 
 def _vector(n: int, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
@@ -225,7 +227,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
                           f"a torque margin in N m >= 0, below {max_torque:g} (the smallest max_torque_nm of {mech.name})")
     q0 = control.get("q0_rad", None, _angles(n), f"{n} joint angles (rad)")
     feedforward_load = control.get("feedforward_load", False, lambda v: v if isinstance(v, bool) else None, "true or false")
-    if q0 is None and isinstance(traj, CuttingPath):
+    if q0 is None and isinstance(traj, (CuttingPath, TimedPath)):
         q0 = tuple(float(v) for v in traj.sample(0.0)[0])  # a platform path starts where it is homed
     control.finish()
 
@@ -238,7 +240,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
     load_start = load.get("start_s", 0.0, schema.time_s, f"a time in s >= 0, at most {MAX_DURATION_S:g}")
     load_ramp = load.get("ramp_s", 0.0, schema.time_s, f"a fade-in time in s >= 0, at most {MAX_DURATION_S:g}")
     path_force = load.get("path_force_n", 0.0, schema.bounded(0.0, 1.0e5), "a force in N >= 0, at most 1e5")
-    if path_force and not isinstance(traj, CuttingPath):
+    if path_force and not isinstance(traj, (CuttingPath, TimedPath)):
         raise load.fail("path_force_n", path_force, 'a force along a [trajectory] of kind "path" (it is tangent to that path)')
     load.finish()
     if feedforward_load and load_constant is None and load_sine is None and not path_force:
@@ -260,6 +262,10 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         err.get("clearance_scale", 1.0, _scale, "a positive scale factor <= 100"),
     )
     err.finish()
+    try:  # a path of timing "time_optimal": timed now, for the supervisor's model and margins
+        traj = resolve_timing(traj, model, preload, cut_force_n=path_force if feedforward_load else 0.0)
+    except TimingError as exc:
+        raise ScenarioError(f"{path}: [trajectory] timing = \"time_optimal\": {exc}") from None
 
     line_names = [line.name for line in mech.lines]
     drive_profiles = _drive_profiles(top.table("drives"), line_names)
@@ -352,8 +358,10 @@ def _trajectory(t: _Table, n: int):
             raise t.fail("path", None, f"one of {list(parallel_paths.ALL_PATHS)}")
         traj = CuttingPath(
             path=name,
-            duration_s=t.get("duration_s", 1.0, dur, schema.DURATION_EXPECTED),
+            duration_s=t.get("duration_s", 1.0, dur, TRAJECTORY_DURATION),
             start_s=t.get("start_s", 0.0, schema.time_s, f"a start time in s >= 0, at most {MAX_DURATION_S:g}"),
+            timing=t.get("timing", "quintic", lambda v: v if v in CUTTING_TIMINGS else None, f"one of {list(CUTTING_TIMINGS)}"),
+            speed_factor=t.get("speed_factor", 1.0, schema.bounded(0.0, 1.0, lo_open=True), "a factor 0 < f <= 1 on the path speed"),
         )
     elif kind == "hold":
         traj = Hold(t.get("q_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"))
@@ -369,7 +377,7 @@ def _trajectory(t: _Table, n: int):
         traj = Quintic(
             q0_rad=t.get("q0_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
             q1_rad=t.get("q1_rad", (0.0,) * n, vec, f"{n} joint angles (rad)"),
-            duration_s=t.get("duration_s", 1.0, dur, schema.DURATION_EXPECTED),
+            duration_s=t.get("duration_s", 1.0, dur, TRAJECTORY_DURATION),
             start_s=t.get("start_s", 0.0, schema.time_s, f"a start time in s >= 0, at most {MAX_DURATION_S:g}"),
         )
     else:
