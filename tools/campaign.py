@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
+from . import campaign_folder
 from .campaign_quality import ObservabilityProbe, quality_markdown, write_quality
 from .scenario import ScenarioError, _run, build, parse_scenario, run_scenario
 
@@ -437,6 +438,8 @@ def run_campaign(
     variants = expand(source) if isinstance(source, (str, Path)) else list(source)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    folder_lock = campaign_folder.acquire(out, CampaignError)  # one campaign per folder
+    campaign_folder.repair(out / RESULTS_JSONL)
     ids = {v.run_id for v in variants}
     entries = {rid: e for rid, e in load_results(out / RESULTS_JSONL).items() if rid in ids}
     pending = [v for v in variants if v.run_id not in entries]
@@ -468,6 +471,7 @@ def run_campaign(
         entries.update({rid: e for rid, e in load_results(out / RESULTS_JSONL).items() if rid in ids and rid not in entries})
         result = CampaignResult(out, variants, entries, ran, skipped, interrupted)
         write_outputs(result)
+        folder_lock.release()
     return result
 
 
@@ -506,6 +510,7 @@ def _warm_up(variant: Variant) -> None:
     """A 50 ms run of ``variant``: imports, JIT caches and first-call costs paid before the clock."""
     data = copy.deepcopy(variant.data)
     data.setdefault("timing", {})["duration_s"] = 0.05
+    data.pop("faults", None)  # its faults fall after these 50 ms: outside the run
     run_scenario(parse_scenario(data, Path(variant.path)))
     time.sleep(0.2)  # hold this worker so the next warm-up goes to another one
 
