@@ -155,6 +155,11 @@ def _join(port: int, rcvbuf: int | None = None, read_handshake: bool = True):
     return s
 
 
+def _p99(values: list[float]) -> float | None:
+    values = sorted(values)
+    return round(values[min(len(values) - 1, int(0.99 * len(values)))] * 1e3, 2) if values else None
+
+
 def _cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as fh:
         fields = fh.read().rsplit(")", 1)[1].split()
@@ -178,6 +183,8 @@ def soak_hub(idle: int, rate: float, seconds: float, good: int, max_clients: int
         rss_idle = rss_mb(hub.pid)
         sent_at: dict[int, float] = {}
         latencies: list[float] = []
+        timeline: list[tuple[float, float]] = []  # (probe sent, s after the flood began; its latency)
+        t_flood = [time.monotonic()]
         frames_got = [0] * good
         probes_got = [0] * good
         stop = threading.Event()
@@ -206,6 +213,7 @@ def soak_hub(idle: int, rate: float, seconds: float, good: int, max_clients: int
                         t = sent_at.get(seq)
                     if t is not None:
                         latencies.append(now - t)
+                        timeline.append((t - t_flood[0], now - t))
                         probes_got[i] += 1
                     k = data.find(b"< frame 7F0 ", end)
 
@@ -220,7 +228,7 @@ def soak_hub(idle: int, rate: float, seconds: float, good: int, max_clients: int
         flooder.start()
         rss_peak = rss_mb(hub.pid)
         probes = 0
-        t0 = time.monotonic()
+        t0 = t_flood[0] = time.monotonic()
         while time.monotonic() - t0 < seconds:
             with lock:
                 sent_at[probes] = time.monotonic()
@@ -255,6 +263,8 @@ def soak_hub(idle: int, rate: float, seconds: float, good: int, max_clients: int
             "good_clients": good, "frames_expected_per_good_client": expected, "frames_received_per_good_client": frames_got,
             "frames_lost_per_good_client": [expected - n for n in frames_got], "probes_received": probes_got,
             "probe_latency_p50_ms": pct(0.5), "probe_latency_p99_ms": pct(0.99), "probe_latency_max_ms": pct(1.0),
+            "probe_latency_p99_after_2s_ms": _p99([lat for at, lat in timeline if at >= 2.0]),
+            "slowest_probes": [{"at_s": round(at, 2), "ms": round(lat * 1e3, 1)} for at, lat in sorted(timeline, key=lambda x: -x[1])[:8]],
             "hub_cpu_s": round(cpu_s, 2), "hub_rss_idle_mb": round(rss_idle, 1), "hub_rss_peak_mb": round(rss_peak, 1), "rss_ratio": round(rss_peak / rss_idle, 2),
         }
     finally:
