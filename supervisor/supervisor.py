@@ -40,6 +40,8 @@ STARTUP_S = 0.2  # hold the start pose while the preload builds up; the trajecto
 CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
+# Failures after which the drive's reported torque is the torque it applies while it stops.
+TORQUE_REPORTED_FAULTS = ("torque_stuck", "drive_fault")
 _FAULT_STATES = (cia402.State402.FAULT, cia402.State402.FAULT_REACTION_ACTIVE)
 FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c tanh(w / this)
 # A torque computed from the TPDOs sampled at SYNC k becomes effective at SYNC k + 1 and is held
@@ -216,6 +218,7 @@ class Supervisor:
         self.loss_bounds = TorqueLossBounds(self.k, fd, config.period_s, self._pose_dependent)
         self.unexplained_residual_cycles = 0  # residuals that no lost line explains (unmodelled loads)
         self.device_faults: dict[int, str] = {}
+        self._applied_by_failed = np.zeros(self.k, bool)  # failed lines whose reported torque still acts
         master.on_emcy = self._on_emcy
         # Cyclic state.
         self.t_s = 0.0
@@ -579,6 +582,7 @@ class Supervisor:
             return
         self.detections.append(det)
         self.healthy[det.line] = False
+        self._applied_by_failed[det.line] = det.kind in TORQUE_REPORTED_FAULTS
         self.observer.reset()
         remaining = int(self.healthy.sum())
         conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)
@@ -740,7 +744,7 @@ class Supervisor:
                         # Keep the mesh torque xi - rotor share on the preload side, not only xi.
                         rotor = self._rotor_share_nm(q_act, qd_ref, self.tracker.accel)
                         preload = cfg.preload_margin_nm + np.maximum(0.0, self.sense * rotor)
-                xi = self._allocate(self.tau, a, preload)
+                xi = self._allocate(self.tau - self._failed_lines_wrench(a, fresh), a, preload)
         require_finite("joint torque demand tau", self.tau)
         require_finite("torque setpoints xi", xi)
         self._verify(xi)
@@ -748,6 +752,16 @@ class Supervisor:
         self.lag.command(xi)  # exactly 0 on failed lines (_verify)
         self.master.send_targets(list(zip(self.nodes, controlwords, xi.tolist())))
         self.compute_times.add(time.perf_counter() - t0)
+
+    def _failed_lines_wrench(self, a: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+        """The wrench that failed lines still apply while their drives stop: a stuck or faulted
+        drive applies the torque it reports (0x6077) until its quick stop or fault reaction has
+        ramped it out (20-50 ms on a slow drive); the healthy lines take it into account. Lines
+        lost silently or with a lying encoder are not trusted (their report is not the torque)."""
+        trusted = self._applied_by_failed & fresh
+        if not np.count_nonzero(trusted):
+            return self._no_load
+        return a @ np.where(trusted, self.torque_actual, 0.0)
 
     def _check_link(self, alive: np.ndarray) -> None:
         """Every healthy drive silent for ``link_lost_syncs`` SYNCs in a row (in real time also

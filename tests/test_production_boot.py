@@ -146,7 +146,7 @@ def test_no_nmt_frame_is_addressed_to_node_0_during_a_run():
 
 
 @pytest.mark.parametrize("profile", sorted(SHIPPED))
-@pytest.mark.parametrize("scenario", ["arm2_internal_m1", "arm2_torque_loss_m2", "arm2_power_loss_m3"])
+@pytest.mark.parametrize("scenario", ["arm2_internal_m1", "arm2_torque_loss_m2", "arm2_power_loss_m3", "arm2_torque_stuck_m2"])
 def test_arm2_fault_scenarios_pass_against_every_shipped_profile(profile, scenario):
     sc = load_scenario(f"scenarios/{scenario}.toml")
     sc = dataclasses.replace(sc, drive_profiles=(profile,) * len(sc.node_ids))
