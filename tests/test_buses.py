@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import select
 import socket
-import subprocess
 import threading
 import time
 
@@ -494,21 +493,11 @@ def test_slcan_codec_round_trip():
 # ----------------------------------------------------------------- vcan tier
 
 def _vcan_available(name: str = "vcan0") -> str | None:
-    """None when `name` is usable by python-can's socketcan interface, else the reason."""
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no AF_CAN (socket.AF_CAN missing)"
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as exc:
-        return f"the kernel has no SocketCAN (socket(AF_CAN) failed: {exc})"
-    if not os.path.exists(f"/sys/class/net/{name}"):
-        try:
-            subprocess.run(["ip", "link", "add", name, "type", "vcan"], check=True, capture_output=True, timeout=5)
-            subprocess.run(["ip", "link", "set", name, "up"], check=True, capture_output=True, timeout=5)
-        except (OSError, subprocess.SubprocessError) as exc:
-            detail = getattr(exc, "stderr", b"") or b""
-            return f"`ip link add {name} type vcan` failed: {exc} {detail.decode(errors='replace').strip()}"
-    return None
+    """None when `name` is usable by python-can's socketcan interface, else the reason
+    (the vcan tier, .ci/vcan, brings vcan0 and vcan1 up)."""
+    from conftest import socketcan_unavailable
+
+    return socketcan_unavailable(name)
 
 
 @pytest.mark.vcan

@@ -25,7 +25,7 @@ import can
 import numpy as np
 
 import mechanism
-from mechanism import DiagonalInertia, Mechanism, MechanismError, Planar2R
+from mechanism import DiagonalInertia, Mechanism, Planar2R
 from mechanism import parallel_paths
 from mechanism.files import read_toml
 from mechanism.schema import MAX_DURATION_S, MAX_PLANT_SUBSTEPS
