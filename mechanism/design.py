@@ -31,7 +31,7 @@ import numpy as np
 from . import analysis, gearing, synthesis
 from .builtins import SERVO_LINE, _mesh_damping
 from .files import read_toml
-from .model import LinearTransmission, Mechanism, MechanismError, Planar2R, TransmissionLine
+from .model import LinearTransmission, Mechanism, MechanismError, Planar2R
 
 TOP_KEYS = {"name", "mechanism", "spec", "motor", "catalogue", "gears", "verify"}
 MECH_KEYS = {"family", "a1_m", "a2_m", "alpha_kgm2", "beta_kgm2", "delta_kgm2", "design_pose_deg", "pattern",

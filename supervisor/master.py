@@ -121,8 +121,7 @@ class CanopenMaster:
         self.links = {nid: DriveLink(nid) for nid in config.node_ids}
         self.cycle = 0
         self.sim_time_s = 0.0
-        self._last_master_hb_s = -1e9
-        self._last_master_hb_wall_s = -1e9
+        self._last_master_hb_s = -1e9  # on the clock of send_heartbeat_when_due
         self.on_emcy: Callable[[cia301.Emcy, int], None] | None = None
         self.unexpected_frames = 0
         self._tpdo_cob = {cia301.cob_tpdo(1, nid): nid for nid in config.node_ids}
@@ -344,15 +343,9 @@ class CanopenMaster:
 
     def send_heartbeat_when_due(self) -> None:
         """The master's heartbeat every ``master_heartbeat_ms``, on the clock its drives live in."""
-        if self.config.realtime:
-            now_s, last_s = self.clock(), self._last_master_hb_wall_s
-        else:
-            now_s, last_s = self.sim_time_s, self._last_master_hb_s
-        if (now_s - last_s) * 1000.0 >= self.config.master_heartbeat_ms - 1e-9:
-            if self.config.realtime:
-                self._last_master_hb_wall_s = now_s
-            else:
-                self._last_master_hb_s = now_s
+        now_s = self.clock() if self.config.realtime else self.sim_time_s
+        if (now_s - self._last_master_hb_s) * 1000.0 >= self.config.master_heartbeat_ms - 1e-9:
+            self._last_master_hb_s = now_s
             self.send(cia301.heartbeat_frame(self.config.master_node_id, cia301.NmtState.OPERATIONAL))
 
     def collect(self) -> None:

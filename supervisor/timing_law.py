@@ -371,9 +371,6 @@ def check_timing(c: PathCoefficients, sd: np.ndarray, senses, lines, limits: Tim
     """Largest uniform slack (N m) of every sign, mesh and torque constraint of the
     timing with speeds ``sd`` at the grid points, on the exact constraints with the drive
     torques as variables (one LP, maximising the slack). >= 0: admissible; -inf: infeasible."""
-    from scipy.optimize import linprog
-    from scipy.sparse import csr_matrix, hstack
-
     sd = np.asarray(sd, float)
     x = sd * sd
     u_seg = (x[1:] - x[:-1]) / (2.0 * np.diff(c.s))

@@ -54,7 +54,7 @@ from pathlib import Path
 from typing import Iterable
 
 from . import campaign_folder
-from .campaign_quality import ObservabilityProbe, quality_markdown, write_quality
+from .campaign_quality import ObservabilityProbe, write_quality
 from .scenario import ScenarioError, _run, build, parse_scenario, run_scenario
 
 from mechanism.files import read_toml

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mechanism import analysis, design, nonreversing, synthesis
+from mechanism import design, nonreversing, synthesis
 
 EXIT_USAGE = 2
 

@@ -113,7 +113,6 @@ def _short_scenario() -> dict:
 # --------------------------------------------------------------------- hub
 def _flood(port: int, rate: float, seconds: float, sent) -> None:
     """A client sending 8-byte frames at ``rate`` frames/s (its own process)."""
-    import socket
 
     s = _join(port)
     frame = b"< send 123 8 11 22 33 44 55 66 77 88 >"

@@ -16,7 +16,6 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import mechanism
 from mechanism.files import read_toml
 from mechanism.schema import MAX_TORQUE_NM
 from protocol.profiles import SHIPPED as PROFILES

@@ -39,7 +39,7 @@ from supervisor.timing_law import TimedPath, TimingError, resolve_timing
 from supervisor.fdir import FdirConfig
 from supervisor.master import CanopenMaster, MasterConfig, WaitBounds
 from supervisor.operation import Operation
-from supervisor.stops import EXIT_OF_CAUSE, RunEnd
+from supervisor.stops import EXIT_OF_CAUSE, EXIT_SYSTEM, RunEnd
 from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, STARTUP_S, Supervisor, SupervisorConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -53,7 +53,7 @@ DETECTOR_OF = {"power_loss": "silent", "internal": "drive_fault", "torque_loss":
 
 
 # Ends a scenario may expect (criteria.expected_stop): the system failures of supervisor.stops.
-SYSTEM_STOP_CAUSES = tuple(cause for cause, code in EXIT_OF_CAUSE.items() if code == 4)
+SYSTEM_STOP_CAUSES = tuple(cause for cause, code in EXIT_OF_CAUSE.items() if code == EXIT_SYSTEM)
 MAX_FAULTS = 64
 MAX_SEGMENTS = 1000
 

@@ -11,7 +11,7 @@ from typing import Annotated, Any, Callable, Optional
 import can
 from pydantic import AfterValidator, Field
 
-from mechanism.schema import (MAX_DURATION_S, MAX_PERIOD_S, MAX_PLANT_SUBSTEPS, MAX_TORQUE_NM, MIN_PERIOD_S, Integer, Model,
+from mechanism.schema import (MAX_DURATION_S, MAX_PERIOD_S, MAX_TORQUE_NM, MIN_PERIOD_S, Integer, Model,
                               Real, field, validate, value)
 from protocol.cia402 import ErrorCode
 
