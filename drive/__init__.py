@@ -18,12 +18,12 @@ Depends only on ``protocol``.  Public API:
 - ``serve(bus, drives, ...)``, ``ServeThread``, ``bus_sender(bus)`` — real-time
   serving on a python-can bus (drive/serve.py).
 """
-from protocol.cia301 import NmtState
-from protocol.cia402 import State402
+from redundant_hil.protocol.cia301 import NmtState
+from redundant_hil.protocol.cia402 import State402
 
-from drive.config import DriveConfig
-from drive.emulated import FAULT_KINDS, INTERNAL_FAULT_CODES, DriveCounters, EmulatedDrive
-from drive.serve import ServeThread, bus_sender, serve
+from redundant_hil.drive.config import DriveConfig
+from redundant_hil.drive.emulated import FAULT_KINDS, INTERNAL_FAULT_CODES, DriveCounters, EmulatedDrive
+from redundant_hil.drive.serve import ServeThread, bus_sender, serve
 
 __all__ = ["DriveConfig", "EmulatedDrive", "DriveCounters", "FAULT_KINDS",
            "INTERNAL_FAULT_CODES", "State402", "NmtState", "serve", "ServeThread",

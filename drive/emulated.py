@@ -50,17 +50,17 @@ import can
 import numpy as np
 from canopen.sdo import SdoAbortedError
 
-from protocol import cia402 as p402
-from protocol import units
-from protocol.cia301 import (COB_NMT, HEARTBEAT_BASE, NmtCommand, NmtState,
+from redundant_hil.protocol import cia402 as p402
+from redundant_hil.protocol import units
+from redundant_hil.protocol.cia301 import (COB_NMT, HEARTBEAT_BASE, NmtCommand, NmtState,
                              SdoAbort, bootup_frame, frame, heartbeat_frame)
-from protocol.cia402 import Command402, ErrorCode, State402
-from protocol.make_eds import COUNTER_OBJECTS
-from protocol.od import load_object_dictionary
-from protocol.pdo import PDO_NOT_VALID, MappingEntry, PdoCodec
+from redundant_hil.protocol.cia402 import Command402, ErrorCode, State402
+from redundant_hil.protocol.make_eds import COUNTER_OBJECTS
+from redundant_hil.protocol.od import load_object_dictionary
+from redundant_hil.protocol.pdo import PDO_NOT_VALID, MappingEntry, PdoCodec
 
-from drive.config import DriveConfig
-from drive.sdo_server import SdoServer
+from redundant_hil.drive.config import DriveConfig
+from redundant_hil.drive.sdo_server import SdoServer
 
 S = State402
 FAULT_KINDS = ("power_loss", "internal", "torque_loss", "torque_stuck", "encoder_frozen",

@@ -26,13 +26,13 @@ from typing import Callable, Optional
 import can
 import numpy as np
 
-from protocol import cia402 as p402
-from protocol.cia301 import NmtCommand
-from protocol.cia402 import Command402, State402
-from protocol.profiles import IDEAL, POLARITY_POSITION, POLARITY_VELOCITY, DriveProfile
+from redundant_hil.protocol import cia402 as p402
+from redundant_hil.protocol.cia301 import NmtCommand
+from redundant_hil.protocol.cia402 import Command402, State402
+from redundant_hil.protocol.profiles import IDEAL, POLARITY_POSITION, POLARITY_VELOCITY, DriveProfile
 
-from drive.config import DriveConfig
-from drive.emulated import EmulatedDrive
+from redundant_hil.drive.config import DriveConfig
+from redundant_hil.drive.emulated import EmulatedDrive
 
 
 def config_for(profile: DriveProfile, **config) -> DriveConfig:

@@ -23,7 +23,7 @@ from typing import Callable, Optional
 
 from canopen.sdo import SdoAbortedError
 
-from protocol.cia301 import SdoAbort
+from redundant_hil.protocol.cia301 import SdoAbort
 
 MAX_BLOCK = 127  # segments per sub-block (CiA 301)
 BLOCK_CRC = True  # this server computes CRCs on block transfers

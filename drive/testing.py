@@ -22,10 +22,10 @@ from typing import Optional
 
 import can
 
-from protocol import cia301, cia402, pdo
+from redundant_hil.protocol import cia301, cia402, pdo
 
-from drive.config import DriveConfig
-from drive.emulated import EmulatedDrive
+from redundant_hil.drive.config import DriveConfig
+from redundant_hil.drive.emulated import EmulatedDrive
 
 
 class DriveHarness:

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mechanism import DiagonalInertia, LinearTransmission, Mechanism, MechanismError, Planar2R
+from redundant_hil.mechanism import DiagonalInertia, LinearTransmission, Mechanism, MechanismError, Planar2R
 
 # "reference" forces the numpy path everywhere; anything else (or unset) = automatic.
 KERNEL_ENV = "HIL_PLANT_KERNEL"
@@ -268,7 +268,7 @@ _MODE_RATE_TOLERANCE = 1e-9
 def kernel_covers(mechanism: Mechanism) -> bool:
     """True when plant.kernel implements this mechanism: a constant-A transmission with a
     diagonal or 2R body, or a 3-RRR / 3-RPR with its platform (or a diagonal) body."""
-    from mechanism.parallel import ParallelTransmission
+    from redundant_hil.mechanism.parallel import ParallelTransmission
 
     tr, body = mechanism.transmission, mechanism.body
     if isinstance(tr, LinearTransmission):
@@ -299,7 +299,7 @@ class _FastStep:
     specialization of plant.kernel.integrate_period, and runs it on a PlantState."""
 
     def __init__(self, plant: Plant):
-        from mechanism import compiled
+        from redundant_hil.mechanism import compiled
 
         from . import kernel  # imported here: numba's import is not free and only this path needs it
 

@@ -29,8 +29,8 @@ from numba import njit
 
 # Transmission kinds, trans_params layout and the A(q)/h(q) kernel: one implementation in
 # mechanism.compiled, shared with the supervisor's model.
-from mechanism.compiled import OK, OUT_OF_REACH, transmission_kernel
-from mechanism.small_dense import symmetric_eigenvalue_range, weighted_gram  # compiled in (mechanism.compiled registers them)
+from redundant_hil.mechanism.compiled import OK, OUT_OF_REACH, transmission_kernel
+from redundant_hil.mechanism.small_dense import symmetric_eigenvalue_range, weighted_gram  # compiled in (mechanism.compiled registers them)
 
 # Body kinds (``body_kind``).
 BODY_DIAGONAL = 0  # body_params = the n joint inertias (kg m^2, or kg for platform translations)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mechanism import Mechanism
+from redundant_hil.mechanism import Mechanism
 
 from .dynamics import PlantState
 

@@ -22,10 +22,10 @@ from typing import Iterable, Optional
 from cantools.database.can import Database, Message, Node, Signal
 from cantools.database.conversion import BaseConversion
 
-from protocol.cia301 import (COB_NMT, COB_SYNC, NMT_STATE_NAMES, NmtCommand, cob_emcy,
+from redundant_hil.protocol.cia301 import (COB_NMT, COB_SYNC, NMT_STATE_NAMES, NmtCommand, cob_emcy,
                              cob_heartbeat)
-from protocol.od import SIGNAL_UNITS, load_object_dictionary, signal_name
-from protocol.pdo import PDO_NOT_VALID
+from redundant_hil.protocol.od import SIGNAL_UNITS, load_object_dictionary, signal_name
+from redundant_hil.protocol.pdo import PDO_NOT_VALID
 
 MASTER = "Master"
 _SIGNED_TYPES = (0x2, 0x3, 0x4, 0x15)

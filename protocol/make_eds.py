@@ -1,4 +1,4 @@
-"""Generate protocol/emulated_drive.eds from one table (``python -m protocol.make_eds``).
+"""Generate protocol/emulated_drive.eds from one table (``python -m redundant_hil.protocol.make_eds``).
 
 The EDS file is committed; this module is its source.  A test checks that
 the committed file equals ``eds_text()``, so edit the table here and rerun.

@@ -33,7 +33,7 @@ from typing import Iterable, NamedTuple, Sequence
 
 import can
 
-from protocol.cia301 import FrameError, cob_rpdo, frame
+from redundant_hil.protocol.cia301 import FrameError, cob_rpdo, frame
 
 PDO_MAX_BITS = 64
 PDO_NOT_VALID = 1 << 31          # COB-ID bit 31: PDO does not exist / disabled

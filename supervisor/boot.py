@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from protocol import cia301, cia402, pdo, units
+from redundant_hil.protocol import cia301, cia402, pdo, units
 
 if TYPE_CHECKING:
     from .master import CanopenMaster

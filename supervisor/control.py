@@ -11,7 +11,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from mechanism import parallel_paths
+from redundant_hil.mechanism import parallel_paths
 
 from .jit import compiled_lazily
 

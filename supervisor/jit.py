@@ -32,7 +32,7 @@ def _compile(func):
         from numba import njit
     except ImportError:  # pragma: no cover - numba is a dependency; a bare bench may lack it
         return func
-    from mechanism import small_dense
+    from redundant_hil.mechanism import small_dense
 
     small_dense.register_with_numba()  # the loops these functions may call (mechanism.small_dense)
     return njit(cache=True)(func)

@@ -23,7 +23,7 @@ from typing import Callable, Sequence
 
 import can
 
-from protocol import cia301, cia402, pdo, units
+from redundant_hil.protocol import cia301, cia402, pdo, units
 
 from . import boot as production_boot
 from .boot import DriveExpectation

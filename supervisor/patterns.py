@@ -114,7 +114,7 @@ def pattern_margin(sv, plan: PlannedMotion, senses) -> float:
     xi (the drive's window) *and* on the mesh torque xi - rotor share, as every cycle
     holds them: s xi >= t + d with d = max(0, s rotor); xi shifted by s d has a uniform
     margin t and the upper bound headroom * xi_max - d (one LP, mechanism.parallel)."""
-    from mechanism.parallel import pattern_margin as margin_lp
+    from redundant_hil.mechanism.parallel import pattern_margin as margin_lp
 
     s = np.asarray(senses, float)
     d = np.maximum(0.0, s * plan.rotor_nm)

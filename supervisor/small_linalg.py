@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mechanism.small_dense import back_solve_in_place, cholesky_in_place, forward_solve_in_place, symmetric_eigenvalue_range
+from redundant_hil.mechanism.small_dense import back_solve_in_place, cholesky_in_place, forward_solve_in_place, symmetric_eigenvalue_range
 
 from .jit import compiled_lazily
 

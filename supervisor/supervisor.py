@@ -20,8 +20,8 @@ from typing import Callable
 
 import numpy as np
 
-from mechanism import LinearTransmission, Mechanism, MechanismError
-from protocol import cia402, units
+from redundant_hil.mechanism import LinearTransmission, Mechanism, MechanismError
+from redundant_hil.protocol import cia402, units
 
 from . import patterns
 from .patterns import PlannedMotion
@@ -292,7 +292,7 @@ class Supervisor:
         30-60 ms each (150-265 ms in all), longer than a 50 ms consumer time."""
         import can
 
-        from protocol import pdo
+        from redundant_hil.protocol import pdo
 
         cfg = self.config
         bus = can.Bus(interface="virtual", channel=f"hil-warm-up-{id(self)}", receive_own_messages=False)

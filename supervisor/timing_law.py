@@ -35,7 +35,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mechanism import parallel_paths
+from redundant_hil.mechanism import parallel_paths
 
 # A motor speed limit when the machine file gives none: 3000 rpm, a common servo rating.
 DEFAULT_MAX_MOTOR_SPEED_RAD_S = 3000.0 * 2.0 * math.pi / 60.0
@@ -264,7 +264,7 @@ def fastest_profile(c: PathCoefficients, senses, lines, limits: TimingLimits, ma
 
 def static_patterns(c: PathCoefficients, lines, limits: TimingLimits, max_torque) -> list[tuple[int, ...]]:
     """The sign patterns of ``lines`` that hold every margin on the path at rest (u = x = 0)."""
-    from mechanism.parallel import pattern_margin
+    from redundant_hil.mechanism.parallel import pattern_margin
 
     lines = np.asarray(lines, int)
     a = [ap[:, lines] for ap in c.a]

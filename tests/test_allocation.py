@@ -6,7 +6,7 @@ import itertools
 import numpy as np
 import pytest
 
-from supervisor.allocation import (
+from redundant_hil.supervisor.allocation import (
     STATUS_NOT_ALLOCATABLE,
     STATUS_OK,
     STATUS_SATURATED,
@@ -465,7 +465,7 @@ def test_verify_step_raises_on_out_of_box_internal_result(monkeypatch):
 def test_verify_step_raises_on_out_of_box_compiled_result(monkeypatch):
     """The compiled path verifies in a separate step (allocation_kernel.finish):
     run ``solve`` interpreted (``py_func``) around a broken ``allocate``."""
-    from supervisor import allocation_kernel as ak
+    from redundant_hil.supervisor import allocation_kernel as ak
 
     al = make(WRIST, [1, 1, 1, 1])
     real = ak.allocate
@@ -481,7 +481,7 @@ def test_verify_step_raises_on_out_of_box_compiled_result(monkeypatch):
         args[-2][:] = x_ok - 1e-12
         return ak.ACTIVE_SET, 1.0, 1, True, False
 
-    from supervisor import allocation
+    from redundant_hil.supervisor import allocation
 
     monkeypatch.setattr(allocation, "_COMPILED", [ak.solve.py_func])
     monkeypatch.setattr(ak, "allocate", wrong_sign)

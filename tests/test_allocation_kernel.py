@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from supervisor.allocation import STATUS_NOT_ALLOCATABLE, TorqueAllocator
+from redundant_hil.supervisor.allocation import STATUS_NOT_ALLOCATABLE, TorqueAllocator
 
 from test_allocation import ARM, TWIN, WRIST, random_3x6
 
@@ -238,7 +238,7 @@ def test_bad_numbers_name_the_argument():
 
 
 def test_kernel_constants_and_layouts_agree_with_the_reference():
-    from supervisor import allocation, allocation_kernel as ak
+    from redundant_hil.supervisor import allocation, allocation_kernel as ak
 
     for name in ("FEAS_RTOL", "VIOLATION_RTOL", "SINGULAR_RTOL", "RANK_CUT", "TAU_CLAMP"):
         assert getattr(ak, name) == getattr(allocation, "_" + name), name
@@ -260,12 +260,12 @@ def test_falls_back_to_the_reference_without_numba(monkeypatch):
     then takes the plain-Python path; kernel="numba" insists."""
     import sys
 
-    import supervisor
-    from supervisor import allocation
+    from redundant_hil import supervisor
+    from redundant_hil.supervisor import allocation
 
     monkeypatch.setattr(allocation, "_ak", None)
     monkeypatch.delattr(supervisor, "allocation_kernel", raising=False)
-    monkeypatch.setitem(sys.modules, "supervisor.allocation_kernel", None)
+    monkeypatch.setitem(sys.modules, "redundant_hil.supervisor.allocation_kernel", None)
     al = TorqueAllocator(2, 3, [1, 1, 1], 0.05, 1.0)
     assert al.kernel == "reference"
     assert al.solve([1.0, 0.1], ARM).feasible

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from mechanism import analysis as an
+from redundant_hil.mechanism import analysis as an
 
 A16 = np.array([[40.96, 40.96, 0.0], [5.12, 0.0, -24.0]])  # Chang & Tsai eq. (16)
 A17 = np.array([[40.96, -40.96, 0.0], [5.12, 0.0, -24.0]])  # eq. (17), motor 2 flipped

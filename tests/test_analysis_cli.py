@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tools import cmd_analyze, cmd_enumerate
+from redundant_hil.tools import cmd_analyze, cmd_enumerate
 
 
 def run(argv, capsys):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tools.cli import main
+from redundant_hil.tools.cli import main
 
 CORPUS = Path(__file__).resolve().parent / "data" / "malformed"
 FILES = sorted(CORPUS.glob("*.toml"))

@@ -11,14 +11,14 @@ from pathlib import Path
 import can
 import pytest
 
-from protocol import busload
+from redundant_hil.protocol import busload
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
 def report():
-    proc = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "--quick", "--json"], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", "redundant_hil", "bench", "--quick", "--json"], cwd=ROOT,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout)

@@ -14,8 +14,8 @@ import time
 import can
 import pytest
 
-from protocol.slcan_endpoint import SlcanEndpoint, format_frame as slcan_format, parse_frame as slcan_parse
-from protocol.socketcand_hub import CommandError, SocketcandHub, format_frame, parse_send
+from redundant_hil.protocol.slcan_endpoint import SlcanEndpoint, format_frame as slcan_format, parse_frame as slcan_parse
+from redundant_hil.protocol.socketcand_hub import CommandError, SocketcandHub, format_frame, parse_send
 from bus_helpers import recv_all
 
 CHANNEL = "vcan0"
@@ -525,7 +525,7 @@ def test_hosted_bus_is_a_member_of_its_own_hub():
     # member, in order, and no member gets its own frames back.
     import queue
 
-    from protocol.socketcand_hub import HostedBus
+    from redundant_hil.protocol.socketcand_hub import HostedBus
 
     host = HostedBus(channel=CHANNEL, port=0)
     got, outbox, stop = [], queue.Queue(), threading.Event()
@@ -579,7 +579,7 @@ def test_hosted_bus_is_a_member_of_its_own_hub():
 
 def test_hosted_bus_is_a_python_can_interface():
     assert "hil-host" in can.VALID_INTERFACES
-    from tools.crossprocess import free_tcp_port
+    from redundant_hil.tools.crossprocess import free_tcp_port
 
     port = free_tcp_port()
     bus = can.Bus(interface="hil-host", channel=CHANNEL, host="127.0.0.1", port=port)

@@ -19,11 +19,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 class HubProcess:
-    """`python -m tools.cli bus ...` with its stdout lines readable with a timeout."""
+    """`python -m redundant_hil bus ...` with its stdout lines readable with a timeout."""
 
     def __init__(self, *args: str):
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tools.cli", "bus", *args],
+            [sys.executable, "-m", "redundant_hil", "bus", *args],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         self.lines: queue.Queue[str] = queue.Queue()

@@ -7,7 +7,7 @@ the assertions is "no frame lost, no batching or timeout-driven delays".
 """
 from __future__ import annotations
 
-from protocol.socketcand_hub import SocketcandHub, measure_latency
+from redundant_hil.protocol.socketcand_hub import SocketcandHub, measure_latency
 
 
 def test_one_way_latency_at_1khz_control_load():

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from tools.campaign import (
+from redundant_hil.tools.campaign import (
     CampaignError, Variant, _ResultsFile, campaign_throughput, expand, load_results, run_campaign, run_variant,
 )  # fmt: skip
-from tools.cli import main
-from tools.scenario import SCENARIO_DIR, shipped_scenarios
+from redundant_hil.tools.cli import main
+from redundant_hil.tools.scenario import SCENARIO_DIR, shipped_scenarios
 
 SHORT_BASE = """
 name = "short"
@@ -243,7 +243,7 @@ def test_process_pool_outputs_and_resume(sweep3, tmp_path, capsys):
 def test_ctrl_c_keeps_finished_runs(sweep3, tmp_path):
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "campaign", str(sweep3), "--workers", "1", "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "redundant_hil", "campaign", str(sweep3), "--workers", "1", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
     try:
         deadline = time.monotonic() + 120
@@ -275,7 +275,7 @@ def test_dask_local_cluster(sweep3, tmp_path):
 
 def test_bad_scheduler_address_is_exit_2(sweep3, tmp_path, capsys, monkeypatch):
     pytest.importorskip("dask.distributed")
-    monkeypatch.setattr("tools.campaign.DASK_CONNECT_TIMEOUT_S", 1)
+    monkeypatch.setattr("redundant_hil.tools.campaign.DASK_CONNECT_TIMEOUT_S", 1)
     assert main(["campaign", str(sweep3), "--scheduler", "tcp://127.0.0.1:1", "--out", str(tmp_path / "o")]) == 2
     assert "cannot connect" in capsys.readouterr().err
 
@@ -286,7 +286,7 @@ def test_campaign_throughput_is_runs_per_second(sweep3):
 
 
 def test_runs_are_started_longest_first():
-    from tools.campaign import Variant, longest_first
+    from redundant_hil.tools.campaign import Variant, longest_first
 
     runs = [Variant(run_id=str(i), name=f"r{i}", data={"timing": {"duration_s": d}}, path="", source="")
             for i, d in enumerate([1.0, 4.0, 2.5, 4.0])]

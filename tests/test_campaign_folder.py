@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from tools import campaign_folder
-from tools.campaign import CampaignError, load_results, run_campaign
+from redundant_hil.tools import campaign_folder
+from redundant_hil.tools.campaign import CampaignError, load_results, run_campaign
 
 
 def test_a_second_campaign_on_the_same_folder_is_refused(tmp_path):
@@ -28,7 +28,7 @@ def test_the_lock_is_refused_across_processes_and_freed_when_the_holder_dies(tmp
     holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        out = subprocess.run([sys.executable, "-m", "tools.cli", "campaign", "scenarios/sweeps/arm2_fault_sweep.toml", "--out", str(tmp_path)],
+        out = subprocess.run([sys.executable, "-m", "redundant_hil", "campaign", "scenarios/sweeps/arm2_fault_sweep.toml", "--out", str(tmp_path)],
                              capture_output=True, text=True, timeout=120)
         assert out.returncode == 2 and f"pid {holder.pid}" in out.stderr and "Traceback" not in out.stderr
     finally:

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from protocol.socketcand_hub import SocketcandHub
-from tools.crossprocess import combine, free_tcp_port, hosted_bus_args, realtime_crossprocess, socketcand_args, start_rig_process
-from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
+from redundant_hil.protocol.socketcand_hub import SocketcandHub
+from redundant_hil.tools.crossprocess import combine, free_tcp_port, hosted_bus_args, realtime_crossprocess, socketcand_args, start_rig_process
+from redundant_hil.tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
 PLANT_CRITERIA = ("contact_losses_redundant", "wrong_sign_setpoints", "tracking_error_before_fault_rad")
 
@@ -37,7 +37,7 @@ def _run_two_processes(scenario: Path, bus_args: list[str], tmp_path: Path, timi
     report = tmp_path / "rig.json"
     rig = start_rig_process(scenario, bus_args, timing, report)
     try:
-        sv = subprocess.run([sys.executable, "-m", "tools.cli", "supervisor", str(scenario), *bus_args, "--timing", timing,
+        sv = subprocess.run([sys.executable, "-m", "redundant_hil", "supervisor", str(scenario), *bus_args, "--timing", timing,
                              "--json", "--rig-report", str(report), "--out", str(tmp_path / "supervisor.json")],
                             capture_output=True, text=True, timeout=120)
         rig_out, _ = rig.communicate(timeout=30)
@@ -89,7 +89,7 @@ def test_lockstep_with_the_rig_hosting_the_bus_gives_the_in_process_verdict(tmp_
     report = tmp_path / "rig.json"
     rig = start_rig_process(path, hosted_bus_args(port), "lockstep", report)
     try:
-        sv = subprocess.run([sys.executable, "-m", "tools.cli", "supervisor", str(path), *socketcand_args(port),
+        sv = subprocess.run([sys.executable, "-m", "redundant_hil", "supervisor", str(path), *socketcand_args(port),
                              "--timing", "lockstep", "--json", "--rig-report", str(report)],
                             capture_output=True, text=True, timeout=120)
         rig_out, _ = rig.communicate(timeout=30)
@@ -104,10 +104,10 @@ def test_lockstep_with_the_rig_hosting_the_bus_gives_the_in_process_verdict(tmp_
 
 
 def test_supervisor_side_needs_no_drive_emulation():
-    code = "import sys, tools.cmd_supervisor, tools.crossprocess; print(' '.join(sorted(sys.modules)))"
+    code = "import sys, redundant_hil.tools.cmd_supervisor, redundant_hil.tools.crossprocess; print(' '.join(sorted(sys.modules)))"
     mods = set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split())
-    assert not {m for m in mods if m == "drive" or m.startswith("drive.")}
-    assert "tools.rig" not in mods and "numba" not in mods
+    assert not {m for m in mods if m == "redundant_hil.drive" or m.startswith("redundant_hil.drive.")}
+    assert "redundant_hil.tools.rig" not in mods and "numba" not in mods
 
 
 SLOW_SINE = """

@@ -9,9 +9,9 @@ import tomllib
 import numpy as np
 import pytest
 
-import mechanism
-from mechanism import analysis, design, gearing, nonreversing, synthesis
-from tools import cmd_design
+from redundant_hil import mechanism
+from redundant_hil.mechanism import analysis, design, gearing, nonreversing, synthesis
+from redundant_hil.tools import cmd_design
 
 
 def run(argv, capsys):
@@ -166,7 +166,7 @@ def test_mao_static_balance_and_printed_product(rrr3_circle):
     r = nonreversing.printed_particular_residual(st)
     assert r["solve"] < 1e-9 and r["printed_product"] > 10.0  # ARS1 * Force is not a balance
     assert np.all(nonreversing.nonredundant(st, (0, 1, 2))["xi"][:, :3].std(axis=0) > 0)
-    from mechanism.parallel import sign_changes
+    from redundant_hil.mechanism.parallel import sign_changes
 
     assert list(sign_changes(nonreversing.nonredundant(st, (0, 1, 2))["xi"][:, :3])) == [2, 2, 2]
     assert list(sign_changes(nonreversing.pseudo_inverse(st)["xi"])) == [2] * 6
@@ -227,7 +227,7 @@ def test_task_design_and_mechanism_file(tmp_path):
 
 
 def test_designed_machine_holds_in_closed_loop(tmp_path):
-    from tools import design_check
+    from redundant_hil.tools import design_check
 
     task = design.parse_task(tomllib.loads(design.example_task_toml().replace("duration_s = 3.0", "duration_s = 2.2")
                                            .replace("fault_at_s = 1.5", "fault_at_s = 1.2")), "example.toml")

@@ -4,10 +4,10 @@ import time
 
 import can
 
-from drive.testing import DriveHarness
-from protocol import cia301
-from protocol.cia301 import NmtCommand, NmtState
-from protocol.cia402 import State402 as S
+from redundant_hil.drive.testing import DriveHarness
+from redundant_hil.protocol import cia301
+from redundant_hil.protocol.cia301 import NmtCommand, NmtState
+from redundant_hil.protocol.cia402 import State402 as S
 
 NODE = 8
 
@@ -54,7 +54,7 @@ def test_protocol_decoders_raise_clear_errors():
         cia301.decode_sync(cia301.frame(0x80, b"\x01\x02"))
     with pytest.raises(cia301.FrameError, match="8 data bytes"):
         cia301.decode_emcy(cia301.frame(0x81, b"\x01"))
-    from protocol.pdo import decode_tpdo1
+    from redundant_hil.protocol.pdo import decode_tpdo1
     with pytest.raises(cia301.FrameError, match="mapping needs 8"):
         decode_tpdo1(b"\x00" * 7)
 

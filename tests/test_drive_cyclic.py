@@ -5,10 +5,10 @@ import random
 import numpy as np
 import pytest
 
-from drive.testing import DriveHarness
-from protocol import cia301, units
-from protocol.cia301 import NmtCommand, NmtState
-from protocol.cia402 import State402 as S
+from redundant_hil.drive.testing import DriveHarness
+from redundant_hil.protocol import cia301, units
+from redundant_hil.protocol.cia301 import NmtCommand, NmtState
+from redundant_hil.protocol.cia402 import State402 as S
 
 
 def test_bootup_and_nmt_states():

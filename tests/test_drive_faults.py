@@ -1,11 +1,11 @@
 """Injectable faults: each behaves as specified, deterministically."""
 import pytest
 
-from drive import FAULT_KINDS
-from drive.testing import DriveHarness
-from protocol import cia301, cia402
-from protocol.cia402 import State402 as S
-from protocol.pdo import decode_tpdo1
+from redundant_hil.drive import FAULT_KINDS
+from redundant_hil.drive.testing import DriveHarness
+from redundant_hil.protocol import cia301, cia402
+from redundant_hil.protocol.cia402 import State402 as S
+from redundant_hil.protocol.pdo import decode_tpdo1
 
 
 def enabled(**kw):

@@ -8,8 +8,8 @@ import canopen
 import cantools
 import pytest
 
-from drive import DriveConfig, EmulatedDrive, ServeThread, bus_sender
-from protocol.od import EDS_PATH
+from redundant_hil.drive import DriveConfig, EmulatedDrive, ServeThread, bus_sender
+from redundant_hil.protocol.od import EDS_PATH
 
 NODE = 3
 
@@ -103,7 +103,7 @@ def test_base_node_402_reaches_operation_enabled_in_cst(rig, tmp_path):
         record_bus.shutdown()
 
     # the recording decodes with the exported DBC
-    from tools import cmd_export
+    from redundant_hil.tools import cmd_export
     import argparse
     dbc_path = tmp_path / "drives.dbc"
     parser = argparse.ArgumentParser()
@@ -157,14 +157,14 @@ def test_stock_master_remaps_a_tpdo_over_sdo(rig):
 
 
 def test_serve_two_drives_for_a_duration():
-    from drive import serve
+    from redundant_hil.drive import serve
     channel = f"serve-{uuid.uuid4().hex}"
     drive_bus = can.Bus(interface="virtual", channel=channel)
     master = can.Bus(interface="virtual", channel=channel)
     try:
         drives = [EmulatedDrive(DriveConfig(node_id=n, heartbeat_producer_ms=20), bus_sender(drive_bus))
                   for n in (1, 2)]
-        from protocol import cia301
+        from redundant_hil.protocol import cia301
         for n in (1, 2):
             master.send(cia301.sdo_upload_request(n, 0x1018, 2))
         received = serve(drive_bus, drives, duration_s=0.15)

@@ -11,9 +11,11 @@ def imported_project_packages(package: str) -> set[str]:
     for path in (ROOT / package).rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
+                names = [a.name.removeprefix("redundant_hil.") for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module == "redundant_hil":
+                names = [a.name for a in node.names]  # from redundant_hil import mechanism
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                names = [node.module]
+                names = [node.module.removeprefix("redundant_hil.")]
             else:
                 continue
             found |= {n.split(".")[0] for n in names} & PROJECT

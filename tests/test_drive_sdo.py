@@ -3,10 +3,10 @@ import struct
 
 import pytest
 
-from drive.testing import DriveHarness
-from protocol import cia301
-from protocol.cia301 import SdoAbort
-from protocol.cia402 import State402 as S
+from redundant_hil.drive.testing import DriveHarness
+from redundant_hil.protocol import cia301
+from redundant_hil.protocol.cia301 import SdoAbort
+from redundant_hil.protocol.cia402 import State402 as S
 
 
 def u16(v):
@@ -182,7 +182,7 @@ def test_predefined_error_field(h):
 
 
 def test_counters_readable_over_sdo(h):
-    from protocol.make_eds import COUNTER_OBJECTS
+    from redundant_hil.protocol.make_eds import COUNTER_OBJECTS
     h.sdo_write(0x60E1, 0, u16(0))
     h.cycle(0x0F, -100)
     sub = COUNTER_OBJECTS.index("clamp_negative_limit") + 1

@@ -10,12 +10,12 @@ import canopen
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from drive import DriveConfig, EmulatedDrive, ServeThread, bus_sender
-from drive.emulated import EMCY_LOG_LENGTH, EMCY_PENDING_CODES
-from drive.testing import DriveHarness
-from protocol import cia301
-from protocol.cia402 import State402 as S
-from protocol.od import EDS_PATH
+from redundant_hil.drive import DriveConfig, EmulatedDrive, ServeThread, bus_sender
+from redundant_hil.drive.emulated import EMCY_LOG_LENGTH, EMCY_PENDING_CODES
+from redundant_hil.drive.testing import DriveHarness
+from redundant_hil.protocol import cia301
+from redundant_hil.protocol.cia402 import State402 as S
+from redundant_hil.protocol.od import EDS_PATH
 
 NODE = 5
 RX, TX = 0x600 + NODE, 0x580 + NODE

@@ -1,9 +1,9 @@
 """CiA 402 power state machine of the emulated drive: every transition, statusword bits."""
 import pytest
 
-from drive.testing import DriveHarness
-from protocol import cia402 as p
-from protocol.cia402 import State402 as S
+from redundant_hil.drive.testing import DriveHarness
+from redundant_hil.protocol import cia402 as p
+from redundant_hil.protocol.cia402 import State402 as S
 
 SHUT, ON, ENABLE, DISV, QS, RESET = (p.CMD_SHUTDOWN, p.CMD_SWITCH_ON, p.CMD_ENABLE_OPERATION,
                                      p.CMD_DISABLE_VOLTAGE, p.CMD_QUICK_STOP, p.CMD_FAULT_RESET)

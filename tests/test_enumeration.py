@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from mechanism import enumeration as en
+from redundant_hil.mechanism import enumeration as en
 
 
 def rows(p):
@@ -195,7 +195,7 @@ def test_chen_table1_isotropy_with_zero_elements(pairs):
 
 def test_chen_table1_omission_is_really_realisable():
     """gs2-3 with (J^T J)_13 = (J^T J)_23 = 0: solve eq. (13) explicitly."""
-    from mechanism.analysis import isotropy
+    from redundant_hil.mechanism.analysis import isotropy
 
     M = np.array([[1.0, 0.3, 0.0], [0.3, 1.0, 0.0], [0.0, 0.0, 1.0]])  # (13) = (23) = 0
     a = 1.0
@@ -227,8 +227,8 @@ def test_identify_is_cheap_for_large_mechanisms():
 
 
 def test_hil_cli_registers_the_commands():
-    cli = pytest.importorskip("tools.cli")
-    assert "tools.cmd_analyze" in cli.COMMAND_MODULES and "tools.cmd_enumerate" in cli.COMMAND_MODULES
+    cli = pytest.importorskip("redundant_hil.tools.cli")
+    assert "redundant_hil.tools.cmd_analyze" in cli.COMMAND_MODULES and "redundant_hil.tools.cmd_enumerate" in cli.COMMAND_MODULES
     try:
         parser = cli.build_parser()
     except ImportError as exc:  # another team's command module is not there yet

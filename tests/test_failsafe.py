@@ -24,14 +24,14 @@ from pathlib import Path
 import can
 import pytest
 
-from protocol import cia301, cia402
-from protocol.socketcand_hub import quiet_python_can_socketcand_logging
-from tools.crossprocess import socketcand_args, start_hub_process, start_rig_process
-from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
+from redundant_hil.protocol import cia301, cia402
+from redundant_hil.protocol.socketcand_hub import quiet_python_can_socketcand_logging
+from redundant_hil.tools.crossprocess import socketcand_args, start_hub_process, start_rig_process
+from redundant_hil.tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
 NODES = (1, 2, 3)
 QUICK_STOP = cia402.CMD_QUICK_STOP
-SUPERVISOR_CMD = os.environ.get("HIL_TEST_SUPERVISOR", "-m tools.cli").split()
+SUPERVISOR_CMD = os.environ.get("HIL_TEST_SUPERVISOR", "-m redundant_hil").split()
 
 
 def _scenario(tmp_path: Path, duration_s: float = 20.0, period_s: float = 0.001, mode: str = "lockstep", extra: str = "") -> Path:
@@ -289,14 +289,14 @@ def test_an_sdo_timeout_during_boot_is_a_refused_boot(hub, tmp_path):
 
 FORCED = """
 import sys
-from supervisor.supervisor import Supervisor
+from redundant_hil.supervisor.supervisor import Supervisor
 step = Supervisor.step
 def failing_step(self):
     if self.master.cycle == 500:
         raise ZeroDivisionError("forced in cycle 500")
     step(self)
 Supervisor.step = failing_step
-from tools.cli import main
+from redundant_hil.tools.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -353,7 +353,7 @@ def test_a_non_finite_plant_never_passes_and_its_drives_stop(tmp_path):
 
 
 def test_a_non_finite_number_in_the_supervisor_stops_before_it_reaches_a_drive(tmp_path, monkeypatch):
-    from supervisor.supervisor import Supervisor
+    from redundant_hil.supervisor.supervisor import Supervisor
 
     real = Supervisor._estimate_q
 
@@ -372,8 +372,8 @@ def test_a_non_finite_number_in_the_supervisor_stops_before_it_reaches_a_drive(t
 
 
 def test_the_normal_end_brakes_then_stops_each_node(tmp_path):
-    from tools.recording import RunRecorder
-    from tools.runner import run_with_logs
+    from redundant_hil.tools.recording import RunRecorder
+    from redundant_hil.tools.runner import run_with_logs
 
     sc = load_scenario(SCENARIO_DIR / "arm2_baseline.toml")
     result = run_with_logs(sc, tmp_path, show_progress=False)

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from tools.campaign import CampaignError, expand, run_campaign
-from tools.campaign_quality import CONFUSION_PNG, QUALITY_JSON, QUALITY_MD, classify, quality_report, toml_text
-from supervisor.fdir import FdirConfig
-from tools.scenario import SCENARIO_DIR, parse_scenario
+from redundant_hil.tools.campaign import CampaignError, expand, run_campaign
+from redundant_hil.tools.campaign_quality import CONFUSION_PNG, QUALITY_JSON, QUALITY_MD, classify, quality_report, toml_text
+from redundant_hil.supervisor.fdir import FdirConfig
+from redundant_hil.tools.scenario import SCENARIO_DIR, parse_scenario
 
 SWEEPS = SCENARIO_DIR / "sweeps"
 

@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-import mechanism
-from mechanism import MechanismError
-from mechanism.files import from_dict
-from mechanism.schema import MAX_DURATION_S
-from tools.machine import MachineError, parse_machine
-from tools.scenario import SCENARIO_DIR, ScenarioError, parse_scenario
+from redundant_hil import mechanism
+from redundant_hil.mechanism import MechanismError
+from redundant_hil.mechanism.files import from_dict
+from redundant_hil.mechanism.schema import MAX_DURATION_S
+from redundant_hil.tools.machine import MachineError, parse_machine
+from redundant_hil.tools.scenario import SCENARIO_DIR, ScenarioError, parse_scenario
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from protocol.hub_limits import RateLimitedLog, TokenBucket
-from protocol.socketcand_hub import SocketcandHub
+from redundant_hil.protocol.hub_limits import RateLimitedLog, TokenBucket
+from redundant_hil.protocol.socketcand_hub import SocketcandHub
 
 
 def _raw(port: int, rcvbuf: int | None = None) -> socket.socket:
@@ -137,7 +137,7 @@ def test_accept_failures_pause_the_listener_and_log_once_per_interval(caplog):
     hub = SocketcandHub(port=0, accept_backoff_s=0.2).bind()
     real = hub._listener
     hub._listener = _FailingListener(real)
-    with caplog.at_level(logging.WARNING, logger="protocol.socketcand_hub"):
+    with caplog.at_level(logging.WARNING, logger="redundant_hil.protocol.socketcand_hub"):
         for _ in range(500):
             hub._accept()
     assert hub.accept_failures == 500

@@ -5,7 +5,7 @@ import time
 import can
 import pytest
 
-from protocol.lockstep_bus import INTERFACE_NAME
+from redundant_hil.protocol.lockstep_bus import INTERFACE_NAME
 
 
 def _bus(channel, **kw):

@@ -11,10 +11,10 @@ from pathlib import Path
 import can
 import pytest
 
-from protocol import cia301
-from protocol.socketcand_hub import quiet_python_can_socketcand_logging
-from tools.crossprocess import socketcand_args, start_hub_process
-from tools.machine import MachineError, load_machine, parse_machine
+from redundant_hil.protocol import cia301
+from redundant_hil.protocol.socketcand_hub import quiet_python_can_socketcand_logging
+from redundant_hil.tools.crossprocess import socketcand_args, start_hub_process
+from redundant_hil.tools.machine import MachineError, load_machine, parse_machine
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "docs" / "examples" / "arm2_machine.toml"
 
@@ -81,11 +81,11 @@ def test_hil_supervisor_machine_holds_the_pose_until_sigint_then_stops_each_node
     rig = sv = None
     try:
         bus = socketcand_args(port)
-        rig = subprocess.Popen([sys.executable, "-m", "tools.cli", "rig", "--machine", str(machine_file), *bus, "--report", str(tmp_path / "rig.json")],
+        rig = subprocess.Popen([sys.executable, "-m", "redundant_hil", "rig", "--machine", str(machine_file), *bus, "--report", str(tmp_path / "rig.json")],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         line = rig.stdout.readline()
         assert line.startswith("hil rig: ready"), (line, rig.poll())
-        sv = subprocess.Popen([sys.executable, "-m", "tools.cli", "supervisor", "--machine", str(machine_file), *bus, "--json"],
+        sv = subprocess.Popen([sys.executable, "-m", "redundant_hil", "supervisor", "--machine", str(machine_file), *bus, "--json"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 60
         while sum(1 for m in frames if m.arbitration_id == cia301.COB_SYNC) < 300:  # 1.2 s of holding

@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import mechanism
-from mechanism import MechanismError, TransmissionLine
-from mechanism.builtins import arm2_structure_matrix
+from redundant_hil import mechanism
+from redundant_hil.mechanism import MechanismError, TransmissionLine
+from redundant_hil.mechanism.builtins import arm2_structure_matrix
 
 DATA = Path(__file__).parent / "data"
 

@@ -19,10 +19,10 @@ import math
 import numpy as np
 import pytest
 
-import mechanism
-from mechanism import MechanismError
-from mechanism import parallel_paths as pp
-from mechanism.parallel import (
+from redundant_hil import mechanism
+from redundant_hil.mechanism import MechanismError
+from redundant_hil.mechanism import parallel_paths as pp
+from redundant_hil.mechanism.parallel import (
     BASE_ONLY,
     DEFAULT_SENSES,
     JOINT_NAMES,

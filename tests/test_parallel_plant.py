@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import mechanism
-from mechanism import parallel_paths as pp
-from mechanism.parallel import SignConstrainedQP
-from plant import Plant
+from redundant_hil import mechanism
+from redundant_hil.mechanism import parallel_paths as pp
+from redundant_hil.mechanism.parallel import SignConstrainedQP
+from redundant_hil.plant import Plant
 
 PERIOD_S = 0.4
 CONTROL_DT_S = 1.0e-3

@@ -18,13 +18,13 @@ import math
 import numpy as np
 import pytest
 
-from mechanism import parallel_paths as pp
-from mechanism.files import read_toml
-from mechanism.parallel import pattern_margin
-from supervisor.allocation import TorqueAllocator
-from supervisor.control import CuttingPath
-from tools.scenario import SCENARIO_DIR, ScenarioError, build, load_scenario, parse_scenario
-from tools.scenario import _load_fn, _planned_load_fn
+from redundant_hil.mechanism import parallel_paths as pp
+from redundant_hil.mechanism.files import read_toml
+from redundant_hil.mechanism.parallel import pattern_margin
+from redundant_hil.supervisor.allocation import TorqueAllocator
+from redundant_hil.supervisor.control import CuttingPath
+from redundant_hil.tools.scenario import SCENARIO_DIR, ScenarioError, build, load_scenario, parse_scenario
+from redundant_hil.tools.scenario import _load_fn, _planned_load_fn
 
 
 def test_cutting_path_starts_and_stops_at_rest_on_the_printed_path():
@@ -186,7 +186,7 @@ def test_allocation_is_made_for_the_pose_where_the_torque_acts():
     measured pose, the internal preload leaks a wrench d(A xi)/dq (q_act - q) (near the
     folded leg of the 3-RRR on Mao's arc ~950 /s^2 per unit inertia, over kp) and the
     arc diverged in closed loop (scenarios/rrr3_arc.toml)."""
-    from supervisor.supervisor import COMMAND_DELAY_PERIODS
+    from redundant_hil.supervisor.supervisor import COMMAND_DELAY_PERIODS
 
     sc = load_scenario(SCENARIO_DIR / "rrr3_arc.toml")
     rig, master, sv, buses = build(sc)

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-import mechanism
-from plant import Plant, SensorConfig, Sensors
+from redundant_hil import mechanism
+from redundant_hil.plant import Plant, SensorConfig, Sensors
 
 
 def null_vector(a: np.ndarray) -> np.ndarray:

@@ -14,9 +14,9 @@ import math
 import numpy as np
 import pytest
 
-import mechanism
-from plant import Plant
-from plant.dynamics import KERNEL_ENV
+from redundant_hil import mechanism
+from redundant_hil.plant import Plant
+from redundant_hil.plant.dynamics import KERNEL_ENV
 
 RTOL = 1e-9
 PERIODS = 1000  # 1 s at 1 kHz
@@ -109,8 +109,8 @@ PARALLEL_PERIOD_S = 0.4  # one circle (Mao 3.2.2), open loop as in tests/test_pa
 def _circle_inputs(name: str):
     """Start state and per-period (load, motor torques) of the circle: computed once,
     fed to both implementations (the allocation is the slow part)."""
-    from mechanism import parallel_paths as pp
-    from mechanism.parallel import SignConstrainedQP
+    from redundant_hil.mechanism import parallel_paths as pp
+    from redundant_hil.mechanism.parallel import SignConstrainedQP
 
     mech = mechanism.load(name)
     if mech.k == 3:
@@ -219,7 +219,7 @@ def test_step_returns_fresh_state_arrays():
 
 def test_one_compiled_specialization():
     """Every call site passes the same dtypes and layouts, so numba compiles once."""
-    from plant import kernel
+    from redundant_hil.plant import kernel
 
     plant = Plant(mechanism.load("twin1"), kernel="numba")
     state = plant.initial_state()

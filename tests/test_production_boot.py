@@ -6,13 +6,13 @@ import time
 
 import pytest
 
-from protocol import cia301
-from protocol.profiles import AWKWARD, SHIPPED, TYPICAL_SERVO, DriveProfile
-from supervisor.boot import DriveExpectation
-from supervisor.master import BootError, WaitBounds
-from supervisor.operation import Operation
-from supervisor.stops import BOOT, EXIT_BOOT
-from tools.scenario import ScenarioError, build, load_scenario, open_lockstep_bus, parse_scenario, run_scenario
+from redundant_hil.protocol import cia301
+from redundant_hil.protocol.profiles import AWKWARD, SHIPPED, TYPICAL_SERVO, DriveProfile
+from redundant_hil.supervisor.boot import DriveExpectation
+from redundant_hil.supervisor.master import BootError, WaitBounds
+from redundant_hil.supervisor.operation import Operation
+from redundant_hil.supervisor.stops import BOOT, EXIT_BOOT
+from redundant_hil.tools.scenario import ScenarioError, build, load_scenario, open_lockstep_bus, parse_scenario, run_scenario
 
 ARM2 = "scenarios/arm2_baseline.toml"
 
@@ -98,9 +98,9 @@ def test_an_identity_mismatch_is_refused_with_one_line_naming_node_subindex_expe
 
 
 def test_a_transition_slower_than_its_bound_is_refused_on_the_wall_clock():
-    from protocol.profiles import IDEAL
-    from tools.rig import Rig, RigConfig
-    from tools.scenario import build_supervisor
+    from redundant_hil.protocol.profiles import IDEAL
+    from redundant_hil.tools.rig import Rig, RigConfig
+    from redundant_hil.tools.scenario import build_supervisor
 
     sc = arm2()
     slow = DriveProfile("slow", transition_s=(2.0, 2.0))  # node 1 only
@@ -163,8 +163,8 @@ def test_profiles_per_line_in_a_scenario_file_and_their_errors(tmp_path):
 
 
 def test_tpdo_jitter_holds_tpdos_back_on_the_wall_clock():
-    from drive.profiles import ProfiledDrive
-    from drive.config import DriveConfig
+    from redundant_hil.drive.profiles import ProfiledDrive
+    from redundant_hil.drive.config import DriveConfig
 
     now = [0.0]
     sent = []

@@ -6,12 +6,12 @@ import cantools
 import pytest
 from canopen.objectdictionary import import_od
 
-from protocol import cia301, cia402, pdo, units
-from protocol.cia301 import NmtCommand, NmtState
-from protocol.cia402 import State402 as S
-from protocol.dbc import build_database
-from protocol.make_eds import eds_text
-from protocol.od import EDS_PATH, load_object_dictionary
+from redundant_hil.protocol import cia301, cia402, pdo, units
+from redundant_hil.protocol.cia301 import NmtCommand, NmtState
+from redundant_hil.protocol.cia402 import State402 as S
+from redundant_hil.protocol.dbc import build_database
+from redundant_hil.protocol.make_eds import eds_text
+from redundant_hil.protocol.od import EDS_PATH, load_object_dictionary
 
 
 # ------------------------------------------------------------------ units
@@ -125,7 +125,7 @@ def test_pdo_codec_default_mappings():
 
 # --------------------------------------------------------------------- EDS
 def test_eds_file_is_generated_from_the_table():
-    assert EDS_PATH.read_text() == eds_text(), "rerun: python -m protocol.make_eds"
+    assert EDS_PATH.read_text() == eds_text(), "rerun: python -m redundant_hil.protocol.make_eds"
 
 
 def test_eds_loads_with_canopen_import_od():
@@ -166,7 +166,7 @@ def test_dbc_from_pdo_mapping_roundtrip(tmp_path):
 
 
 def test_hil_export_dbc_command(tmp_path, capsys):
-    from tools import cmd_export
+    from redundant_hil.tools import cmd_export
     parser = argparse.ArgumentParser()
     cmd_export.register(parser.add_subparsers(dest="command"))
     out = tmp_path / "x.dbc"
@@ -183,14 +183,14 @@ def test_hil_export_dbc_command(tmp_path, capsys):
 
 
 def test_cli_registers_export():
-    import tools.cli as cli
-    assert "tools.cmd_export" in cli.COMMAND_MODULES
+    import redundant_hil.tools.cli as cli
+    assert "redundant_hil.tools.cmd_export" in cli.COMMAND_MODULES
 
 
 def test_statusword_table_decodes_as_the_masks_do():
     # decode_statusword looks the state up by bits 0..6; every statusword must decode
     # as the CiA 402 masks say (first matching state, else UNKNOWN).
-    from protocol import cia402
+    from redundant_hil.protocol import cia402
 
     for sw in range(0x10000):
         want = next((state for state, (mask, value) in cia402.STATUSWORD_MASKS.items() if sw & mask == value),

@@ -13,7 +13,7 @@ import can
 import numpy as np
 import pytest
 
-from tools.recording import EVENTS_FILE, META_FILE, SIGNALS_FILE, RunRecorder, signal_columns
+from redundant_hil.tools.recording import EVENTS_FILE, META_FILE, SIGNALS_FILE, RunRecorder, signal_columns
 
 REPO = Path(__file__).resolve().parents[1]
 JOINTS = ("shoulder", "elbow")
@@ -230,7 +230,7 @@ KILLED_RUN = textwrap.dedent("""
     import can
     sys.path.insert(0, sys.argv[3])
     from test_recording import JOINTS, LINES, synthetic_cycles
-    from tools.recording import RunRecorder
+    from redundant_hil.tools.recording import RunRecorder
     rec = RunRecorder(sys.argv[1], JOINTS, LINES, can_log=sys.argv[2], flush_rows=200, flush_interval_s=1e9)
     for i, row in enumerate(synthetic_cycles(1.0)):
         if i == 750:
@@ -286,7 +286,7 @@ def test_atexit_closes_a_recorder_that_was_never_closed(tmp_path):
     folder = tmp_path / "run"
     code = textwrap.dedent(f"""
         import can
-        from tools.recording import RunRecorder
+        from redundant_hil.tools.recording import RunRecorder
         rec = RunRecorder({str(folder)!r}, ["j"], ["a", "b"], can_log="can.blf", flush_interval_s=1e9)
         for i in range(10):
             rec.record_cycle(i * 1e-3, "REDUNDANT", [0.0], [0.0], [0.0], [1, -1], [0, -2], [2, 0], [1, -1], [1, -1])

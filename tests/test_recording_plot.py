@@ -10,8 +10,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))     # the synthetic run lives in test_recording.py
 from test_recording import JOINTS, LINES, write_synthetic_run
-from tools.plotting import plot_run
-from tools.recording import RunRecorder
+from redundant_hil.tools.plotting import plot_run
+from redundant_hil.tools.recording import RunRecorder
 
 
 def _png_size(path):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from tools.scenario import load_scenario, run_scenario, shipped_scenarios
+from redundant_hil.tools.scenario import load_scenario, run_scenario, shipped_scenarios
 
 # Known defects, kept visible: strict, so a fix turns them into failures to un-mark.
 KNOWN_FAILING: dict[str, str] = {}  # scenario stem -> reason; none at present

@@ -7,7 +7,7 @@ import time
 import can
 
 from bus_helpers import pty_command
-from protocol.slcan_endpoint import SlcanEndpoint
+from redundant_hil.protocol.slcan_endpoint import SlcanEndpoint
 
 
 def test_frames_the_bus_cannot_carry_are_refused_with_bel():
@@ -35,7 +35,7 @@ def test_frames_the_bus_cannot_carry_are_refused_with_bel():
 
 
 def test_a_socketcand_style_bus_is_known_to_carry_no_remote_frames():
-    from protocol.slcan_endpoint import _carries_fd, _carries_remote
+    from redundant_hil.protocol.slcan_endpoint import _carries_fd, _carries_remote
 
     hosted = type("HostedBus", (), {"protocol": can.CanProtocol.CAN_20})()
     assert not _carries_remote(hosted) and not _carries_fd(hosted)

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from mechanism import small_dense
-from supervisor import small_linalg
+from redundant_hil.mechanism import small_dense
+from redundant_hil.supervisor import small_linalg
 
 
 @pytest.mark.parametrize("n,k", [(2, 3), (3, 4), (3, 6)])
@@ -68,8 +68,8 @@ def test_gram_eigenvalue_range_of_the_scaled_normalised_used_columns():
 def test_cycle_kernels_written_as_loops_equal_their_formulas(n):
     """computed_torque and momentum_observer_step spell M x as loops (numba's @ calls
     BLAS): compiled and plain, they equal the matrix formulas of their docstrings."""
-    from supervisor.control import computed_torque
-    from supervisor.fdir import momentum_observer_step
+    from redundant_hil.supervisor.control import computed_torque
+    from redundant_hil.supervisor.fdir import momentum_observer_step
 
     rng = np.random.default_rng(n)
     for _ in range(20):

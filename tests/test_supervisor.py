@@ -8,27 +8,28 @@ import sys
 import can
 import pytest
 
-import mechanism
-from supervisor.control import Hold
-from supervisor.master import BootError, CanopenMaster, MasterConfig, WaitBounds
-from supervisor.supervisor import Supervisor, SupervisorConfig
-from tools.rig import Rig, RigConfig
-from tools.scenario import ScenarioError, load_scenario
+from redundant_hil import mechanism
+from redundant_hil.supervisor.control import Hold
+from redundant_hil.supervisor.master import BootError, CanopenMaster, MasterConfig, WaitBounds
+from redundant_hil.supervisor.supervisor import Supervisor, SupervisorConfig
+from redundant_hil.tools.rig import Rig, RigConfig
+from redundant_hil.tools.scenario import ScenarioError, load_scenario
 
 
 def _imports(module: str) -> set[str]:
-    code = f"import sys, {module}; print(' '.join(sorted(m.split('.')[0] for m in sys.modules)))"
+    code = (f"import sys, {module}; print(' '.join(sorted((m.split('.') + [''])[1] if m.startswith('redundant_hil.') "
+            f"else m.split('.')[0] for m in sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     return set(out.split())
 
 
 def test_supervisor_never_imports_drive_or_plant():
-    mods = _imports("supervisor.supervisor")
+    mods = _imports("redundant_hil.supervisor.supervisor")
     assert "drive" not in mods and "plant" not in mods
 
 
 def test_plant_never_imports_can_code():
-    mods = _imports("plant")
+    mods = _imports("redundant_hil.plant")
     assert not {"can", "protocol", "drive", "supervisor"} & mods
 
 
@@ -60,7 +61,7 @@ def test_boot_reports_the_drive_that_does_not_answer():
     ],
 )
 def test_bad_scenario_files_name_file_key_value_and_expectation(tmp_path, patch, expected):
-    from tools.scenario import SCENARIO_DIR
+    from redundant_hil.tools.scenario import SCENARIO_DIR
 
     text = (SCENARIO_DIR / "arm2_baseline.toml").read_text().replace(*patch)
     f = tmp_path / "bad.toml"
@@ -71,27 +72,27 @@ def test_bad_scenario_files_name_file_key_value_and_expectation(tmp_path, patch,
 
 
 def test_hil_run_json_and_exit_codes(tmp_path):
-    from tools.scenario import SCENARIO_DIR
+    from redundant_hil.tools.scenario import SCENARIO_DIR
 
     text = (SCENARIO_DIR / "arm2_baseline.toml").read_text().replace("duration_s = 2.5", "duration_s = 0.6")
     good = tmp_path / "short.toml"
     good.write_text(text)
-    out = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(good), "--json"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "run", str(good), "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert result["passed"] and result["criteria"]["contact_losses_redundant"]["passed"]
     strict = tmp_path / "strict.toml"
     strict.write_text(text.replace("max_tracking_error_rad = 0.02", "max_tracking_error_rad = 1e-9"))
-    out = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(strict)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "run", str(strict)], capture_output=True, text=True)
     assert out.returncode == 1 and "[FAIL] tracking_error_before_fault_rad" in out.stdout
     bad = tmp_path / "bad.toml"
     bad.write_text("mechanism = 3\n")
-    out = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(bad)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "run", str(bad)], capture_output=True, text=True)
     assert out.returncode == 2 and "mechanism = 3" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_hil_allocate_reports_setpoints_saturation_and_failures():
-    from tools.cmd_allocate import allocate
+    from redundant_hil.tools.cmd_allocate import allocate
 
     ok = allocate("arm2", "2,0.5", [], None, 0.02)
     xi = list(ok["xi_nm"].values())
@@ -103,9 +104,9 @@ def test_hil_allocate_reports_setpoints_saturation_and_failures():
     assert any(b["line"] == "m1" and b["side"] == "upper" for b in huge["binding"])
     degraded = allocate("arm2", "2,0.5", ["m2"], None, 0.02)
     assert degraded["xi_nm"]["m2"] == 0.0 and degraded["feasible"]
-    out = subprocess.run([sys.executable, "-m", "tools.cli", "allocate", "arm2", "--tau", "nan,1"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "allocate", "arm2", "--tau", "nan,1"], capture_output=True, text=True)
     assert out.returncode == 2 and "tau" in out.stderr and "Traceback" not in out.stderr
-    out = subprocess.run([sys.executable, "-m", "tools.cli", "allocate", "arm2", "--tau", "1,2,3"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "allocate", "arm2", "--tau", "1,2,3"], capture_output=True, text=True)
     assert out.returncode == 2 and "expected 2" in out.stderr
 
 
@@ -114,8 +115,8 @@ def test_integral_action_removes_the_droop_of_an_unmodelled_load():
     integral term of the scenario's [control] takes it out (and FDIR stays quiet)."""
     import dataclasses
 
-    from mechanism.files import read_toml
-    from tools.scenario import SCENARIO_DIR, parse_scenario, run_scenario
+    from redundant_hil.mechanism.files import read_toml
+    from redundant_hil.tools.scenario import SCENARIO_DIR, parse_scenario, run_scenario
 
     data = read_toml(SCENARIO_DIR / "arm2_baseline.toml", "scenario file")
     data["trajectory"] = {"kind": "hold", "q_rad": [0.0, 1.0]}
@@ -135,7 +136,7 @@ def test_integral_action_removes_the_droop_of_an_unmodelled_load():
 
 
 def test_scenario_the_bus_cannot_carry_is_rejected_and_a_busy_one_warned(tmp_path):
-    from tools.scenario import SCENARIO_DIR
+    from redundant_hil.tools.scenario import SCENARIO_DIR
 
     text = (SCENARIO_DIR / "wrist3_baseline.toml").read_text().replace("period_s = 0.00125", "period_s = 0.001")
     f = tmp_path / "wrist3_1khz.toml"
@@ -147,7 +148,7 @@ def test_scenario_the_bus_cannot_carry_is_rejected_and_a_busy_one_warned(tmp_pat
 
 
 def test_cycle_time_ring_keeps_memory_bounded():
-    from supervisor.supervisor import CycleTimes
+    from redundant_hil.supervisor.supervisor import CycleTimes
 
     times = CycleTimes(capacity=4)
     for v in range(10):
@@ -159,8 +160,8 @@ def test_cycle_time_ring_keeps_memory_bounded():
 def test_a_machine_leaving_its_model_ends_the_run_as_failed_not_as_a_crash():
     import dataclasses
 
-    from mechanism import MechanismError
-    from tools.scenario import SCENARIO_DIR, _run, build
+    from redundant_hil.mechanism import MechanismError
+    from redundant_hil.tools.scenario import SCENARIO_DIR, _run, build
 
     sc = load_scenario(SCENARIO_DIR / "arm2_baseline.toml")
     sc = dataclasses.replace(sc, duration_s=0.5)
@@ -187,7 +188,7 @@ def test_a_machine_leaving_its_model_ends_the_run_as_failed_not_as_a_crash():
 def test_leave_one_out_prediction_equals_refitting_without_the_line(name):
     # The encoder-frozen detector predicts each line's angle from the others with one fit
     # (the PRESS identity); it must be what a fit without that line gives.
-    from tools.scenario import SCENARIO_DIR, build
+    from redundant_hil.tools.scenario import SCENARIO_DIR, build
 
     sc = load_scenario(SCENARIO_DIR / f"{name}.toml")
     rig, master, sv, buses = build(sc)
@@ -217,7 +218,7 @@ def test_losing_m3_is_tracked_only_on_the_low_passed_estimate_and_a_near_singula
     Below min_remainder_conditioning the supervisor stops instead."""
     import dataclasses
 
-    from tools.scenario import SCENARIO_DIR, _run, build, run_scenario
+    from redundant_hil.tools.scenario import SCENARIO_DIR, _run, build, run_scenario
 
     sc = load_scenario(SCENARIO_DIR / "arm2_power_loss_m3.toml")
     sc = dataclasses.replace(sc, duration_s=2.0)

@@ -7,9 +7,9 @@ import time
 import can
 import canopen
 
-from protocol import cia301, cia402, pdo, units
-from protocol.od import EDS_PATH
-from supervisor.master import CanopenMaster, MasterConfig
+from redundant_hil.protocol import cia301, cia402, pdo, units
+from redundant_hil.protocol.od import EDS_PATH
+from redundant_hil.supervisor.master import CanopenMaster, MasterConfig
 
 NODE = 5
 STATUS = {cia402.CMD_SHUTDOWN: 0x0221, cia402.CMD_SWITCH_ON: 0x0233, cia402.CMD_ENABLE_OPERATION: 0x0237,

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import mechanism
-from supervisor.timing_law import (SlowedDown, TimingLimits, check_path_timing, path_coefficients, quintic_unit_speeds,
+from redundant_hil import mechanism
+from redundant_hil.supervisor.timing_law import (SlowedDown, TimingLimits, check_path_timing, path_coefficients, quintic_unit_speeds,
                                    time_optimal, uniform_scaling_duration)
 
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from supervisor import fdir
-from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
+from redundant_hil.supervisor import fdir
+from redundant_hil.tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
 
 def _delayed(tmp_path, delay_cycles: int, base: str = "arm2_bus_delay", extra: str = "") -> object:

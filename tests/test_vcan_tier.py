@@ -30,8 +30,8 @@ import can
 import cantools
 import pytest
 
-from tools.crossprocess import start_rig_process
-from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
+from redundant_hil.tools.crossprocess import start_rig_process
+from redundant_hil.tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
 from test_crossprocess import _assert_same_verdict, _short_power_loss
 
@@ -110,7 +110,7 @@ def _run_two_processes(scenario: Path, tmp_path: Path) -> tuple[dict, str]:
     report = tmp_path / "rig.json"
     rig = start_rig_process(scenario, VCAN, "lockstep", report)
     try:
-        sv = subprocess.run([sys.executable, "-m", "tools.cli", "supervisor", str(scenario), *VCAN, "--timing", "lockstep",
+        sv = subprocess.run([sys.executable, "-m", "redundant_hil", "supervisor", str(scenario), *VCAN, "--timing", "lockstep",
                              *SV_WAITS, "--json", "--rig-report", str(report)], capture_output=True, text=True, timeout=180, cwd=REPO)
         rig_out, _ = rig.communicate(timeout=30)
     finally:
@@ -148,7 +148,7 @@ def test_fault_scenario_across_processes_recorded_by_candump_and_decoded_by_the_
     assert cross["metrics"]["contact_losses"] == local.metrics["contact_losses"]
 
     dbc = tmp_path / "drives.dbc"
-    export = subprocess.run([sys.executable, "-m", "tools.cli", "export", "dbc", "--nodes", "1,2,3", "-o", str(dbc)],
+    export = subprocess.run([sys.executable, "-m", "redundant_hil", "export", "dbc", "--nodes", "1,2,3", "-o", str(dbc)],
                             capture_output=True, text=True, timeout=60, cwd=REPO)
     assert export.returncode == 0, export.stderr
     db = cantools.database.load_file(dbc)
@@ -185,7 +185,7 @@ def test_nmt_stop_by_cansend_isolates_the_drive_as_a_power_loss(tmp_path):
     report = tmp_path / "rig.json"
     with can.Bus(interface="socketcan", channel="vcan0", can_filters=[{"can_id": 0x080, "can_mask": 0x7FF}]) as watch:
         rig = start_rig_process(path, VCAN, "lockstep", report)
-        sv = subprocess.Popen([sys.executable, "-m", "tools.cli", "supervisor", str(path), *VCAN, "--timing", "lockstep",
+        sv = subprocess.Popen([sys.executable, "-m", "redundant_hil", "supervisor", str(path), *VCAN, "--timing", "lockstep",
                                *SV_WAITS, "--json", "--rig-report", str(report)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True, cwd=REPO)
         try:
@@ -260,7 +260,7 @@ def test_rig_behind_slcand_routed_by_cangw_runs_the_baseline(tmp_path):
             for src, dst in (("vcan0", "slcan0"), ("slcan0", "vcan0")):
                 _run([cangw, "-A", "-s", src, "-d", dst, "-e"])
             routes = True
-            sv = subprocess.run([sys.executable, "-m", "tools.cli", "supervisor", str(path), *VCAN, "--timing", "lockstep",
+            sv = subprocess.run([sys.executable, "-m", "redundant_hil", "supervisor", str(path), *VCAN, "--timing", "lockstep",
                                  *SV_WAITS, "--json", "--rig-report", str(report)], capture_output=True, text=True, timeout=180, cwd=REPO)
             rig_out, rig_err = rig.communicate(timeout=30)
     finally:

@@ -18,9 +18,9 @@ import uuid
 
 import can
 
-from protocol.slcan_endpoint import SlcanEndpoint
-from tools.crossprocess import serve_rig, write_json
-from tools.scenario import load_scenario
+from redundant_hil.protocol.slcan_endpoint import SlcanEndpoint
+from redundant_hil.tools.crossprocess import serve_rig, write_json
+from redundant_hil.tools.scenario import load_scenario
 
 
 def main(argv: list[str]) -> int:

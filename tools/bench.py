@@ -29,8 +29,8 @@ from contextlib import contextmanager
 
 import numpy as np
 
-import mechanism
-from protocol import busload
+from redundant_hil import mechanism
+from redundant_hil.protocol import busload
 
 from .scenario import SCENARIO_DIR, build, load_scenario, open_lockstep_bus, run_scenario, shipped_scenarios
 
@@ -70,7 +70,7 @@ def machine_info() -> dict:
 @contextmanager
 def _plant_kernel(choice: str | None):
     """Force the plant kernel for the runs inside (plant.dynamics reads the variable per Plant)."""
-    from plant.dynamics import KERNEL_ENV
+    from redundant_hil.plant.dynamics import KERNEL_ENV
 
     old = os.environ.get(KERNEL_ENV)
     if choice is None:
@@ -97,8 +97,8 @@ def _r(x, digits=3):
 
 # ---------------------------------------------------------------------------- 1 allocation
 def bench_allocation(quick: bool) -> dict:
-    from mechanism import parallel_paths
-    from supervisor.allocation import benchmark_allocation
+    from redundant_hil.mechanism import parallel_paths
+    from redundant_hil.supervisor.allocation import benchmark_allocation
 
     n_samples = 100 if quick else 1000
     out = {}
@@ -139,7 +139,7 @@ PLANT_CASES = {"arm2": ((0.3, 1.3), 0.5), "wrist3": ((0.3, 0.3, 0.3), 0.5), "rrr
 def _plant_run(name: str, kernel: str, periods: int, substeps: int = 10):
     """Open-loop plant run with per-sub-step torques (for arm2 and wrist3 they reverse
     the meshes, so contact is lost and regained)."""
-    from plant import Plant
+    from redundant_hil.plant import Plant
 
     mech = mechanism.load(name)
     q0, amplitude = PLANT_CASES[name]
@@ -251,9 +251,9 @@ def _timed_methods(targets: dict[str, tuple[type, str]], totals_s: dict[str, flo
 
 def lockstep_breakdown(sc) -> dict:
     """Where a lockstep cycle goes (us per cycle), from a separate, instrumented run."""
-    from protocol.lockstep_bus import LockstepBus
-    from supervisor.allocation import TorqueAllocator
-    from supervisor.supervisor import Supervisor
+    from redundant_hil.protocol.lockstep_bus import LockstepBus
+    from redundant_hil.supervisor.allocation import TorqueAllocator
+    from redundant_hil.supervisor.supervisor import Supervisor
 
     from .rig import Rig
 
@@ -605,7 +605,7 @@ def bench_campaign(quick: bool) -> dict:
 
 def _short_variant(path, duration_s: float):
     """A shipped scenario cut to ``duration_s`` (faults moved inside it), as a campaign Variant."""
-    from mechanism.files import read_toml
+    from redundant_hil.mechanism.files import read_toml
 
     from .campaign import Variant, run_id_of
 

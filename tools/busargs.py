@@ -49,7 +49,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 def open_bus(args: argparse.Namespace) -> can.BusABC:
     """The bus named by the options (python-can's ``create_bus_from_namespace``)."""
     if getattr(args, "interface", None) == "socketcand":
-        from protocol.socketcand_hub import quiet_python_can_socketcand_logging
+        from redundant_hil.protocol.socketcand_hub import quiet_python_can_socketcand_logging
 
         quiet_python_can_socketcand_logging()  # routine read-boundary warnings under load
     return create_bus_from_namespace(args)

@@ -57,7 +57,7 @@ from . import campaign_folder
 from .campaign_quality import ObservabilityProbe, write_quality
 from .scenario import ScenarioError, _run, build, parse_scenario, run_scenario
 
-from mechanism.files import read_toml
+from redundant_hil.mechanism.files import read_toml
 
 SWEEP_KEYS = ("base", "name", "description", "sweep", "disturbances")
 SWEEP_AXES = ("disturbance", "fault_time_s", "drive", "fault_kind", "seed")

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol import units
+from redundant_hil.protocol import units
 
 from .scenario import ACTUATOR_FAULTS, DETECTOR_OF, LATENCY_BUDGET_CYCLES
 

@@ -12,18 +12,18 @@ import sys
 
 # Modules under tools/ that contribute a sub-command, in help order.
 COMMAND_MODULES = [
-    "tools.cmd_demo",
-    "tools.cmd_run",
-    "tools.cmd_allocate",
-    "tools.cmd_campaign",
-    "tools.cmd_bus",
-    "tools.cmd_rig",
-    "tools.cmd_supervisor",
-    "tools.cmd_analyze",
-    "tools.cmd_enumerate",
-    "tools.cmd_design",
-    "tools.cmd_export",
-    "tools.cmd_bench",
+    "redundant_hil.tools.cmd_demo",
+    "redundant_hil.tools.cmd_run",
+    "redundant_hil.tools.cmd_allocate",
+    "redundant_hil.tools.cmd_campaign",
+    "redundant_hil.tools.cmd_bus",
+    "redundant_hil.tools.cmd_rig",
+    "redundant_hil.tools.cmd_supervisor",
+    "redundant_hil.tools.cmd_analyze",
+    "redundant_hil.tools.cmd_enumerate",
+    "redundant_hil.tools.cmd_design",
+    "redundant_hil.tools.cmd_export",
+    "redundant_hil.tools.cmd_bench",
 ]
 
 
@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hil",
         description="HIL emulation of redundantly actuated, backlash-free geared machines on CAN.",
     )
+    from redundant_hil import __version__
+
+    parser.add_argument("--version", action="version", version=f"hil (redundant-hil) {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMAND_MODULES:

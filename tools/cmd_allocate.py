@@ -11,8 +11,8 @@ import sys
 
 import numpy as np
 
-import mechanism
-from supervisor.allocation import TorqueAllocator
+from redundant_hil import mechanism
+from redundant_hil.supervisor.allocation import TorqueAllocator
 
 
 def register(sub) -> None:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from mechanism import analysis
+from redundant_hil.mechanism import analysis
 
 
 def register(subparsers) -> None:
@@ -119,7 +119,7 @@ def _box(text: str, n: int) -> np.ndarray:
 
 def _load_mechanism(name: str):
     try:
-        import mechanism
+        from redundant_hil import mechanism
     except ImportError as exc:  # the mechanism package is being written by others
         raise UsageError(f"cannot load mechanisms ({exc}); use --matrix") from None
     if name.endswith(".toml") or os.path.sep in name:

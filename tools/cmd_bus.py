@@ -18,8 +18,8 @@ import sys
 import threading
 import time
 
-from protocol.hub_limits import HubLimits
-from protocol.socketcand_hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandHub
+from redundant_hil.protocol.hub_limits import HubLimits
+from redundant_hil.protocol.socketcand_hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandHub
 
 
 def register(subparsers) -> None:
@@ -125,8 +125,8 @@ def _start_slcan(host: str, port: int, channel: str):
     """Expose the hub on a pty: a socketcand client of the hub wrapped in an SlcanEndpoint."""
     import can
 
-    from protocol.slcan_endpoint import SlcanEndpoint
-    from protocol.socketcand_hub import quiet_python_can_socketcand_logging
+    from redundant_hil.protocol.slcan_endpoint import SlcanEndpoint
+    from redundant_hil.protocol.socketcand_hub import quiet_python_can_socketcand_logging
 
     quiet_python_can_socketcand_logging()
     bus = can.Bus(interface="socketcand", host=host, port=port, channel=channel, tcp_tune=True)
@@ -134,7 +134,7 @@ def _start_slcan(host: str, port: int, channel: str):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Standalone entry point (``python -m tools.cmd_bus``), same options as ``hil bus``."""
+    """Standalone entry point (``python -m redundant_hil.tools.cmd_bus``), same options as ``hil bus``."""
     parser = argparse.ArgumentParser(prog="hil")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["bus", *(sys.argv[1:] if argv is None else argv)])

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mechanism import design, nonreversing, synthesis
+from redundant_hil.mechanism import design, nonreversing, synthesis
 
 EXIT_USAGE = 2
 
@@ -98,7 +98,7 @@ def _task(args) -> int:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         (Path(args.out) / f"{task['name']}.toml").write_text(d["mechanism_toml"])
     if args.verify:
-        from tools import design_check
+        from redundant_hil.tools import design_check
 
         out["verify"] = design_check.verify(task, d, Path(args.out or f"{task['name']}-design"),
                                             progress=None if args.json else lambda c: print(f"running {c} ...", file=sys.stderr))
@@ -160,8 +160,7 @@ def _chen(args) -> int:
 
 def chang_tsai_example(accel: float, speed: float, elbow_deg, preload: float) -> dict:
     """Chang & Tsai sec. 6 for the 2-DOF arm: A of eq. (17) (tooth numbers, arm2), Chen's 2R geometry."""
-    import mechanism
-
+    from redundant_hil import mechanism
     arm = mechanism.load("arm2")
     poses = [np.array([0.0, math.radians(float(e))]) for e in elbow_deg]
     specs = [synthesis.dynamics_coefficients(arm, q) for q in poses]
@@ -227,8 +226,7 @@ def plot_torque_curves(result: dict, path: Path) -> None:
 
 
 def _mao(args) -> int:
-    import mechanism
-
+    from redundant_hil import mechanism
     mech = mechanism.load(args.mech)
     paths = ("circle", "spiral", "arc") if args.path == "all" else (args.path,)
     combos = None

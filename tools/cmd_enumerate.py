@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from mechanism import enumeration
+from redundant_hil.mechanism import enumeration
 
 
 def register(subparsers) -> None:

@@ -15,7 +15,7 @@ def _parse_nodes(text: str) -> list[int]:
 
 
 def _run_dbc(args) -> int:
-    from protocol.dbc import dbc_string
+    from redundant_hil.protocol.dbc import dbc_string
     nodes = _parse_nodes(args.nodes)
     master = None if args.master == 0 else args.master
     if master is not None and (not 1 <= master <= 127 or master in nodes):

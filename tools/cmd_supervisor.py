@@ -22,8 +22,8 @@ import sys
 import time
 from pathlib import Path
 
-from supervisor.master import WaitBounds
-from supervisor.stops import RunEnd
+from redundant_hil.supervisor.master import WaitBounds
+from redundant_hil.supervisor.stops import RunEnd
 
 from .crossprocess import add_common_arguments, start_command, TIMINGS, combine, run_supervisor, write_json
 

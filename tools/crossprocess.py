@@ -46,11 +46,11 @@ from typing import Callable
 import can
 import numpy as np
 
-from protocol import cia301
-from protocol.socketcand_hub import quiet_python_can_socketcand_logging
-from supervisor.master import WaitBounds
-from supervisor.operation import Operation
-from supervisor.stops import RunEnd, one_line
+from redundant_hil.protocol import cia301
+from redundant_hil.protocol.socketcand_hub import quiet_python_can_socketcand_logging
+from redundant_hil.supervisor.master import WaitBounds
+from redundant_hil.supervisor.operation import Operation
+from redundant_hil.supervisor.stops import RunEnd, one_line
 
 from .scenario import Evaluation, RunResult, Scenario, ScenarioError, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
 
@@ -432,7 +432,7 @@ def combine(sc: Scenario, sup: dict, rig: dict | None) -> RunResult:
 
 # ---------------------------------------------------------------------------- processes (tests, bench)
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "tools.cli", *args]
+    return [sys.executable, "-m", "redundant_hil", *args]
 
 
 def start_hub_process(channel: str = "vcan0") -> tuple[subprocess.Popen, int]:

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from supervisor.control import Sine
-from tools import scenario as scen
+from redundant_hil.supervisor.control import Sine
+from redundant_hil.tools import scenario as scen
 
 FREQUENCY_RATIO = (0.7, 1.0)  # shoulder and elbow sine frequencies relative to the elbow's
 SATURATION_FRACTION = 0.999
@@ -103,7 +103,7 @@ def scenario_tables(task: dict, design: dict, mech_file: Path, sine: Sine) -> di
 
 def toml_text(table: dict) -> str:
     """A scenario table as TOML (the keys used here only)."""
-    from mechanism.design import _toml_value
+    from redundant_hil.mechanism.design import _toml_value
 
     lines = [f"{k} = {_toml_value(v)}" for k, v in table.items() if not isinstance(v, (dict, list))]
     for key, sub in table.items():

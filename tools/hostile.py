@@ -1,12 +1,12 @@
 """Hostile-peer soaks, for users who want to see the bounds hold (docs/robustness.md, "Soak").
 
-    python -m tools.hostile drive [--frames 1000000] [--seed 1]
+    python -m redundant_hil.tools.hostile drive [--frames 1000000] [--seed 1]
         1 M random and aimed frames into one emulated drive (SDO sequences, bad PDO
         lengths, NMT, SYNC, RTR, FD, extended ids), time advancing 1 ms every 100 frames;
         prints the drive's RSS growth after a warm-up, the EMCYs and aborts sent, then
         boots a fresh rig and runs a short scenario.
 
-    python -m tools.hostile hub [--idle 200] [--rate 16000] [--seconds 10] [--good 2]
+    python -m redundant_hil.tools.hostile hub [--idle 200] [--rate 16000] [--seconds 10] [--good 2]
         a socketcand hub with ``--idle`` clients that never read, one client flooding at
         ``--rate`` frames/s and ``--good`` clients echoing a probe frame: prints the good
         clients' losses and p50/p99 latency and the hub's RSS idle vs. under the flood.
@@ -64,7 +64,7 @@ def _hostile_frame(rng: random.Random, node: int):
 def soak_drive(frames: int, seed: int) -> dict:
     import gc
 
-    from drive import DriveConfig, EmulatedDrive
+    from redundant_hil.drive import DriveConfig, EmulatedDrive
 
     node = 5
     sent = [0]
@@ -103,7 +103,7 @@ def soak_drive(frames: int, seed: int) -> dict:
 def _short_scenario() -> dict:
     import dataclasses
 
-    from tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
+    from redundant_hil.tools.scenario import SCENARIO_DIR, load_scenario, run_scenario
 
     sc = dataclasses.replace(load_scenario(SCENARIO_DIR / "arm2_baseline.toml"), duration_s=0.8)
     result = run_scenario(sc)
@@ -170,7 +170,7 @@ def soak_hub(idle: int, rate: float, seconds: float, good: int, max_clients: int
     import subprocess
     import threading
 
-    cmd = [sys.executable, "-m", "tools.cli", "bus", "--port", "0", "--json-stats"]
+    cmd = [sys.executable, "-m", "redundant_hil", "bus", "--port", "0", "--json-stats"]
     if max_clients is not None:
         cmd += ["--max-clients", str(max_clients)]
     hub = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
@@ -275,7 +275,7 @@ def soak_hub(idle: int, rate: float, seconds: float, good: int, max_clients: int
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.hostile", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m redundant_hil.tools.hostile", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="what", required=True)
     d = sub.add_parser("drive", help="hostile frames into one emulated drive")
     d.add_argument("--frames", type=int, default=1_000_000)

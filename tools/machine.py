@@ -16,12 +16,12 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mechanism.files import read_toml
-from mechanism.schema import MAX_TORQUE_NM
-from protocol.profiles import SHIPPED as PROFILES
-from supervisor.boot import DriveExpectation
-from supervisor.control import Hold
-from supervisor.master import ABORT_CONNECTION_QUICK_STOP
+from redundant_hil.mechanism.files import read_toml
+from redundant_hil.mechanism.schema import MAX_TORQUE_NM
+from redundant_hil.protocol.profiles import SHIPPED as PROFILES
+from redundant_hil.supervisor.boot import DriveExpectation
+from redundant_hil.supervisor.control import Hold
+from redundant_hil.supervisor.master import ABORT_CONNECTION_QUICK_STOP
 
 from . import schema
 from .scenario import Scenario, ScenarioError, _angles, _Table, load_mechanism_key

@@ -25,7 +25,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from tools.recording import MODES, RunData, RunRecorder
+from redundant_hil.tools.recording import MODES, RunData, RunRecorder
 
 MODE_COLOURS = {"REDUNDANT": "#dff0d8", "DEGRADED": "#fde2b8", "SAFE_STOP": "#f6c6c6"}
 OTHER_MODE_COLOUR = "#e3e3e3"

@@ -25,11 +25,11 @@ from typing import Callable
 import can
 import numpy as np
 
-from drive import DriveConfig, EmulatedDrive
-from mechanism import Mechanism
-from plant import Plant, SensorConfig, Sensors
-from protocol import cia301
-from protocol.cia402 import ErrorCode, State402
+from redundant_hil.drive import DriveConfig, EmulatedDrive
+from redundant_hil.mechanism import Mechanism
+from redundant_hil.plant import Plant, SensorConfig, Sensors
+from redundant_hil.protocol import cia301
+from redundant_hil.protocol.cia402 import ErrorCode, State402
 
 LoadFn = Callable[[float], np.ndarray]
 _POWERED_STATES = (State402.OPERATION_ENABLED, State402.QUICK_STOP_ACTIVE, State402.FAULT_REACTION_ACTIVE)
@@ -113,7 +113,7 @@ class Rig:
         send = self._send if config.bus_faults else self._emit  # no bus fault: nothing to filter
         if config.profiles is None:
             return EmulatedDrive(DriveConfig(**kwargs), send, consumer_clock)
-        from drive.profiles import ProfiledDrive, config_for
+        from redundant_hil.drive.profiles import ProfiledDrive, config_for
 
         profile = config.profiles[i]
         return ProfiledDrive(config_for(profile, **kwargs), send, profile, consumer_clock)

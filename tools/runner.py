@@ -9,7 +9,7 @@ from pathlib import Path
 
 import can
 
-from supervisor.stops import RunEnd
+from redundant_hil.supervisor.stops import RunEnd
 
 from .scenario import RunResult, Scenario, _run, build, open_lockstep_bus
 

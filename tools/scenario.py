@@ -24,23 +24,23 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-import mechanism
-from mechanism import DiagonalInertia, Mechanism, Planar2R
-from mechanism import parallel_paths
-from mechanism.files import read_toml
-from mechanism.schema import MAX_DURATION_S, MAX_PLANT_SUBSTEPS
-from protocol import lockstep_bus
+from redundant_hil import mechanism
+from redundant_hil.mechanism import DiagonalInertia, Mechanism, Planar2R
+from redundant_hil.mechanism import parallel_paths
+from redundant_hil.mechanism.files import read_toml
+from redundant_hil.mechanism.schema import MAX_DURATION_S, MAX_PLANT_SUBSTEPS
+from redundant_hil.protocol import lockstep_bus
 
 from . import schema
-from protocol.busload import check_load, cyclic_load_fraction
-from plant import SensorConfig
-from supervisor.control import CUTTING_TIMINGS, CuttingPath, Hold, Piecewise, Quintic, Sine
-from supervisor.timing_law import TimedPath, TimingError, resolve_timing
-from supervisor.fdir import FdirConfig
-from supervisor.master import CanopenMaster, MasterConfig, WaitBounds
-from supervisor.operation import Operation
-from supervisor.stops import EXIT_OF_CAUSE, EXIT_SYSTEM, RunEnd
-from supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, STARTUP_S, Supervisor, SupervisorConfig
+from redundant_hil.protocol.busload import check_load, cyclic_load_fraction
+from redundant_hil.plant import SensorConfig
+from redundant_hil.supervisor.control import CUTTING_TIMINGS, CuttingPath, Hold, Piecewise, Quintic, Sine
+from redundant_hil.supervisor.timing_law import TimedPath, TimingError, resolve_timing
+from redundant_hil.supervisor.fdir import FdirConfig
+from redundant_hil.supervisor.master import CanopenMaster, MasterConfig, WaitBounds
+from redundant_hil.supervisor.operation import Operation
+from redundant_hil.supervisor.stops import EXIT_OF_CAUSE, EXIT_SYSTEM, RunEnd
+from redundant_hil.supervisor.supervisor import DEGRADED, REDUNDANT, SAFE_STOP, STARTUP_S, Supervisor, SupervisorConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 ACTUATOR_FAULTS = {"power_loss", "internal", "torque_loss", "torque_stuck", "encoder_frozen"}
@@ -320,7 +320,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
 
 def _drive_profiles(t: _Table, line_names: list[str]) -> tuple[str, ...] | None:
     """``[drives] profile = "typical_servo"`` for every line, ``m2 = "awkward"`` for one."""
-    from protocol.profiles import SHIPPED
+    from redundant_hil.protocol.profiles import SHIPPED
 
     names = sorted(SHIPPED)
     known = lambda v: v if v in SHIPPED else None
@@ -503,7 +503,7 @@ def build_rig(sc: Scenario, bus: can.BusABC, consumer_clock=None):
 
 
 def _profiles(sc: Scenario):
-    from protocol.profiles import profile
+    from redundant_hil.protocol.profiles import profile
 
     return None if sc.drive_profiles is None else tuple(profile(name) for name in sc.drive_profiles)
 

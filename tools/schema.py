@@ -11,9 +11,9 @@ from typing import Annotated, Any, Callable, Optional
 import can
 from pydantic import AfterValidator, Field
 
-from mechanism.schema import (MAX_DURATION_S, MAX_PERIOD_S, MAX_TORQUE_NM, MIN_PERIOD_S, Integer, Model,
+from redundant_hil.mechanism.schema import (MAX_DURATION_S, MAX_PERIOD_S, MAX_TORQUE_NM, MIN_PERIOD_S, Integer, Model,
                               Real, field, validate, value)
-from protocol.cia402 import ErrorCode
+from redundant_hil.protocol.cia402 import ErrorCode
 
 # The internal faults a drive can be given (drive.emulated.INTERNAL_FAULT_CODES).
 INTERNAL_CODES = (int(ErrorCode.CONTINUOUS_OVERCURRENT), int(ErrorCode.EXCESS_TEMPERATURE_DRIVE), int(ErrorCode.INCREMENTAL_SENSOR_1))

@@ -1,6 +1,6 @@
 """Cycle-time distribution of the real-time loop over Linux SocketCAN (``vcan0``).
 
-    python -m tools.vcan_timing [--seconds 10] [--rates 1000,250] [--spin] [--json]
+    python -m redundant_hil.tools.vcan_timing [--seconds 10] [--rates 1000,250] [--spin] [--json]
 
 For each rate: `hil rig` (a subprocess) and the supervisor (this process) on ``vcan0`` in
 real time, ``arm2_baseline`` with its period set to 1/rate, for ``--seconds`` (see
@@ -9,7 +9,7 @@ rate: achieved rate, cycle time (SYNC time to RPDOs sent) p50/p99/max, the SYNC 
 wait, the supervisor's compute + bus I/O, overruns and skipped slots, and how the run
 ended (the supervisor stops itself in SAFE_STOP when the TPDO timing cannot be trusted),
 and first the floor: a python-can send -> recv round trip between two sockets on vcan0. Needs ``vcan0`` (on a host without SocketCAN:
-``bash .ci/vcan python -m tools.vcan_timing``).
+``bash .ci/vcan python -m redundant_hil.tools.vcan_timing``).
 """
 from __future__ import annotations
 
@@ -81,7 +81,7 @@ HEADER = ("| rate | achieved cycles/s | cycle time p50 / p99 / max (ms) | SYNC -
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.vcan_timing", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m redundant_hil.tools.vcan_timing", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=10.0, help="run length per rate (default 10)")
     p.add_argument("--rates", default="1000,250", help="comma list of loop rates in Hz (default 1000,250)")
