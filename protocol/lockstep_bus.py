@@ -16,7 +16,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import can
 from can import BusABC, CanOperationError, Message
@@ -24,7 +24,25 @@ from can import BusABC, CanOperationError, Message
 INTERFACE_NAME = "hil-lockstep"
 
 _channels: dict[Any, list["LockstepBus"]] = {}
+# Per channel, callables ``tap(msg, sender)`` that see every frame sent with the bus that
+# sent it (a logger that must know each frame's direction); empty lists cost one test per send.
+_taps: dict[Any, list[Callable[[Message, "LockstepBus"], None]]] = {}
 _channels_lock = threading.Lock()
+
+
+def add_tap(channel: Any, tap: Callable[[Message, "LockstepBus"], None]) -> None:
+    """Call ``tap(msg, sender_bus)`` for every frame sent on ``channel`` from now on, in send order."""
+    with _channels_lock:
+        _taps.setdefault(channel, []).append(tap)
+
+
+def remove_tap(channel: Any, tap: Callable[[Message, "LockstepBus"], None]) -> None:
+    with _channels_lock:
+        taps = _taps.get(channel, [])
+        if tap in taps:
+            taps.remove(tap)
+        if not taps and channel not in _channels:
+            _taps.pop(channel, None)
 
 
 class LockstepBus(BusABC):
@@ -44,6 +62,7 @@ class LockstepBus(BusABC):
         with _channels_lock:
             self._peers = _channels.setdefault(channel, [])
             self._peers.append(self)
+            self._taps = _taps.setdefault(channel, [])
 
     def send(self, msg: Message, timeout: Optional[float] = None) -> None:
         if not self._open:
@@ -57,6 +76,9 @@ class LockstepBus(BusABC):
             peer._queue.append(msg)
             if peer._waiting:
                 peer._arrived.set()
+        if self._taps:
+            for tap in self._taps:
+                tap(msg, self)
 
     def recv(self, timeout: Optional[float] = None) -> Optional[Message]:
         # The lockstep loop polls with a frame waiting and no filters set: hand it over
@@ -101,6 +123,8 @@ class LockstepBus(BusABC):
                 self._peers.remove(self)
                 if not self._peers:
                     del _channels[self.channel_id]
+                    if not self._taps:
+                        _taps.pop(self.channel_id, None)
 
 
 def open_pair(channel: Any, **kwargs: Any) -> tuple[can.BusABC, can.BusABC]:

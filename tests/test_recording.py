@@ -169,8 +169,9 @@ def test_listener_with_notifier_and_restamping(tmp_path):
 def test_bad_inputs_are_rejected(tmp_path):
     with pytest.raises(ValueError, match="unknown log format"):
         RunRecorder(tmp_path / "x", JOINTS, LINES, can_log="can.nope")
-    with pytest.raises(ValueError, match="inside the run folder"):
-        RunRecorder(tmp_path / "y", JOINTS, LINES, can_log="../can.log")
+    with pytest.raises(ValueError, match="does not exist"):
+        RunRecorder(tmp_path / "y", JOINTS, LINES, can_log=tmp_path / "missing" / "can.log")
+    assert not (tmp_path / "missing").exists()
     with pytest.raises(ValueError, match="unique"):
         RunRecorder(tmp_path / "a", ["j", "j"], LINES)
     with pytest.raises(ValueError, match="comma"):

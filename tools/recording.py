@@ -39,6 +39,8 @@ from typing import Any, Iterator, Sequence
 import can
 import numpy as np
 
+from .canlog import DEFAULT_CHANNEL, CanLog
+
 SIGNALS_FILE = "signals.csv"
 EVENTS_FILE = "events.jsonl"
 META_FILE = "run.json"
@@ -50,8 +52,6 @@ MODES = ("REDUNDANT", "DEGRADED", "SAFE_STOP")
 _FLOAT = "%.9g"   # 9 significant digits: nrad on radians, far below any sensor resolution
 _TIME = "%.6f"    # µs resolution on the run clock
 _BAD_NAME_CHARS = set(',"\r\n')
-_CAN_FILE_BUFFER = 8 << 20         # bytes; > CAN traffic between two flushes
-_BLF_UNIX_EPOCH_MIN = 631152000   # 1990-01-01: below this python-can's BLF code sees no date
 
 
 def _check_names(names: Sequence[str], what: str) -> tuple[str, ...]:
@@ -149,8 +149,12 @@ class RunRecorder:
     :param folder: created if missing; existing files of the same names are overwritten.
     :param joint_names: n joint names (columns ``q_<joint>`` ...).
     :param line_names: k transmission-line / drive names (columns ``xi_<line>_nm`` ...).
-    :param can_log: file name (inside ``folder``) of the CAN log, its extension picks python-can's
-        writer; ``None`` records no CAN traffic.
+    :param can_log: the CAN log: a file name (inside ``folder``) or a path with a folder (used as
+        given); its extension picks python-can's writer (``tools.canlog``); ``None`` records no
+        CAN traffic.
+    :param channel: the channel name every logged frame carries (``can0``).
+    :param start_epoch_s: the wall-clock time (Unix seconds) of run time 0: frames logged with a
+        run time ``t_s`` get the timestamp ``start_epoch_s + t_s`` (None: the run clock itself).
     :param flush_rows: flush signals and CAN log at least every this many cycles ...
     :param flush_interval_s: ... and at least every this many seconds of wall time.
     """
@@ -160,8 +164,10 @@ class RunRecorder:
         folder: Path | str,
         joint_names: Sequence[str],
         line_names: Sequence[str],
-        can_log: str | None = "can.log",
+        can_log: str | Path | None = "can.log",
         *,
+        channel: str = DEFAULT_CHANNEL,
+        start_epoch_s: float | None = None,
         flush_rows: int = 1000,
         flush_interval_s: float = 0.5,
     ) -> None:
@@ -174,7 +180,6 @@ class RunRecorder:
         self.flush_rows = max(1, int(flush_rows))
         self.flush_interval_s = float(flush_interval_s)
         self.rows = 0
-        self.frames = 0
         self.closed = False
 
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -184,17 +189,16 @@ class RunRecorder:
         )
         self._pending: list[str] = []
         self._last_flush = time.monotonic()
-        self._can_last_flush = self._last_flush
         self._mode_obj: Any = object()
         self._mode_str = ""
         # on_frame may run on a can.Notifier thread, event() on any thread; record_cycle belongs
         # to the control loop (one thread), its rows are written under the lock in flush()
         self._lock = threading.RLock()
 
+        self.start_epoch_s = start_epoch_s
+        self.channel = channel
         self.can_log_path: Path | None = None
-        self._can: can.io.MessageWriter | None = None
-        if can_log is not None and Path(can_log).name != str(can_log):
-            raise ValueError(f"can_log {can_log!r}: expected a file name inside the run folder")
+        self._can: CanLog | None = None
         self._signals = open(self.folder / SIGNALS_FILE, "w", encoding="utf-8", newline="")
         try:
             self._signals.write(",".join(self.columns) + "\n")
@@ -202,15 +206,15 @@ class RunRecorder:
             self._events = open(self.folder / EVENTS_FILE, "w", encoding="utf-8", newline="\n")
             try:
                 if can_log is not None:
-                    self.can_log_path = self.folder / can_log
-                    self._can = _open_can_writer(self.can_log_path)
+                    inside = Path(can_log).name == str(can_log)
+                    self.can_log_path = self.folder / can_log if inside else Path(can_log).absolute()
+                    self._can = CanLog(self.can_log_path, channel, start_epoch_s, self.flush_interval_s)
             except BaseException:
                 self._events.close()
                 raise
         except BaseException:
             self._signals.close()
             raise
-        self._blf_start_pending = isinstance(self._can, can.BLFWriter)
         #: A ``can.Listener`` feeding :meth:`on_frame` (give it to ``can.Notifier``).
         self.listener: can.Listener = _FrameListener(self)
 
@@ -266,32 +270,22 @@ class RunRecorder:
         if len(self._pending) >= self.flush_rows or time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()
 
-    def on_frame(self, msg: can.Message, t_s: float | None = None) -> None:
+    def on_frame(self, msg: can.Message, t_s: float | None = None, is_rx: bool | None = None) -> None:
         """Log one CAN frame (sent or received) to the CAN log (thread-safe).
 
-        ``t_s``, when given, replaces the frame's timestamp in the log (e.g. the lockstep run
-        clock, so that the CAN log and signals.csv share one time axis); ``msg`` is not modified.
+        ``t_s``, when given, is the frame's run time: it is logged at ``start_epoch_s + t_s``
+        (strictly after the frame before, see ``tools.canlog``), so that the CAN log and
+        signals.csv share one time axis; ``is_rx`` the direction seen by the logging node.
+        ``msg`` is not modified.
         """
-        if self._can is None:
+        if self._can is None or self.closed:
             return
-        if t_s is not None:
-            msg = _restamped(msg, t_s)
-        with self._lock:
-            if self.closed:
-                return
-            if self._blf_start_pending:
-                self._blf_start_pending = False
-                if msg.timestamp < _BLF_UNIX_EPOCH_MIN:
-                    # A run clock, not a Unix time: BLF's header cannot hold it (it stores a date)
-                    # and python-can would make every timestamp relative to the first frame's
-                    # millisecond.  Start at 0 so that run-clock timestamps read back unchanged.
-                    self._can.start_timestamp = 0.0
-            self._can.on_message_received(msg)
-            self.frames += 1
-            # CAN-only recording (no record_cycle calls) must be flushed too
-            if time.monotonic() - self._can_last_flush >= self.flush_interval_s:
-                _flush_can_writer(self._can)
-                self._can_last_flush = time.monotonic()
+        self._can.write(msg, t_s, is_rx)
+
+    @property
+    def frames(self) -> int:
+        """CAN frames logged so far."""
+        return 0 if self._can is None else self._can.frames
 
     def event(self, kind: str, t_s: float, **fields: Any) -> None:
         """One line of events.jsonl, flushed at once (signals and CAN log are flushed with it)."""
@@ -312,9 +306,9 @@ class RunRecorder:
                 self._signals.write("".join(self._pending))
                 self._pending.clear()
             self._signals.flush()
-            self._last_flush = self._can_last_flush = time.monotonic()
+            self._last_flush = time.monotonic()
             if self._can is not None:
-                _flush_can_writer(self._can)
+                self._can.flush()
 
     # ------------------------------------------------------------------ closing
 
@@ -331,7 +325,7 @@ class RunRecorder:
                 self._signals.close()
                 self._events.close()
                 if self._can is not None:
-                    self._can.stop()
+                    self._can.close()
                 if isinstance(error, BaseException):
                     error = f"{type(error).__name__}: {error}"
                 self._write_meta(complete=True, error=error)
@@ -349,7 +343,10 @@ class RunRecorder:
             "line_names": list(self.line_names),
             "signals": SIGNALS_FILE,
             "events": EVENTS_FILE,
-            "can_log": None if self.can_log_path is None else self.can_log_path.name,
+            "can_log": None if self.can_log_path is None else
+            self.can_log_path.name if self.can_log_path.parent == self.folder else str(self.can_log_path),
+            "can_channel": None if self._can is None else self.channel,
+            "start_epoch_s": self.start_epoch_s,
             "rows": self.rows,
             "frames": self.frames,
             "closed": complete,
@@ -388,66 +385,6 @@ class EventLog:
 
     def close(self) -> None:
         self._file.close()
-
-
-def _open_can_writer(path: Path) -> can.io.MessageWriter:
-    """python-can's writer for the file's extension (as ``can.Logger(path)`` picks it).
-
-    For the common formats the file is opened here with a buffer far larger than what arrives
-    between two flushes, so that the OS only ever receives what :meth:`RunRecorder.flush` pushes:
-    a killed process then leaves whole lines / whole BLF containers, never half a frame.
-    Other extensions (.mf4, .db, .gz ...) go through ``can.Logger`` unchanged.
-    """
-    suffix = path.suffix.lower()
-    if suffix in (".log", ".asc", ".csv"):
-        return can.io.MESSAGE_WRITERS[suffix](open(path, "w", encoding="utf-8", buffering=_CAN_FILE_BUFFER))
-    if suffix == ".blf":
-        return can.BLFWriter(open(path, "wb", buffering=_CAN_FILE_BUFFER))
-    return can.Logger(path)
-
-
-def _restamped(msg: can.Message, t_s: float) -> can.Message:
-    return can.Message(
-        timestamp=float(t_s),
-        arbitration_id=msg.arbitration_id,
-        is_extended_id=msg.is_extended_id,
-        is_remote_frame=msg.is_remote_frame,
-        is_error_frame=msg.is_error_frame,
-        channel=msg.channel,
-        dlc=msg.dlc,
-        data=msg.data,
-        is_fd=msg.is_fd,
-        is_rx=msg.is_rx,
-        bitrate_switch=msg.bitrate_switch,
-        error_state_indicator=msg.error_state_indicator,
-        check=False,
-    )
-
-
-def _flush_can_writer(writer: can.io.MessageWriter) -> None:
-    """Push a python-can writer's buffered frames to the OS without closing it.
-
-    BLFWriter keeps frames in memory until a 128 KiB container is full, and writes the file
-    header (with the start time every frame's timestamp is relative to) only in ``stop()``.  Here
-    the pending container is written out and the header rewritten, which is what ``stop()`` does,
-    so that a .blf file of a killed process reads back with correct timestamps up to the last flush.
-    This uses BLFWriter's internal ``_flush``/``_write_header`` (python-can 4.4-4.6).
-    """
-    if isinstance(writer, can.BLFWriter):
-        f = writer.file
-        if f.closed:
-            return
-        writer._flush()
-        if f.seekable():
-            end = f.tell()
-            f.seek(0)
-            writer._write_header(end)
-            f.seek(end)
-        f.flush()
-        return
-    f = getattr(writer, "file", None)
-    if f is not None and not f.closed:
-        f.flush()
 
 
 # ---------------------------------------------------------------------- reading back

@@ -7,11 +7,10 @@ import sys
 import threading
 from pathlib import Path
 
-import can
 
 from redundant_hil.supervisor.stops import RunEnd
 
-from .scenario import RunResult, Scenario, _run, build, open_lockstep_bus
+from .scenario import RunResult, Scenario, _run, build
 
 
 class OperatorStop:
@@ -40,47 +39,69 @@ def print_end(prog: str, end: RunEnd) -> None:
     print(f"{prog}: {end.line()}", file=sys.stderr, flush=True)
 
 
-def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", plot: Path | None = None, show_progress: bool = True,
-                  prog: str = "hil run") -> RunResult:
-    """Run ``sc`` in lockstep; with ``folder``, write signals.csv, events.jsonl and the CAN log
-    there (kept up to a failure), and a PNG when ``plot`` is given. SIGINT/SIGTERM end the run
-    through its way out; a run ended by the system or the operator prints one line."""
-    rig, master, sv, buses = build(sc)
-    recorder = None
-    try:
-        if folder is not None:
-            from .recording import RunRecorder
+def run_with_logs(sc: Scenario, folder: Path | None, can_log: Path | str | None = "can.log", plot: Path | None = None,
+                  show_progress: bool = True, prog: str = "hil run", channel: str = "can0") -> RunResult:
+    """Run ``sc`` in lockstep and write what is asked, nothing else:
 
-            recorder = RunRecorder(folder, sc.mechanism.joint_names, [l.name for l in sc.mechanism.lines], can_log=can_log)
-            # A passive node on the same virtual channel sees every frame, both directions.
-            sniffer = open_lockstep_bus(buses[0].channel_id)
-            buses = (*buses, sniffer)
-            rig.on_cycle = lambda: _drain_into(sniffer, recorder, rig.t_s)
+    - ``folder``: signals.csv, events.jsonl and run.json there (kept up to a failure), and the
+      CAN log ``can_log`` (a name inside ``folder`` or a path);
+    - no ``folder``: the CAN log ``can_log`` alone (None: none), and the PNG ``plot`` drawn from
+      a recording in a temporary folder that is removed afterwards.
+
+    The CAN log is the traffic seen by the supervisor (its frames Tx, the drives' Rx) on
+    ``channel``, stamped on the wall clock: the run's start time plus the run time (see
+    tools/canlog.py). SIGINT/SIGTERM end the run through its way out; a run ended by the system
+    or the operator prints one line."""
+    import tempfile
+
+    from redundant_hil.protocol import lockstep_bus
+
+    from .canlog import CanLog, epoch_now_s
+    from .recording import RunRecorder
+
+    start_epoch_s = epoch_now_s()
+    scratch = tempfile.TemporaryDirectory(prefix="hil-plot-") if folder is None and plot is not None else None
+    rig, master, sv, buses = build(sc)
+    sv_bus = buses[1]
+    recorder = can_file = tap = None
+    try:
+        names = (sc.mechanism.joint_names, [l.name for l in sc.mechanism.lines])
+        if folder is not None:
+            recorder = RunRecorder(folder, *names, can_log=can_log, channel=channel, start_epoch_s=start_epoch_s)
+            log_frame = recorder.on_frame if can_log is not None else None
+        else:
+            if scratch is not None:
+                recorder = RunRecorder(scratch.name, *names, can_log=None)
+            can_file = None if can_log is None else CanLog(can_log, channel, start_epoch_s)
+            log_frame = None if can_file is None else can_file.write
+        if log_frame is not None:
+            def tap(msg, sender) -> None:  # every frame on the bus, in send order, with its sender
+                log_frame(msg, rig.t_s, sender is not sv_bus)
+
+            lockstep_bus.add_tap(sv_bus.channel_id, tap)
         progress = _progress_bar(sc) if show_progress else None
         with OperatorStop() as stop:
             result = _run(sc, rig, master, sv, recorder, progress, stop, on_end=lambda end: print_end(prog, end))
         if progress is not None:
             progress(1.0)
         if recorder is not None:
-            _drain_into(sniffer, recorder, rig.t_s)  # the way out's frames, after the last SYNC
             recorder.event("result", result.end["t_s"], passed=result.passed, criteria=result.criteria)
         return result
     finally:
+        if tap is not None:
+            lockstep_bus.remove_tap(sv_bus.channel_id, tap)
+        if can_file is not None:
+            can_file.close()
         if recorder is not None:
             recorder.close()
             if plot is not None:
                 from .plotting import plot_run
 
-                plot_run(folder, plot, title=f"{sc.name}: {sc.description}")
+                plot_run(recorder.folder, plot, title=f"{sc.name}: {sc.description}")
+        if scratch is not None:
+            scratch.cleanup()
         for b in buses:
             b.shutdown()
-
-
-def _drain_into(bus: can.BusABC, recorder, t_s: float) -> None:
-    msg = bus.recv(0.0)
-    while msg is not None:
-        recorder.on_frame(msg, t_s)
-        msg = bus.recv(0.0)
 
 
 def _progress_bar(sc: Scenario):
