@@ -119,13 +119,14 @@ def test_base_node_402_reaches_operation_enabled_in_cst(rig, tmp_path):
             continue
         if m.length and len(msg.data) != m.length:
             continue
-        decoded.setdefault(m.name, []).append(db.decode_message(msg.arbitration_id, msg.data))
+        decoded.setdefault(m.name, []).append(db.decode_message(msg.arbitration_id, msg.data, scaling=False))
     assert {"TPDO1_node3", "RPDO1_node3", "SYNC", "NMT", "Heartbeat_node3"} <= set(decoded)
     torques = {d["TorqueActual"] for d in decoded["TPDO1_node3"]}
     assert {500, -300} <= torques
     assert 123456 in {d["PositionActual"] for d in decoded["TPDO1_node3"]}
     assert 500 in {d["TargetTorque"] for d in decoded["RPDO1_node3"]}
-    assert {0x06, 0x07, 0x0F} <= {d["Controlword"] for d in decoded["RPDO1_node3"]}
+    cw_bits = [s for s in db.get_message_by_name("RPDO1_node3").signals if s.name.startswith("CW_")]
+    assert {0x06, 0x07, 0x0F} <= {sum(d[s.name] << s.start for s in cw_bits) for d in decoded["RPDO1_node3"]}
     states = {str(d["NmtState"]) for d in decoded["Heartbeat_node3"]}
     assert {"PRE_OPERATIONAL", "OPERATIONAL"} <= states
 

@@ -151,15 +151,27 @@ def test_dbc_from_pdo_mapping_roundtrip(tmp_path):
     loaded = cantools.database.load_string(text, database_format="dbc")
     tpdo = loaded.get_message_by_name("TPDO1_node2")
     assert tpdo.frame_id == 0x182 and tpdo.length == 8
-    assert [s.name for s in tpdo.signals] == ["Statusword", "TorqueActual", "PositionActual"]
+    names = [s.name for s in tpdo.signals]
+    assert names[:7] == ["SW_ReadyToSwitchOn", "SW_SwitchedOn", "SW_OperationEnabled", "SW_Fault",
+                         "SW_VoltageEnabled", "SW_QuickStop", "SW_SwitchOnDisabled"]
+    assert names[-2:] == ["TorqueActual", "PositionActual"]
     assert tpdo.get_signal_by_name("TorqueActual").is_signed
-    data = pdo.PdoCodec(pdo.DEFAULT_TPDO1).pack((0x1237, -5, 77))
-    assert loaded.decode_message(0x182, data) == {"Statusword": 0x1237, "TorqueActual": -5,
-                                                  "PositionActual": 77}
+    assert tpdo.get_signal_by_name("TorqueActual").unit == "Nm"
+    data = pdo.PdoCodec(pdo.DEFAULT_TPDO1).pack((0x1237, -5, 1024))
+    decoded = loaded.decode_message(0x182, data)
+    # EDS defaults: 0x6076 = 1000 mN m, 0x608F:1 = 4096 counts per revolution
+    assert decoded["TorqueActual"] == pytest.approx(-0.005) and decoded["PositionActual"] == pytest.approx(math.pi / 2)
+    raw = loaded.decode_message(0x182, data, scaling=False)
+    sw_bits = [s for s in tpdo.signals if s.name.startswith("SW_")]
+    assert sum(raw[s.name] << s.start for s in sw_bits) == 0x1237  # the bits cover the statusword once
+    assert decoded["SW_OperationEnabled"] == 1 and decoded["SW_Fault"] == 0 and decoded["SW_TargetReached"] == 0
     rpdo = loaded.get_message_by_name("RPDO1_node1")
     assert rpdo.frame_id == 0x201 and rpdo.length == 4
-    assert loaded.decode_message(0x201, bytes(pdo.rpdo1_frame(1, 0x0F, -7).data)) == {
-        "Controlword": 0x0F, "TargetTorque": -7}
+    cmd = loaded.decode_message(0x201, bytes(pdo.rpdo1_frame(1, 0x0F, -7).data))
+    assert cmd["TargetTorque"] == pytest.approx(-0.007)
+    assert [cmd[f"CW_{b}"] for b in ("SwitchOn", "EnableVoltage", "QuickStop", "EnableOperation", "FaultReset")] == [1, 1, 1, 1, 0]
+    sdo = loaded.decode_message(0x601, bytes([0x40, 0x41, 0x60, 0, 0, 0, 0, 0]))
+    assert str(sdo["SdoCommand"]) == "upload_request" and sdo["SdoIndex"] == 0x6041
     assert str(loaded.decode_message(0, b"\x01\x00")["NmtCommand"]) == "START"
     with pytest.raises(ValueError):
         build_database([0])

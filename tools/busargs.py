@@ -62,41 +62,71 @@ def describe(args: argparse.Namespace) -> str:
 
 
 class LoggedBus:
-    """A bus whose traffic -- frames received and frames sent -- also goes to a python-can
-    log file (``.log``, ``.asc``, ``.blf``, ``.csv`` by extension, ``can.Logger``). Only
-    ``send``/``recv``/``shutdown`` are used by the rig and the master."""
+    """A bus whose traffic -- frames received (Rx) and frames sent (Tx) -- also goes to a
+    python-can log file (``tools.canlog``: ``.log``, ``.asc``, ``.blf``, ``.csv``, ``.mf4``) on
+    the channel ``channel``, each frame at its wall-clock time. Only ``send``/``recv``/``shutdown``
+    are used by the rig and the master."""
 
-    def __init__(self, bus: can.BusABC, path: str):
+    def __init__(self, bus: can.BusABC, path: str, channel: str):
+        from .canlog import CanLog
+
         self.bus = bus
         self.channel_info = getattr(bus, "channel_info", "")
         try:
-            self.logger = can.Logger(path)
+            self.log = CanLog(path, channel)
         except Exception:
             bus.shutdown()
             raise
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.bus.send(msg, timeout)
-        self.logger(can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                                is_remote_frame=msg.is_remote_frame, dlc=msg.dlc, data=msg.data, is_rx=False, channel=msg.channel))
+        sent = can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                           is_remote_frame=msg.is_remote_frame, dlc=msg.dlc, data=msg.data, check=False)
+        self.log.write(sent, is_rx=False)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self.bus.recv(timeout)
         if msg is not None:
-            self.logger(msg)
+            self.log.write(msg, is_rx=True)
         return msg
 
     def shutdown(self) -> None:
         try:
-            self.logger.stop()
+            self.log.close()
         finally:
             self.bus.shutdown()
 
 
 def add_log_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--log", metavar="FILE", help="log the CAN traffic this process receives and sends (.log, .asc, .blf by extension)")
+    parser.add_argument("--log", metavar="FILE", help="log the CAN traffic this process receives (Rx) and sends (Tx) "
+                                                      "(.log candump, .asc, .blf, .csv, .mf4 by extension; the folder must exist)")
+    parser.add_argument("--log-channel", metavar="NAME", help="channel name in the log (default: the bus channel if it "
+                                                              "is a name like vcan0, else can0)")
+
+
+def log_channel(args: argparse.Namespace) -> str:
+    """The channel name of ``--log``: ``--log-channel``, or the bus channel when it reads like
+    an interface name (``vcan0``, ``can1``), or ``can0``."""
+    if getattr(args, "log_channel", None):
+        return args.log_channel
+    channel = str(getattr(args, "channel", ""))
+    return channel if re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", channel) else "can0"
+
+
+def check_log(args: argparse.Namespace) -> None:
+    """Refuse a ``--log`` that cannot be written (``canlog.CanLogError``) before the bus opens."""
+    if getattr(args, "log", None):
+        from .canlog import CanLogError, check_log_path
+
+        try:
+            check_log_path(args.log)
+        except CanLogError as exc:
+            raise CanLogError(f"--log {exc}") from None
+        channel = log_channel(args)
+        if any(c.isspace() for c in channel):
+            raise CanLogError(f"--log-channel {channel!r}: expected a name without spaces, e.g. can0")
 
 
 def open_logged_bus(args: argparse.Namespace):
     bus = open_bus(args)
-    return LoggedBus(bus, args.log) if getattr(args, "log", None) else bus
+    return LoggedBus(bus, args.log, log_channel(args)) if getattr(args, "log", None) else bus

@@ -631,6 +631,11 @@ def start_command(args, prog: str):
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     try:
+        busargs.check_log(args)
+    except ValueError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
         bus = busargs.open_logged_bus(args)
     except Exception as exc:  # python-can raises many kinds; name the bus and the cause
         print(f"{prog}: error: cannot open the bus ({busargs.describe(args)}): {one_line(exc.__cause__ or exc)}", file=sys.stderr)
