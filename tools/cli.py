@@ -14,6 +14,7 @@ import sys
 COMMAND_MODULES = [
     "redundant_hil.tools.cmd_demo",
     "redundant_hil.tools.cmd_run",
+    "redundant_hil.tools.cmd_scenarios",
     "redundant_hil.tools.cmd_allocate",
     "redundant_hil.tools.cmd_campaign",
     "redundant_hil.tools.cmd_bus",
@@ -23,6 +24,7 @@ COMMAND_MODULES = [
     "redundant_hil.tools.cmd_enumerate",
     "redundant_hil.tools.cmd_design",
     "redundant_hil.tools.cmd_export",
+    "redundant_hil.tools.cmd_replay",
     "redundant_hil.tools.cmd_bench",
 ]
 

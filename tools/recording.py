@@ -206,8 +206,8 @@ class RunRecorder:
             self._events = open(self.folder / EVENTS_FILE, "w", encoding="utf-8", newline="\n")
             try:
                 if can_log is not None:
-                    inside = Path(can_log).name == str(can_log)
-                    self.can_log_path = self.folder / can_log if inside else Path(can_log).absolute()
+                    path = Path(can_log)
+                    self.can_log_path = self.folder / path if path.name == str(can_log) else path
                     self._can = CanLog(self.can_log_path, channel, start_epoch_s, self.flush_interval_s)
             except BaseException:
                 self._events.close()
@@ -336,6 +336,11 @@ class RunRecorder:
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close(error=exc)
 
+    def _can_log_in_meta(self) -> str:
+        """The CAN log's name when it lies in the run folder, else its absolute path."""
+        path = self.can_log_path
+        return path.name if path.parent.resolve() == self.folder.resolve() else str(path.resolve())
+
     def _write_meta(self, complete: bool, error: str | None) -> None:
         meta = {
             "format_version": FORMAT_VERSION,
@@ -343,8 +348,7 @@ class RunRecorder:
             "line_names": list(self.line_names),
             "signals": SIGNALS_FILE,
             "events": EVENTS_FILE,
-            "can_log": None if self.can_log_path is None else
-            self.can_log_path.name if self.can_log_path.parent == self.folder else str(self.can_log_path),
+            "can_log": None if self.can_log_path is None else self._can_log_in_meta(),
             "can_channel": None if self._can is None else self.channel,
             "start_epoch_s": self.start_epoch_s,
             "rows": self.rows,
