@@ -126,6 +126,7 @@ def test_channel_option_and_log_alone(tmp_path, capsys):
     (["--log", "{tmp}/a.nope"], "unknown log format"),
     (["--out", "{tmp}", "--log", "sub/a.log"], "does not exist"),
     (["--channel", "my bus"], "without spaces"),
+    (["--channel", "vcan70000", "--log", "{tmp}/a.blf"], "at most 254"),
 ])
 def test_output_that_cannot_be_written_is_refused(tmp_path, capsys, argv, says):
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]

@@ -71,3 +71,25 @@ def test_closed_bus_raises():
         a.send(can.Message(arbitration_id=1, data=b""))
     with pytest.raises(can.CanOperationError):
         a.recv(0.0)
+
+
+def test_a_tap_sees_every_frame_with_its_sender_in_send_order():
+    from redundant_hil.protocol.lockstep_bus import add_tap, open_pair, remove_tap
+
+    channel = "tap-test"
+    a, b = open_pair(channel)
+    seen = []
+
+    def tap(msg, sender):
+        seen.append((msg.arbitration_id, sender))
+
+    add_tap(channel, tap)
+    try:
+        a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        b.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+        remove_tap(channel, tap)
+        a.send(can.Message(arbitration_id=0x201, data=b"\x02", is_extended_id=False))
+    finally:
+        a.shutdown()
+        b.shutdown()
+    assert seen == [(0x080, a), (0x181, b)]

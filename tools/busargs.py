@@ -119,12 +119,9 @@ def check_log(args: argparse.Namespace) -> None:
         from .canlog import CanLogError, check_log_path
 
         try:
-            check_log_path(args.log)
+            check_log_path(args.log, log_channel(args))
         except CanLogError as exc:
             raise CanLogError(f"--log {exc}") from None
-        channel = log_channel(args)
-        if any(c.isspace() for c in channel):
-            raise CanLogError(f"--log-channel {channel!r}: expected a name without spaces, e.g. can0")
 
 
 def open_logged_bus(args: argparse.Namespace):

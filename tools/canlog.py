@@ -28,17 +28,22 @@ DEFAULT_CHANNEL = "can0"
 FORMATS = (".log", ".asc", ".blf", ".csv", ".mf4")
 _CAN_FILE_BUFFER = 8 << 20         # bytes; > CAN traffic between two flushes
 _BLF_UNIX_EPOCH_MIN = 631152000   # 1990-01-01: below this python-can's BLF code sees no date
+_NUMBERED_CHANNELS = (".asc", ".blf", ".mf4")  # these keep the digits of the channel name (can0 -> 0)
+_MAX_CHANNEL_NUMBER = 254                      # BLF: 16 bits, 1-based; MF4 BusChannel: 8 bits
 
 
 class CanLogError(ValueError):
     """A log that cannot be written (unknown format, missing optional dependency)."""
 
 
-def check_log_path(path: Path | str) -> Path:
-    """``path`` if python-can can write it there: a known extension, an existing folder.
+def check_log_path(path: Path | str, channel: str | None = None) -> Path:
+    """``path`` if python-can can write it there: a known extension, an existing folder, and
+    a ``channel`` name without spaces whose number the format can hold.
 
     Raises :class:`CanLogError` (one line) otherwise; nothing is created."""
     path = Path(path)
+    if channel is not None:
+        check_channel(str(channel), path.suffix.lower())
     suffixes = [s.lower() for s in path.suffixes]
     if suffixes[-1:] == [".gz"]:  # can.Logger compresses any text format
         suffixes.pop()
@@ -49,6 +54,15 @@ def check_log_path(path: Path | str) -> Path:
     if not path.parent.is_dir():
         raise CanLogError(f"{path}: folder {path.parent} does not exist")
     return path
+
+
+def check_channel(channel: str, suffix: str = "") -> None:
+    """Raise :class:`CanLogError` for a channel name a log of extension ``suffix`` cannot carry."""
+    if not channel or any(c.isspace() for c in channel):
+        raise CanLogError(f"channel {channel!r}: expected a name without spaces, e.g. can0")
+    number = can.util.channel2int(channel)
+    if suffix in _NUMBERED_CHANNELS and number is not None and number > _MAX_CHANNEL_NUMBER:
+        raise CanLogError(f"channel {channel!r}: {suffix} stores the channel's number, at most {_MAX_CHANNEL_NUMBER}")
 
 
 def _require_asammdf(path: Path) -> None:
@@ -63,9 +77,7 @@ class CanLog:
 
     def __init__(self, path: Path | str, channel: str = DEFAULT_CHANNEL, start_epoch_s: float | None = None,
                  flush_interval_s: float = 0.5) -> None:
-        self.path = check_log_path(path)
-        if not str(channel) or any(c.isspace() for c in str(channel)):
-            raise CanLogError(f"CAN log channel {channel!r}: expected a name without spaces, e.g. can0")
+        self.path = check_log_path(path, str(channel))
         self.channel = str(channel)
         self.start_epoch_s = start_epoch_s
         self.flush_interval_s = float(flush_interval_s)

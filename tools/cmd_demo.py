@@ -27,6 +27,8 @@ def run(args) -> int:
             folder.mkdir()  # the demo's own new folder; never an existing one
         out = resolve_outputs(args, folder)
     except (OSError, OutputError) as exc:
+        if folder is not None and folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()  # made above, for nothing
         print(f"hil demo: error: {exc}", file=sys.stderr)
         return 2
     sc = load_scenario(SCENARIO_DIR / "demo.toml")

@@ -47,7 +47,7 @@ def resolve_outputs(args: argparse.Namespace, folder: Path | None = None) -> Out
     """The files the options name, checked (no folder is created); raises OutputError.
 
     ``folder``: the command's own (existing) folder when ``--out`` is not given (`hil demo`'s)."""
-    from .canlog import CanLogError, check_log_path
+    from .canlog import CanLogError, check_channel, check_log_path
 
     out = Path(args.out) if args.out else folder
     if args.out and not out.is_dir():
@@ -55,8 +55,10 @@ def resolve_outputs(args: argparse.Namespace, folder: Path | None = None) -> Out
     can_log = _inside(out, args.log, DEFAULT_LOG)
     plot = _inside(out, args.plot, DEFAULT_PLOT)
     channel = str(args.channel)
-    if not channel or any(c.isspace() for c in channel):
-        raise OutputError(f"--channel {channel!r}: expected a name without spaces, e.g. can0")
+    try:
+        check_channel(channel, "" if can_log is None else can_log.suffix.lower())
+    except CanLogError as exc:
+        raise OutputError(f"--{exc}") from None  # "--channel 'my bus': ..."
     if can_log is not None:
         try:
             check_log_path(can_log)
