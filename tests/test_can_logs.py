@@ -261,3 +261,20 @@ def test_scenarios_lists_every_shipped_scenario(capsys):
     assert demo.split()[1] == "arm2" and "hil demo" in demo
     rrr3 = [line for line in lines if line.split()[1] == "rrr3"]
     assert len(rrr3) == sum(1 for p in shipped if 'mechanism = "rrr3"' in p.read_text())
+
+
+def test_dbc_units_of_every_mapped_quantity():
+    from redundant_hil.protocol.dbc import DriveUnits, build_database
+
+    db = build_database([1], tpdo_numbers=[1, 2], rpdo_numbers=[1, 3], units={1: DriveUnits.of_drive(0.25, 16384)})
+    signal = lambda message, name: db.get_message_by_name(message).get_signal_by_name(name)  # noqa: E731
+    assert (signal("TPDO2_node1", "VelocityActual").scale, signal("TPDO2_node1", "VelocityActual").unit) == (
+        pytest.approx(2 * math.pi / 16384), "rad/s")
+    for name in ("PositiveTorqueLimit", "NegativeTorqueLimit", "MaxTorque"):
+        assert signal("RPDO3_node1", name).scale == pytest.approx(0.25e-3) and signal("RPDO3_node1", name).unit == "Nm"
+    # 1000 per mille of a 0.25 N m rated torque is 0.25 N m
+    data = (0x0027).to_bytes(2, "little") + (1000).to_bytes(2, "little", signed=True) + (16384).to_bytes(4, "little", signed=True)
+    decoded = db.decode_message(0x181, data)
+    assert decoded["TorqueActual"] == pytest.approx(0.25) and decoded["PositionActual"] == pytest.approx(2 * math.pi)
+    with pytest.raises(ValueError, match="rated torque"):
+        DriveUnits(0.0, 4096)
