@@ -76,9 +76,10 @@ class WaitBounds:
     # the others of the same burst once the first is in (what a silent drive costs per cycle).
     first_tpdo_s: float = 0.25
     other_tpdos_s: float = 0.1
-    # ... and the first wait after a cycle with nothing at all: a stall had its first_tpdo_s
-    # once; a rig that is gone is then found within ~0.35 s.
-    silent_tpdo_s: float = 0.025
+    # ... and each wait after a cycle with nothing at all: a rig stalled by a loaded host
+    # (0.3-0.6 s seen at load average 5) is given 0.65 s in all; one that is gone is then
+    # found within 0.65 s.
+    silent_tpdo_s: float = 0.1
     send_s: float = 0.05  # one frame handed to the bus (a full adapter queue)
     # Real time: a lost link also needs this long without any TPDO on the wall clock (a loaded
     # host stalls a rig for several 1 ms SYNCs now and then; the run must not end on that).

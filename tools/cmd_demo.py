@@ -4,7 +4,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .runner import run_with_logs, summary_text
+from .runner import run_with_logs
+from .summary import summary_text
 from .scenario import SCENARIO_DIR, load_scenario
 
 DEMO_SCENARIO = SCENARIO_DIR / "demo.toml"

@@ -7,7 +7,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .runner import print_json, run_with_logs, summary_text
+from .runner import run_with_logs
+from .summary import print_json, summary_text
 from .scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 

@@ -54,7 +54,8 @@ def run(args) -> int:
     import dataclasses
 
     from .recording import EventLog
-    from .runner import _progress_bar, print_end, print_json, summary_text
+    from .runner import _progress_bar, print_end
+    from .summary import print_json, summary_text
 
     rig_report = Path(args.rig_report) if args.rig_report else None
     if rig_report is not None and rig_report.exists():

@@ -84,6 +84,15 @@ def _mode_spans(run: RunData) -> list[tuple[float, float, str]]:
     return spans
 
 
+def _counted_losses(run: RunData) -> dict[str, int] | None:
+    """Contact losses per line from the run's ``result`` event (summed over its phases), or None."""
+    for ev in run.events_of("result"):
+        phases = ev.get("contact_losses")
+        if phases:
+            return {name: int(sum(p.get(name, 0) for p in phases.values())) for name in run.line_names}
+    return None
+
+
 def _shorten(text: str, width: int) -> str:
     text = " ".join(str(text).splitlines())
     return text if len(text) <= width else text[: width - 1] + "…"
@@ -127,7 +136,7 @@ def _timeline(run: RunData) -> tuple[list[tuple[float, str]], list[tuple[float, 
     def latency_ms(t: float, target: str | None) -> float | None:
         before = [f for f in faults if f[0] <= t + 1e-9]
         same = [f for f in before if target is not None and f[1] == target]
-        pick = same or before
+        pick = same if target is not None else before
         return None if not pick else 1e3 * (t - pick[-1][0])
 
     detections: list[list] = []
@@ -147,8 +156,11 @@ def _timeline(run: RunData) -> tuple[list[tuple[float, str]], list[tuple[float, 
         if near:
             near[-1][1] += f" → {mode}"
             continue
-        lat = latency_ms(t, target)
         cause = ev.get("cause") or ""
+        if cause.startswith("end"):  # the way out's brake after the last cycle, not a mode the run entered
+            detections.append([t, "end of run: braking"])
+            continue
+        lat = latency_ms(t, target)
         label = mode + (f": {cause}" if cause else "") + (f" {target}" if target else "")
         if lat is not None:
             label += f" (+{lat:.0f} ms)"
@@ -224,6 +236,9 @@ def plot_run(folder_or_loaded: Path | str | RunData, out_png: Path | str, title:
                       **_OUTSIDE)
 
     # --- 4. contact state raster
+    # The counts are the run's own (the plant's, after the start-up; the summary's and the
+    # criteria's), when the run recorded them; else the losses seen in the sampled contact state.
+    counted = _counted_losses(run)
     losses_per_line = []
     for i, name in enumerate(lines):
         c = run.signals[f"contact_{name}"]
@@ -236,7 +251,7 @@ def plot_run(folder_or_loaded: Path | str | RunData, out_png: Path | str, title:
         # a loss: the line leaves the flank it was in contact with (into the gap, or straight
         # across it to the other flank within one cycle)
         loss_idx = np.flatnonzero((c[:-1] != 0) & (c[1:] != c[:-1])) + 1
-        losses_per_line.append(len(loss_idx))
+        losses_per_line.append(counted[name] if counted else len(loss_idx))
         if len(loss_idx):
             ax_c.plot(t[loss_idx], np.full(len(loss_idx), y + 0.42), "v", color=CONTACT_COLOURS[0], ms=5,
                       mec="k", mew=0.4, zorder=3, clip_on=False)

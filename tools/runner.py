@@ -1,7 +1,6 @@
 """Run a scenario with its logs and plot: the shared path of `hil run` and `hil demo`."""
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import threading
@@ -63,7 +62,8 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", p
             progress(1.0)
         if recorder is not None:
             _drain_into(sniffer, recorder, rig.t_s)  # the way out's frames, after the last SYNC
-            recorder.event("result", result.end["t_s"], passed=result.passed, criteria=result.criteria)
+            recorder.event("result", result.end["t_s"], passed=result.passed, criteria=result.criteria,
+                           contact_losses=result.metrics["contact_losses_by_phase"])
         return result
     finally:
         if recorder is not None:
@@ -97,45 +97,3 @@ def _progress_bar(sc: Scenario):
             bar.close()
 
     return update
-
-
-def summary_text(result: RunResult, sc: Scenario) -> str:
-    m = result.metrics
-    lines = [f"scenario {sc.name} ({sc.mechanism.name}, {sc.duration_s:g} s simulated in {m['wall_s']:.2f} s wall, {m['real_time_factor']}x real time)"]
-    lines += [f"warning: {w}" for w in sc.warnings]
-    lines.append("modes: " + " -> ".join(m["modes"]))
-    for ev in result.events[1:]:
-        who = "" if ev["actuator"] is None else f" drive {sc.mechanism.lines[ev['actuator']].name} (node {ev['node_id']})"
-        lines.append(f"  t = {ev['t_s']:.3f} s  {ev['mode']}: {ev['cause']}{who}  {ev['detail']}")
-    for key, lat in m["detection_latency_s"].items():
-        lines.append(f"detection latency {key.removeprefix('detection_')}: {lat * 1e3:.1f} ms")
-    of = f" of the {m['tracking_error_of']}" if "tracking_error_of" in m else ""
-    lines.append(f"tracking error{of} (max |q_ref - q|): before fault {m['tracking_error_before_fault_rad'] * 1e3:.2f} mrad, after {m['tracking_error_after_fault_rad'] * 1e3:.2f} mrad")
-    if m["contact_losses"] is None:
-        lines.append("contact losses per line: unknown (no plant truth)")
-    else:
-        lines.append("contact losses per line:")
-        for mode, per_line in m["contact_losses"].items():
-            lines.append(f"  {mode:<10} " + "  ".join(f"{name}={v}" for name, v in per_line.items()))
-    ages = {age: n for age, n in m["tpdo_age_cycles"].items() if age != "0"}
-    if ages or m["bus_suspect_cycles"]:
-        shown = ", ".join(f"{n} cycles {'being acquired' if age == '-1' else f'{age} SYNCs old'}" for age, n in ages.items())
-        lines.append(f"TPDO timing: {m['bus_suspect_cycles']} cycles with several drives silent" + (f"; TPDOs {shown}" if shown else ""))
-    t = m.get("timing")
-    if t is not None:
-        ct = t["cycle_time"]
-        lines.append(f"timing ({t['mode']}): {t['cycles']} cycles at {t['achieved_rate_hz']} Hz; cycle time p50/p99/max "
-                     f"{ct['p50_us']}/{ct['p99_us']}/{ct['max_us']} us; overruns {t['overruns']}, skipped slots {t['skipped_slots']}, "
-                     f"cycles with TPDOs missing at the deadline {t['late_tpdo_cycles']}")
-    lines.append("criteria:")
-    for name, c in result.criteria.items():
-        lines.append(f"  [{'PASS' if c['passed'] else 'FAIL'}] {name}: {c['value']} (limit {c['limit']})")
-    end = result.end or {}
-    if end and end["cause"] not in ("end", "safe_stop"):
-        lines.append(f"ended: {end['cause']}: {end['detail']}; controlled stop: {'; '.join(end['stop_frames']) or 'nothing sent'}")
-    lines.append("RESULT: " + ("PASS" if result.passed else "FAIL"))
-    return "\n".join(lines)
-
-
-def print_json(result: RunResult) -> None:
-    print(json.dumps(result.as_dict(), indent=2, default=str))

@@ -209,7 +209,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
                           f"a duration <= {MAX_PLANT_SUBSTEPS * mech.substep_s:g} s")
     timing.finish()
     # Bit-accurate worst-case load of SYNC + k RPDO + k TPDO + heartbeats: a scenario the
-    # bus cannot carry is an error, one near the limit a warning (issue 8's thresholds).
+    # bus cannot carry is an error, one near the limit a warning (the product's bus-load thresholds).
     bus_load = cyclic_load_fraction(bus["bitrate"], period_s, k)
     load_status, load_message = check_load(bus_load, f"{k} drives at {1 / period_s:g} Hz on {bus['bitrate']} bit/s")
     if load_status == "error":
@@ -663,6 +663,20 @@ def plant_summary(rig) -> dict:
     }
 
 
+def contact_loss_phases(ev: Evaluation, modes: list[str], faulted: bool) -> dict[str, np.ndarray]:
+    """Contact losses per line after the start-up, split into the phases of the run: REDUNDANT
+    before the first actuator fault (what ``contact_losses_redundant`` counts), REDUNDANT after
+    it (the failed line's mesh opening before it is isolated), then each later mode entered."""
+    redundant = ev.losses_by_mode[REDUNDANT]
+    phases = {"REDUNDANT before the fault" if faulted else REDUNDANT: ev.losses_before_fault}
+    if faulted:
+        phases["REDUNDANT after the fault"] = redundant - ev.losses_before_fault
+    for mode in (DEGRADED, SAFE_STOP):
+        if mode in modes or ev.losses_by_mode[mode].any():
+            phases[mode] = ev.losses_by_mode[mode]
+    return phases
+
+
 def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s: float, end: RunEnd | dict,
              timing: dict | None = None) -> RunResult:
     """The pass criteria of ``sc`` from the per-cycle ``ev``, the ``supervisor_summary``, the
@@ -731,6 +745,7 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
         # NaN vanishes inside max(): a run with a non-finite sample never passes.
         check("finite_samples", {"non_finite_cycles": ev.non_finite_cycles, "plant": plant.get("non_finite_plant") if plant else None}, 0, False)
     per_line = lambda values: None if values is None else dict(zip(line_names, values))  # noqa: E731
+    phases = contact_loss_phases(ev, modes, bool(actuator_faults)) if truth else None
     metrics = {
         "mechanism": sc.mechanism.name,
         "bus_load_worst_case": round(sc.bus_load, 4),
@@ -742,6 +757,8 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
         "tracking_error_after_fault_rad": err_after,
         "contact_losses": {mode: dict(zip(line_names, v.tolist())) for mode, v in ev.losses_by_mode.items()} if truth else None,
         "contact_losses_before_fault": dict(zip(line_names, ev.losses_before_fault.tolist())) if truth else None,
+        # the same counts split by phase (they add up to the total; the first is the criterion's)
+        "contact_losses_by_phase": {name: dict(zip(line_names, v.tolist())) for name, v in phases.items()} if truth else None,
         "mesh_reversals": per_line(plant["mesh_reversals"]) if plant else None,
         "time_out_of_contact_s": per_line(plant["time_out_of_contact_s"]) if plant else None,
         "modes": modes,
