@@ -211,6 +211,7 @@ class SocketcandHub:
         self._clients: dict[int, _Client] = {}  # fileno -> client
         self._local: _LocalEndpoint | None = None  # open_local(): this process is on the bus too
         self._dirty: set[_Client] = set()
+        self._turn_frames: dict[str | None, list[tuple[object, bytes]]] = {}  # channel -> (sender, line) this turn
         self._lock = threading.Lock()  # guards _clients and counters for stats()
         self._stop_requested = False
         self._thread: threading.Thread | None = None
@@ -343,6 +344,7 @@ class SocketcandHub:
     def _flush_dirty(self) -> None:
         """Write out what was queued this turn; a client whose socket was full at its last
         write waits for the selector to say it is writable (no send() into a full socket)."""
+        self._fan_out()
         while self._dirty:
             client = self._dirty.pop()
             if not client.blocked:
@@ -657,20 +659,53 @@ class SocketcandHub:
         self._channel_frames[channel] = self._channel_frames.get(channel, 0) + 1
         if isinstance(sender, _Client) and sender.stalled_since is not None:
             sender.own_since_stall += 1
-        receivers = self._receivers_of(channel)
-        size = len(line)
-        for client in receivers:
-            if client is sender or client.receive_from > now:
-                continue
-            queued = len(client.outbuf)
-            if queued + size > self.max_queue_bytes or (self._buffered > self.max_total_bytes and queued >= BACKLOGGED):
-                self._stall(client, now)
-                continue
-            client.outbuf += line
-            self._buffered += size
-            client.stats.frames_out += 1
-            self.frames_forwarded += 1
-            self._dirty.add(client)
+        # Fanned out once per turn (_fan_out): one append per receiver and turn, not per frame,
+        # so 200 receivers cost the loop the same whether a turn carries 1 frame or 100.
+        self._turn_frames.setdefault(channel, []).append((sender, line))
+
+    def _fan_out(self) -> None:
+        """This turn's frames, per channel, to each receiver (its own frames left out)."""
+        if not self._turn_frames:
+            return
+        now = time.monotonic()
+        turn, self._turn_frames = self._turn_frames, {}
+        for channel, frames in turn.items():
+            senders = {s for s, _ in frames}
+            whole = b"".join(line for _, line in frames)
+            for client in self._receivers_of(channel):
+                if client.receive_from > now:
+                    continue
+                if client in senders:
+                    lines = [line for s, line in frames if s is not client]
+                    if not lines:
+                        continue
+                    data, count = b"".join(lines), len(lines)
+                else:
+                    data, count = whole, len(frames)
+                queued = len(client.outbuf)
+                if self._buffered > self.max_total_bytes and queued >= BACKLOGGED:
+                    client.stats.drops += count - 1  # _stall counts one; later ones when it is back
+                    self.frames_dropped += count - 1
+                    self._stall(client, now)
+                    continue
+                if queued + len(data) > self.max_queue_bytes:
+                    # what fits goes out, as frame by frame; the rest is dropped and it stalls
+                    lines = [line for s, line in frames if s is not client]
+                    room, fit = self.max_queue_bytes - queued, 0
+                    while fit < len(lines) and len(lines[fit]) <= room:
+                        room -= len(lines[fit])
+                        fit += 1
+                    data, count, dropped = b"".join(lines[:fit]), fit, len(lines) - fit
+                    client.stats.drops += dropped - 1  # _stall counts one; later ones when it is back
+                    self.frames_dropped += dropped - 1
+                    self._stall(client, now)
+                if not count:
+                    continue
+                client.outbuf += data
+                self._buffered += len(data)
+                client.stats.frames_out += count
+                self.frames_forwarded += count
+                self._dirty.add(client)
 
     def _receivers_of(self, channel: str | None) -> list[_Client]:
         if self._receivers is None:
