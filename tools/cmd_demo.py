@@ -16,7 +16,8 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from .outputs import OutputError, resolve_outputs
-    from .runner import run_with_logs, summary_text
+    from .runner import run_with_logs
+    from .summary import summary_text
     from .scenario import SCENARIO_DIR, load_scenario
 
     folder = None

@@ -31,7 +31,8 @@ def resolve(name: str) -> Path:
 
 def run(args) -> int:
     from .outputs import OutputError, resolve_outputs
-    from .runner import print_json, run_with_logs, summary_text
+    from .runner import run_with_logs
+    from .summary import print_json, summary_text
     from .scenario import ScenarioError, load_scenario
 
     try:
