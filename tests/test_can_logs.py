@@ -258,9 +258,10 @@ def test_scenarios_lists_every_shipped_scenario(capsys):
     assert [line.split()[0] for line in lines] == [p.stem for p in shipped]
     assert all(len(line) <= 100 for line in lines)
     demo = next(line for line in lines if line.startswith("demo "))
-    assert demo.split()[1] == "arm2" and "hil demo" in demo
+    assert demo.split()[1] == "arm2" and "arm2 tracking a sine" in demo
     rrr3 = [line for line in lines if line.split()[1] == "rrr3"]
     assert len(rrr3) == sum(1 for p in shipped if 'mechanism = "rrr3"' in p.read_text())
+    assert not any(line.rstrip().endswith(" 500 Hz") for line in rrr3)  # "500 Hz." alone says too little
 
 
 def test_dbc_units_of_every_mapped_quantity():

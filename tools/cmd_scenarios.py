@@ -1,5 +1,5 @@
 """`hil scenarios`: the shipped scenarios, one line each: name (what `hil run NAME` takes),
-mechanism and the first sentence of the description."""
+mechanism and the first sentence of the description (with the next ones while it is very short)."""
 from __future__ import annotations
 
 import re
@@ -13,9 +13,18 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+MIN_SENTENCE = 24  # characters: a lead like "500 Hz." says too little alone
+
+
 def first_sentence(text: str) -> str:
-    """Up to the first '.' or ';' that ends a clause (not a decimal point: '1.5 s')."""
-    return re.split(r"[.;](?:\s|$)", " ".join(text.split()), maxsplit=1)[0].strip()
+    """Up to the first '.' or ';' that ends a clause (not a decimal point: '1.5 s'), taking in
+    the next ones while it is shorter than MIN_SENTENCE characters."""
+    out = ""
+    for m in re.finditer(r".*?(?:[.;](?=\s|$)|$)", " ".join(text.split())):
+        out += m.group(0)
+        if len(out.strip().rstrip(".;")) >= MIN_SENTENCE or m.end() >= len(m.string):
+            break
+    return out.strip().rstrip(".;")
 
 
 def _shorten(text: str, width: int) -> str:
