@@ -11,7 +11,9 @@ other lines and the rate of the trajectory (1 = as planned, < 1 = re-timed slowe
 from every one of ``FAILURE_PLAN_STARTS`` failure times, including its transition from
 the planned speed --, so that the reaction to a failure applies a ready plan (new torque
 windows over SDO, the slower timing) without a pattern search in the cycle. A failure
-with no admissible plan leads to SAFE_STOP with the cause, as before.
+with no admissible plan leads to SAFE_STOP with the cause, which names the best margin of
+the patterns within reach with the machine at rest on the path (:func:`at_rest_margin`,
+the limit of a re-timing at rate -> 0): below the preload margin, no re-timing can help.
 """
 from __future__ import annotations
 
@@ -25,9 +27,13 @@ from .timing_law import SlowedDown
 
 # Rates tried for a failure plan, fastest first (1 = no re-timing).
 FAILURE_RATES = (1.0, 0.8, 0.65, 0.5, 0.4, 0.3, 0.2)
-# At most this many lines flipped by a failure plan: with two flipped at once (rrr3 losing
-# b2 on the circle: +++++ at 0.65 x) both cross their gaps together and the closed loop
-# diverged; such a failure is stopped under control instead.
+# At most this many lines flipped by a failure plan. rrr3 losing b2 on the circle needs two
+# (+++++ at 0.65 x, margin 0.066 N m): flipped at once, both cross their gaps together and
+# the three lines left hold no preload (the closed loop diverged); one after the other, each
+# crossing while the other four hold it, the closed loop still rang at the rotor-on-mesh
+# mode on a margin 16 mN m above the preload margin, and with tracking on the low-passed
+# deviation it tracked (1.3-1.9 mrad) but ten healthy meshes opened in the 70 ms after the
+# failure. Such a failure is stopped under control instead.
 MAX_PLAN_FLIPS = 1
 FAILURE_PLAN_STARTS = 8  # failure times sampled over the planned motion, each with its transition
 RETIME_RAMP_S = 0.15  # the rate changes from 1 to the plan's over this long (quintic blend)
@@ -234,6 +240,34 @@ def failure_plans(sv) -> dict[int, FailurePlan]:
             senses[motion.lines] = best[2]
             label = "".join("+" if v > 0 else "-" for v in best[2])
             plan = FailurePlan(j, senses, rate, -best[1], f"pattern {label} at {rate:g} x the planned speed, margin {-best[1]:.3f} N m")
-        plans[j] = plan or FailurePlan(j, None, 0.0, -math.inf, f"no sign pattern of the other lines with at most {MAX_PLAN_FLIPS} "
-                                                                 f"flip(s) holds the preload margin down to {FAILURE_RATES[-1]:g} x the planned speed")
+        if plan is None:
+            rest = at_rest_margin(sv, healthy, span, MAX_PLAN_FLIPS)
+            plan = FailurePlan(j, None, 0.0, -math.inf, f"no sign pattern of the other lines with at most {MAX_PLAN_FLIPS} flip(s) "
+                               f"holds the preload margin down to {FAILURE_RATES[-1]:g} x the planned speed; at rest on the path "
+                               f"the best of them keeps {max(0.0, rest):.3f} N m of the {cfg.preload_margin_nm:g} N m needed")
+        plans[j] = plan
     return plans
+
+
+def at_rest_margin(sv, healthy: np.ndarray, span_s: float, max_flips: int) -> float:
+    """The best margin (N m) of the patterns of the ``healthy`` lines with at most
+    ``max_flips`` flips from the current senses, with the machine at rest at every pose of
+    the plan's first ``span_s`` (no speed, no acceleration: the limit of a re-timing at
+    rate -> 0), when the drives produce only the planned load and gravity, if any. Below
+    the preload margin, slowing down further cannot make such a pattern admissible."""
+    motion = planned_motion(sv, trajectory=_AtRest(sv.trajectory, sv.n), times=np.linspace(0.0, span_s, sv.config.pattern_points),
+                            healthy=healthy)
+    current = sv.sense[motion.lines]
+    return max(pattern_margin(sv, motion, senses) for senses in itertools.product((1, -1), repeat=motion.lines.size)
+               if np.count_nonzero(np.asarray(senses) != current) <= max_flips)
+
+
+@dataclass(frozen=True)
+class _AtRest:
+    """The poses of ``base`` with no motion (``at_rest_margin``)."""
+
+    base: object
+    n: int
+
+    def sample(self, t_s: float):
+        return self.base.sample(t_s)[0], np.zeros(self.n), np.zeros(self.n)

@@ -81,6 +81,7 @@ class Criteria:
     min_contact_losses: int = 0  # for baselines that must show backlash
     max_contact_losses_degraded_healthy: int | None = None  # still-redundant degraded modes: losses on the healthy lines
     expected_stop: str | None = None  # a run meant to end by a failure of the system (supervisor.stops cause)
+    expected_safe_stop_cause: str | None = None  # the cause of the first SAFE_STOP (e.g. "no feasible sign pattern")
 
 
 @dataclass(frozen=True)
@@ -305,6 +306,7 @@ def parse_scenario(data: dict, path: Path | None = None) -> Scenario:
         min_contact_losses=crit.get("min_contact_losses", 0, _count, "an integer >= 0"),
         max_contact_losses_degraded_healthy=crit.get("max_contact_losses_degraded_healthy", None, _count, "an integer >= 0"),
         expected_stop=crit.get("expected_stop", None, lambda v: v if v in SYSTEM_STOP_CAUSES else None, f"one of {list(SYSTEM_STOP_CAUSES)}"),
+        expected_safe_stop_cause=crit.get("expected_safe_stop_cause", None, lambda v: v if isinstance(v, str) and v else None, "a non-empty string"),
     )
     crit.finish()
     top.finish()
@@ -713,6 +715,9 @@ def evaluate(sc: Scenario, ev: Evaluation, sup: dict, plant: dict | None, wall_s
     expected = list(cr.expected_modes) if cr.expected_modes else ([events[0]["mode"]] if not actuator_faults else None)
     if expected is not None:
         check("mode_sequence", modes, expected, modes == expected)
+    if cr.expected_safe_stop_cause is not None:
+        cause = next((e["cause"] for e in events if e["mode"] == SAFE_STOP), None)
+        check("safe_stop_cause", cause, cr.expected_safe_stop_cause, cause == cr.expected_safe_stop_cause)
     detections = sup["detections"]
     latencies = {}
     for f in actuator_faults:
