@@ -869,6 +869,12 @@ class TorqueAllocator:
             cyc.relaxed = tuple(i for i in cyc.relaxed if h[i])
         cyc.lo, cyc.hi, cyc.c = lo, hi, c
 
+    def prepare(self, sense, healthy) -> None:
+        """Validate and cache the bounds of a (sense, healthy) that a later cycle will use
+        (a failure's reaction, made ready at boot), so that its first solve costs no more
+        than any other."""
+        self._bounds(None if sense is None else np.asarray(sense), None if healthy is None else np.asarray(healthy, bool))
+
     def _bounds(self, sense, healthy):
         """Validated, merged bounds for ``xi_prev = xi_ref = None`` (the
         supervisor's per-cycle call), cached per (sense, healthy): a cycle

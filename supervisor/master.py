@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import struct
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -133,6 +134,13 @@ class CanopenMaster:
         self.booted_once = False  # the drives have been heard from and configured
         self.boot_notes: list[str] = []  # what the boot found and repaired (a fault reset)
         self.on_boot_note: Callable[[str], None] | None = None
+        # Torque windows written in the cycle without waiting (queue_torque_window): per node
+        # the writes not sent yet and the one awaiting its answer (index, clock when sent).
+        self._sdo_tx_cob = {cia301.cob_sdo_tx(nid): nid for nid in config.node_ids}
+        self._window_writes: dict[int, deque] = {}
+        self._window_frames: dict[tuple[int, float, float], tuple] = {}  # prepare_torque_window
+        self._window_pending: dict[int, tuple[int, float]] = {}
+        self._window_error: Exception | None = None
 
     # -- frame dispatch --------------------------------------------------------
     def _dispatch(self, msg: can.Message) -> None:
@@ -159,6 +167,10 @@ class CanopenMaster:
             self.links[nid].emcy.append(emcy)
             if self.on_emcy is not None:
                 self.on_emcy(emcy, self.cycle)
+            return
+        nid = self._sdo_tx_cob.get(cob)
+        if nid is not None and nid in self._window_pending:
+            self._window_answer(nid, msg)
             return
         nid = self._hb_cob.get(cob)
         if nid is not None and len(msg.data) == 1:
@@ -213,6 +225,7 @@ class CanopenMaster:
 
     # -- SDO (expedited client) ------------------------------------------------
     def _sdo(self, node_id: int, request: can.Message, index: int, subindex: int) -> cia301.SdoResponse:
+        self.finish_torque_windows(node_id)  # one SDO transfer at a time per node
         cob = cia301.cob_sdo_tx(node_id)
         box: list[cia301.SdoResponse] = []
 
@@ -331,12 +344,91 @@ class CanopenMaster:
         self.sdo_write(nid, 0x60E0, 0, "<H", units.torque_limit_nm_to_permille(positive_nm, rated))
         self.sdo_write(nid, 0x60E1, 0, "<H", units.torque_limit_nm_to_permille(negative_nm, rated))
 
+    # -- torque windows in the cycle ---------------------------------------------
+    def queue_torque_window(self, nid: int, negative_nm: float, positive_nm: float) -> None:
+        """Line ``nid``'s torque window (0x60E0, 0x60E1) without waiting in the cycle: the
+        first write is sent now, the second on the first one's answer (one SDO transfer at a
+        time per node; in lockstep the window holds two cycles later). The limit that opens
+        goes first, so until both are confirmed the drive accepts the old setpoint sign and the
+        new one, never neither. A newer window replaces the writes not sent yet. An abort, or
+        no answer within ``waits.sdo_s``, is raised by the next ``send_sync``."""
+        frames = self._window_frames.get((nid, negative_nm, positive_nm)) or self.prepare_torque_window(nid, negative_nm, positive_nm)
+        self._window_writes[nid] = deque(frames)
+        if nid not in self._window_pending:
+            self._send_window_write(nid)
+
+    def prepare_torque_window(self, nid: int, negative_nm: float, positive_nm: float) -> tuple:
+        """The SDO requests of a torque window, in the order ``queue_torque_window`` sends
+        them, made once (after the boot has read the drive's rated torque): a reaction that
+        sends it then only hands frames to the bus."""
+        rated = self.links[nid].rated_torque_nm
+        writes = sorted([(0x60E0, units.torque_limit_nm_to_permille(positive_nm, rated)),
+                         (0x60E1, units.torque_limit_nm_to_permille(negative_nm, rated))], key=lambda w: -w[1])
+        frames = tuple((index, cia301.sdo_download_request(nid, index, 0, struct.pack("<H", value))) for index, value in writes)
+        self._window_frames[(nid, negative_nm, positive_nm)] = frames
+        return frames
+
+    def torque_windows_pending(self) -> bool:
+        """True while a queued torque window is not confirmed by its drive."""
+        return bool(self._window_pending or self._window_writes)
+
+    def finish_torque_windows(self, nid: int | None = None) -> None:
+        """Wait (pumping) until the queued torque windows of ``nid`` (default all) are confirmed."""
+        def done() -> bool:
+            return not self.torque_windows_pending() if nid is None else nid not in self._window_pending and nid not in self._window_writes
+
+        if not done():
+            self._wait_for(lambda: done() or self._window_error is not None, self.config.waits.sdo_s)
+            self._check_torque_windows(force=not done())
+
+    def _send_window_write(self, nid: int) -> None:
+        queue = self._window_writes.get(nid)
+        if not queue:
+            self._window_writes.pop(nid, None)
+            return
+        index, request = queue.popleft()
+        if not queue:
+            del self._window_writes[nid]
+        self._window_pending[nid] = (index, self.clock())
+        self.send(request)
+
+    def _window_answer(self, nid: int, msg: can.Message) -> None:
+        index = self._window_pending[nid][0]
+        try:
+            resp = cia301.decode_sdo_response(msg)
+        except cia301.FrameError:
+            return
+        if resp.index != index or resp.subindex != 0:
+            return
+        del self._window_pending[nid]
+        if resp.kind == "abort":
+            self._window_error = self._window_error or SdoAbortError(nid, index, 0, resp.abort_code)
+            self._window_writes.pop(nid, None)
+            return
+        self._send_window_write(nid)
+
+    def _check_torque_windows(self, force: bool = False) -> None:
+        """Raise what a queued torque window met: an abort, or no answer in time (``force``:
+        the caller waited its whole bound)."""
+        if self._window_error is not None:
+            error, self._window_error = self._window_error, None
+            raise error
+        wait_s = self.config.waits.sdo_s
+        for nid, (index, sent_s) in self._window_pending.items():
+            if force or self.clock() - sent_s > wait_s:
+                what = f"node {nid}: no SDO answer for 0x{index:04X}:0 within {wait_s:g} s"
+                if self.clock() - self.last_heard_s > wait_s:
+                    raise LinkLost(f"no frame from any drive for {self.clock() - self.last_heard_s:.2f} s ({what})")
+                raise BootError(what)
+
     def enable(self, nid: int) -> None:
         """Walk the CiA 402 state machine to OPERATION ENABLED over SDO (``supervisor.boot``)."""
         production_boot.enable(self, nid)
 
     # -- cyclic ----------------------------------------------------------------
     def send_sync(self) -> None:
+        if self._window_pending or self._window_error is not None:
+            self._check_torque_windows()
         self.cycle += 1
         self.sim_time_s += self.config.period_s
         self.send(cia301.sync_frame())

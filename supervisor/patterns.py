@@ -77,6 +77,10 @@ class FailurePlan:
     rate: float  # the trajectory's rate after it (1 = as planned)
     margin_nm: float
     detail: str
+    # The reaction, ready for the cycle: the lines it flips and its mode event (cause, detail).
+    flipped: tuple[int, ...] = ()
+    cause: str = ""
+    event: str = ""
 
 
 def leg_index(sv, q) -> float:
@@ -184,20 +188,27 @@ def choose_sign_pattern(sv, why: str, report_kept: bool = True, horizon_s: float
     apply_senses(sv, plan.lines, best[2], why, -best[1], ahead, report_kept)
 
 
-def apply_senses(sv, lines: np.ndarray, senses: np.ndarray, why: str, margin: float, ahead: str, report_kept: bool = True,
-                 extra: str = "") -> None:
-    """Set the senses of ``lines`` (new torque windows for the flipped ones) and report it."""
+def pattern_event(sv, lines: np.ndarray, senses: np.ndarray, why: str, margin: float, ahead: str, extra: str = "") -> tuple[list[int], str, str]:
+    """(the lines whose sense changes, the mode event's cause, its detail) of setting the
+    senses of ``lines`` to ``senses``."""
     names = [sv.model.lines[i].name for i in lines]
     label = "".join("+" if v > 0 else "-" for v in senses)
     flipped = [int(i) for i, v in zip(lines, senses) if v != sv.sense[i]]
     if not flipped:
-        if report_kept:
-            sv._set_mode(sv.mode, "sign pattern kept", None, f"{why}: {names} {label} stays feasible, margin {margin:.3f} N m{extra}; {ahead}")
-        return
+        return flipped, "sign pattern kept", f"{why}: {names} {label} stays feasible, margin {margin:.3f} N m{extra}; {ahead}"
+    return flipped, "sign pattern re-chosen", (f"{why}: {names} -> {label} (flipped {[sv.model.lines[i].name for i in flipped]}), "
+                                               f"margin {margin:.3f} N m{extra}; {ahead}")
+
+
+def apply_senses(sv, lines: np.ndarray, senses: np.ndarray, why: str, margin: float, ahead: str, report_kept: bool = True,
+                 extra: str = "") -> None:
+    """Set the senses of ``lines`` (new torque windows for the flipped ones) and report it."""
+    flipped, cause, detail = pattern_event(sv, lines, senses, why, margin, ahead, extra)
     for i in flipped:
         sv.sense[i] = int(-sv.sense[i])
         sv._send_window(i)
-    sv._set_mode(sv.mode, "sign pattern re-chosen", None, f"{why}: {names} -> {label} (flipped {[sv.model.lines[i].name for i in flipped]}), margin {margin:.3f} N m{extra}; {ahead}")
+    if flipped or report_kept:
+        sv._set_mode(sv.mode, cause, None, detail)
 
 
 def plan_span_s(sv) -> float:
@@ -234,17 +245,22 @@ def failure_plans(sv) -> dict[int, FailurePlan]:
                 plan = (best[0], rate, best)
             if plan is not None and plan[0] == 0:
                 break  # the fastest rate that keeps every sense
+        why = f"{sv.model.lines[j].name} lost (plan made at boot)"
         if plan is not None:
             flips, rate, best = plan
             senses = sv.sense.copy()
             senses[motion.lines] = best[2]
             label = "".join("+" if v > 0 else "-" for v in best[2])
-            plan = FailurePlan(j, senses, rate, -best[1], f"pattern {label} at {rate:g} x the planned speed, margin {-best[1]:.3f} N m")
+            detail = f"pattern {label} at {rate:g} x the planned speed, margin {-best[1]:.3f} N m"
+            extra = f"; re-timed: the rest of the motion at {rate:g} x the planned speed" if rate < 1.0 else ""
+            flipped, cause, event = pattern_event(sv, motion.lines, best[2], why, -best[1], detail, extra)
+            plan = FailurePlan(j, senses, rate, -best[1], detail, tuple(flipped), cause, event)
         if plan is None:
             rest = at_rest_margin(sv, healthy, span, MAX_PLAN_FLIPS)
-            plan = FailurePlan(j, None, 0.0, -math.inf, f"no sign pattern of the other lines with at most {MAX_PLAN_FLIPS} flip(s) "
-                               f"holds the preload margin down to {FAILURE_RATES[-1]:g} x the planned speed; at rest on the path "
-                               f"the best of them keeps {max(0.0, rest):.3f} N m of the {cfg.preload_margin_nm:g} N m needed")
+            detail = (f"no sign pattern of the other lines with at most {MAX_PLAN_FLIPS} flip(s) holds the preload margin down to "
+                      f"{FAILURE_RATES[-1]:g} x the planned speed; at rest on the path the best of them keeps {max(0.0, rest):.3f} N m "
+                      f"of the {cfg.preload_margin_nm:g} N m needed")
+            plan = FailurePlan(j, None, 0.0, -math.inf, detail, (), "no feasible sign pattern", f"{why}: {detail}")
         plans[j] = plan
     return plans
 

@@ -124,11 +124,13 @@ class CycleTimes:
         self._ring = np.zeros(capacity)
         self.count = 0
         self.max_s = 0.0
+        self.last_s = 0.0
 
     def add(self, seconds: float) -> None:
         self._ring[self.count % self._ring.size] = seconds
         self.count += 1
         self.max_s = max(self.max_s, seconds)
+        self.last_s = seconds
 
     def samples(self) -> np.ndarray:
         """The stored samples, oldest first."""
@@ -263,6 +265,7 @@ class Supervisor:
         if self.k - self.n >= 2 and self.mode != SAFE_STOP:
             # Every single failure's reaction decided now, not in the cycle (patterns.failure_plans).
             self.failure_plans = patterns.failure_plans(self)
+        self._prepare_reactions()
         windows, maxima, cpr = {}, {}, {}
         for i, nid in enumerate(self.nodes):
             line = self.model.lines[i]
@@ -274,7 +277,24 @@ class Supervisor:
         self.counts_per_rad = np.array([self.master.links[nid].counts_per_rev for nid in self.nodes], float) / (2 * math.pi)
         self._torque_quantum_nm = np.array([units.permille_to_torque_nm(1, self.master.links[nid].rated_torque_nm) for nid in self.nodes])
         self._tpdos_received = [self.master.links[nid].tpdos_received for nid in self.nodes]
+        for nid, line in zip(self.nodes, self.model.lines):  # every window a reaction can send: (0, m), (m, 0), (m, m)
+            m = line.max_torque_nm
+            for window in ((0.0, m), (m, 0.0), (m, m)):
+                self.master.prepare_torque_window(nid, *window)
         self._booted = True
+
+    def _prepare_reactions(self) -> None:
+        """The allocation bounds every single failure's reaction will use -- its plan's
+        senses, or every healthy line bidirectional (non-redundant, SAFE_STOP) -- cached now,
+        so that the reaction's cycle is no longer than any other."""
+        for j in range(self.k):
+            healthy = np.ones(self.k, bool)
+            healthy[j] = False
+            plan = self.failure_plans.get(j)
+            senses = self.sense if plan is None or plan.senses is None else plan.senses
+            self.allocator.prepare(np.where(self.bidirectional, 0, senses), healthy)
+            self.allocator.prepare(np.where(healthy, 0, self.sense), healthy)  # non-redundant
+            self.allocator.prepare(np.zeros(self.k, int), healthy)  # SAFE_STOP
 
     @property
     def booted(self) -> bool:
@@ -317,9 +337,10 @@ class Supervisor:
             bus.shutdown()
 
     def _send_window(self, i: int) -> None:
-        """Line i's torque window (0x60E0/0x60E1) over SDO; before boot, boot sends them all."""
+        """Line i's torque window (0x60E0/0x60E1) over SDO, not waited for in the cycle
+        (``CanopenMaster.queue_torque_window``); before boot, boot sends them all."""
         if self._booted:
-            self.master.set_torque_window(self.nodes[i], *self._window_nm(i))
+            self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
 
     def allocation_sense(self) -> np.ndarray:
         """The sign each line's setpoint must keep: its preload sense, 0 where bidirectional."""
@@ -609,18 +630,18 @@ class Supervisor:
 
     def _apply_failure_plan(self, plan) -> None:
         """The reaction made at boot (patterns.failure_plans): new senses and, when the plan
-        needs it, the rest of the trajectory re-timed slower; no pattern search here."""
-        why = f"{self.model.lines[plan.line].name} lost (plan made at boot)"
+        needs it, the rest of the trajectory re-timed slower; no pattern search and no text
+        made here (the event is the plan's)."""
         if plan.senses is None:
-            self._enter_safe_stop(None, "no feasible sign pattern", f"{why}: {plan.detail}")
+            self._enter_safe_stop(None, plan.cause, plan.event)
             return
-        lines = np.flatnonzero(self.healthy)
-        extra = ""
         if plan.rate < 1.0:
             t_traj = max(self.t_s - self.config.startup_s, 0.0)
             self.trajectory = patterns.SlowedDown(self.trajectory, t_traj, plan.rate, patterns.RETIME_RAMP_S)
-            extra = f"; re-timed: the rest of the motion at {plan.rate:g} x the planned speed"
-        patterns.apply_senses(self, lines, plan.senses[lines], why, plan.margin_nm, plan.detail, extra=extra)
+        for i in plan.flipped:
+            self.sense[i] = int(plan.senses[i])
+            self._send_window(i)
+        self._set_mode(self.mode, plan.cause, None, plan.event)
 
     def planned_motion(self, horizon_s: float | None = None) -> PlannedMotion:
         """The planned motion ahead (``patterns.planned_motion``)."""

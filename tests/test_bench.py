@@ -29,7 +29,7 @@ def test_report_names_date_machine_and_every_section(report):
     assert m["date_utc"] and m["nproc"] >= 1 and m["python"] and m["numpy"] and m["numba"]
     assert report["quick"] is True
     assert set(report["sections"]) == {"allocation", "plant", "lockstep", "bus_load", "memory",
-                                       "realtime_cross_process", "campaign_throughput"}
+                                       "realtime_cross_process", "campaign_throughput", "failure_reaction"}
     rt = report["sections"]["realtime_cross_process"]
     assert rt["cycles"] > 0 and rt["achieved_rate_hz"] > 0 and rt["cycle_time_us"]["p50_us"] > 0
     # the supervisor's own compute + I/O is part of the full SYNC -> RPDO cycle
@@ -114,6 +114,21 @@ def test_memory_section(report):
     assert mem["long_run_s"] > mem["short_run_s"] > 0
     assert mem["rss_at_long_bytes"] > 0 and mem["rss_at_short_bytes"] > 0
     assert math.isfinite(mem["growth_bytes_per_simulated_s"])
+
+
+def test_failure_reaction_against_the_fault_free_cycles(report):
+    from redundant_hil.tools.bench_reaction import SCENARIOS, WINDOW_CYCLES
+
+    section = report["sections"]["failure_reaction"]
+    assert set(section) == set(SCENARIOS)
+    for name, r in section.items():
+        assert "error" not in r, (name, r)
+        assert r["isolation_cycle"] > r["fault_free_max_cycle"] > 1 and r["fault_free_cycles"] > 100
+        assert 0 < r["fault_free_p50_us"] <= r["fault_free_max_us"]
+        assert 0 < r["isolation_cycle_us"] <= r["reaction_max_us"]
+        assert r["isolation_cycle"] <= r["reaction_max_cycle"] < r["isolation_cycle"] + WINDOW_CYCLES
+        assert r["ratio"] == pytest.approx(r["reaction_max_us"] / r["fault_free_max_us"], rel=2e-3)
+        assert r["target_met"] is (r["reaction_max_us"] <= r["fault_free_max_us"])
 
 
 # ---------------------------------------------------------------------------- protocol.busload

@@ -126,7 +126,7 @@ def choices_after_failure():
     try:
         sv.t_s, sv._booted = 0.9, True
         windows = []
-        sv.master.set_torque_window = lambda node, neg, pos: windows.append(node)
+        sv.master.queue_torque_window = lambda node, neg, pos: windows.append(node)
         for j, line in enumerate(sv.model.lines):
             sense0 = sv.sense.copy()
             sv.healthy[:] = True
