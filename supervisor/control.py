@@ -203,6 +203,11 @@ class JointTracker:
         self.accel = accel  # the commanded joint acceleration: the supervisor needs the rotors' share of it
         return tau
 
+    def prepare(self, *gain_scales: float) -> None:
+        """Build the gains of these scales now (a reaction's, at boot), not in its cycle."""
+        for scale in gain_scales:
+            self._gains(scale)
+
     def _gains(self, gain_scale: float):
         """(s^2 kp, s kd, s^3 ki or None when there is no integral action), built once per scale."""
         gains = self._scaled.get(gain_scale)

@@ -286,7 +286,8 @@ class Supervisor:
     def _prepare_reactions(self) -> None:
         """The allocation bounds every single failure's reaction will use -- its plan's
         senses, or every healthy line bidirectional (non-redundant, SAFE_STOP) -- cached now,
-        so that the reaction's cycle is no longer than any other."""
+        so that the reaction's cycle is no longer than any other; the degraded tracking gains too."""
+        self.tracker.prepare(self.config.degraded_gain_scale, self.config.non_redundant_gain_scale)
         for j in range(self.k):
             healthy = np.ones(self.k, bool)
             healthy[j] = False
