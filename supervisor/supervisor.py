@@ -6,7 +6,8 @@ motor position; EMCY; heartbeat) and its own model copy of the mechanism.
 Per cycle (``step``, after ``master.send_sync()`` and ``master.collect()``):
 measure -> detect/isolate -> react -> estimate q -> control -> allocate ->
 verify -> send RPDOs. Modes: REDUNDANT -> DEGRADED -> SAFE_STOP, each change an
-event with time, cause and actuator.
+event with time, cause and actuator. The detectors (supervisor/detection.py) and the
+reaction to a failure (supervisor/reaction.py) are parts of the class in modules of their own.
 
 The per-cycle code counts the lines of a mask with ``np.count_nonzero``: on arrays of
 2..6 lines, ``.sum()`` and ``.any()`` cost ~0.7 µs of Python wrapper each, 0.2 µs for it.
@@ -24,24 +25,23 @@ from redundant_hil.mechanism import LinearTransmission, Mechanism, MechanismErro
 from redundant_hil.protocol import cia402, units
 
 from . import patterns
+from .detection import LineDetection
+from .modes import DEGRADED, REDUNDANT, SAFE_STOP, ModeEvent  # noqa: F401 (named here for the package's users)
+from .reaction import Reaction
 from .patterns import PlannedMotion
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
-from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LIM_FROZEN_ARMED, LINE_STATE_ROWS,
-                   STUCK_CYCLES, Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds,
-                   TpdoTiming, frozen_threshold_counts, isolate_by_column, update_line_detectors)
+from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES,
+                   Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming)
 from .jit import compiled_lazily
 from .master import CanopenMaster, MasterConfig
 from .stops import LinkLost, require_finite
 from . import small_linalg
 
-REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
 STARTUP_S = 0.2  # hold the start pose while the preload builds up; the trajectory's t = 0 is here
 CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
-# Failures after which the drive's reported torque is the torque it applies while it stops.
-TORQUE_REPORTED_FAULTS = ("torque_stuck", "drive_fault")
 _FAULT_STATES = (cia402.State402.FAULT, cia402.State402.FAULT_REACTION_ACTIVE)
 FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c tanh(w / this)
 # A torque computed from the TPDOs sampled at SYNC k becomes effective at SYNC k + 1 and is held
@@ -51,12 +51,6 @@ FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c ta
 # geometric stiffness reaches ~950 /s^2 (per unit inertia) -- more than kp; allocated at the
 # 3 ms old pose, the arc diverged in closed loop.
 COMMAND_DELAY_PERIODS = 1.5
-
-
-def _sigma_max(a: np.ndarray) -> float:
-    """Spectral norm of a wide n x k matrix (as np.linalg.norm(a, 2))."""
-    every = np.ones(a.shape[1], bool)
-    return math.sqrt(max(small_linalg.gram_eigenvalue_range(a, every, np.ones(a.shape[0]), False)[1], 0.0))
 
 
 @compiled_lazily
@@ -141,17 +135,7 @@ class CycleTimes:
         return np.concatenate([self._ring[i:], self._ring[:i]])
 
 
-@dataclass
-class ModeEvent:
-    t_s: float
-    mode: str
-    cause: str
-    actuator: int | None  # line index (0-based), None for none
-    node_id: int | None
-    detail: str = ""
-
-
-class Supervisor:
+class Supervisor(LineDetection, Reaction):
     def __init__(self, master: CanopenMaster, config: SupervisorConfig):
         if not 0.0 < 2 * math.pi * config.non_redundant_filter_hz * config.period_s <= 0.5:
             # The filter is integrated explicitly once per period: keep w T small.
@@ -282,20 +266,6 @@ class Supervisor:
             for window in ((0.0, m), (m, 0.0), (m, m)):
                 self.master.prepare_torque_window(nid, *window)
         self._booted = True
-
-    def _prepare_reactions(self) -> None:
-        """The allocation bounds every single failure's reaction will use -- its plan's
-        senses, or every healthy line bidirectional (non-redundant, SAFE_STOP) -- cached now,
-        so that the reaction's cycle is no longer than any other; the degraded tracking gains too."""
-        self.tracker.prepare(self.config.degraded_gain_scale, self.config.non_redundant_gain_scale)
-        for j in range(self.k):
-            healthy = np.ones(self.k, bool)
-            healthy[j] = False
-            plan = self.failure_plans.get(j)
-            senses = self.sense if plan is None or plan.senses is None else plan.senses
-            self.allocator.prepare(np.where(self.bidirectional, 0, senses), healthy)
-            self.allocator.prepare(np.where(healthy, 0, self.sense), healthy)  # non-redundant
-            self.allocator.prepare(np.zeros(self.k, int), healthy)  # SAFE_STOP
 
     @property
     def booted(self) -> bool:
@@ -459,191 +429,7 @@ class Supervisor:
         lo, hi = small_linalg.gram_eigenvalue_range(a, lines, self._row_scale, True)
         return math.sqrt(max(lo, 0.0) / hi) if hi > 0.0 else 0.0
 
-    # -- FDIR ------------------------------------------------------------------
-    def _detect(self, fresh: np.ndarray, alive: np.ndarray, gap: bool = False) -> list[Detection]:
-        cycle = self.master.cycle
-        found: list[Detection] = []
-        for i in self.silence.update(alive, self.healthy):
-            found.append(Detection(i, "silent", cycle, f"no TPDO for {self.silence.cycles} SYNCs"))
-        for i, why in list(self.device_faults.items()):
-            if self.healthy[i]:
-                found.append(Detection(i, "drive_fault", cycle, why))
-        fd = self.config.fdir
-        expected = self.lag.sync()
-        # In a measurement gap (several drives silent, or late frames caught up) the
-        # samples' timing is unknown: the comparison detectors hold their counts.
-        live = self.healthy & fresh & (not gap)
-        if gap:
-            self.timing.restart()
-        # Torque stuck: the drive's own torque actual departs from the lagged command, at
-        # the TPDO age the lines agree on. Encoder frozen: counts still while the other
-        # lines say it moved.
-        n_live = np.count_nonzero(live)
-        # Predictions from the start (the frozen detector learns their noise), alarms after it.
-        if n_live > self.n:
-            predicted_counts = self._leave_one_out_phi(live) * self.counts_per_rad
-        else:
-            predicted_counts = self._no_prediction
-        self._detector_limits[LIM_FROZEN_ARMED] = 1.0 if self._started else 0.0
-        alarms = update_line_detectors(live, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
-                                       predicted_counts, self.counts, self._line_state, self._detector_limits,
-                                       self.timing.state, self.timing.score, self.timing.monitored)
-        self.timing.end_cycle(gap, n_live > 0, self.t_s)
-        if alarms:
-            age = self.timing.age_syncs
-            for i in np.flatnonzero(live).tolist():
-                if self.stuck_count[i] >= fd.torque_stuck_cycles:
-                    err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
-                    found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m "
-                                                                     f"(TPDOs {age} SYNCs old)"))
-                threshold = self.frozen_threshold_counts()[i]
-                if (self.frozen_count[i] >= fd.frozen_cycles and self.frozen_over[i] >= fd.frozen_confirm_cycles
-                        and not math.isnan(predicted_counts[i])):
-                    found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, the other lines "
-                                                                       f"say {self.frozen_motion[i]:.0f} counts off (threshold {threshold:.0f})"))
-        return found
-
-    def _stop_on_untrusted_timing(self) -> None:
-        """A controlled stop, on no drive, when the TPDO timing cannot be trusted: TPDOs
-        older than ``max_tpdo_age_syncs``, or fault detection waiting for steady timing
-        longer than ``max_unmonitored_s`` (no machine runs blind to a torque loss)."""
-        if self.mode == SAFE_STOP:
-            return
-        fd, t = self.config.fdir, self.timing
-        if t.too_old:
-            self._enter_safe_stop(None, "TPDO latency", f"the drives' TPDOs are {t.age_syncs} SYNCs old "
-                                  f"({t.age_syncs * self.config.period_s * 1e3:g} ms), more than max_tpdo_age_syncs = "
-                                  f"{fd.max_tpdo_age_syncs}: no loop is closed on data that old")
-        elif t.unmonitored_s > fd.max_unmonitored_s:
-            self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {t.unmonitored_s:.3f} s for steady TPDO timing "
-                                  f"({t.gaps_unmonitored} measurement gaps since): the bus, the drives or this host miss the cycle")
-
-    def frozen_threshold_counts(self) -> np.ndarray:
-        """Per line, the counts the other lines' prediction must be off a still encoder
-        before it counts as frozen (fdir.update_line_detectors)."""
-        return frozen_threshold_counts(self._line_state, self._detector_limits)
-
-    def torque_loss_threshold_nm(self, a: np.ndarray) -> float:
-        """The joint residual |r| a torque loss must exceed now (FdirConfig, torque loss):
-        the floor (joint torque per unit drive torque x drive size), the share of the
-        commanded wrench, and what a model error of ``model_error_bound`` can leave."""
-        fd = self.config.fdir
-        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
-        floor = fd.torque_residual_floor * a_norm * self._mean_max_torque_nm
-        commanded = a @ self.xi_cmd
-        return max(floor, fd.torque_residual_threshold * math.sqrt(commanded @ commanded), self.loss_bounds.model_error_nm)
-
-    def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
-        fd = self.config.fdir
-        self.loss_bounds.update(self._m, self.tracker.accel, self._bias, self.xi_cmd)
-        # Needs redundancy: with n bidirectional drives every torque reversal crosses a
-        # gap, during which the mesh carries nothing -- indistinguishable from a loss.
-        if not self._started or self.mode != REDUNDANT:
-            return []
-        if not self.timing.monitored:  # a stall's transient is not a loss
-            self.residual_count = 0
-            return []
-        a = self._a
-        scale = self.torque_loss_threshold_nm(a)
-        if math.sqrt(r @ r) < scale:
-            self.residual_count = 0
-            return []
-        live = np.flatnonzero(self.healthy).tolist()
-        if np.any((self.frozen_count >= 2) & (self.frozen_over >= 1)):
-            # An encoder that stands still while the others move explains the residual
-            # better than a torque loss: let the encoder detector decide.
-            self.residual_count = 0
-            return []
-        best = isolate_by_column(r, a, live, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance)
-        if best is None:
-            self.residual_count = 0
-            return []
-        j, alpha, misfit = best
-        if abs(alpha) < fd.loss_fraction * abs(self.loss_bounds.xi_seen[j]):
-            # Only part of line j's torque missing: a model error or a transient, not a loss.
-            self.residual_count = 0
-            return []
-        self.residual_count = self.residual_count + 1 if j == self.residual_line else 1
-        self.residual_line = j
-        if self.residual_count >= fd.torque_cycles:
-            unloaded = self._mesh_unloaded(j)
-            if unloaded is False:
-                # The residual looks like line j's torque, but its mesh is still loaded as
-                # commanded: an unmodelled load on the machine, not a lost drive. Wait.
-                self.unexplained_residual_cycles += 1
-                return []
-            how = "" if unloaded is None else "; its mesh has unloaded"
-            return [Detection(j, "torque_loss", self.master.cycle, f"joint residual {np.round(r, 3).tolist()} N m fits line {j + 1} (torque error {alpha:.4f} N m, misfit {misfit:.2f}){how}")]
-        return []
-
-    def _mesh_unloaded(self, j: int) -> bool | None:
-        """Parity check of a torque-loss candidate: from the *other* lines (redundancy),
-        is line j's mesh deflection still what its commanded torque would give?
-        True = unloaded (a loss), False = loaded as commanded, None = cannot tell."""
-        others = self.healthy.copy()
-        others[j] = False
-        q_others = self._estimate_q(others, self.q, steps=1)
-        if q_others is None or self.bidirectional[j]:
-            return None
-        load_deflection = abs(self.xi_cmd[j]) / self.stiffness[j]
-        if load_deflection * self.counts_per_rad[j] < 8.0:
-            return None  # a stiff mesh at a small torque: below what the encoders resolve
-        deflection = self.sense[j] * (self.phi[j] - self.model.phi(q_others)[j])
-        return bool(deflection < self.half_gap[j] + 0.5 * load_deflection)
-
-    # -- reaction --------------------------------------------------------------
-    def _set_mode(self, mode: str, cause: str, line: int | None, detail: str = "") -> None:
-        self.mode = mode
-        ev = ModeEvent(self.t_s, mode, cause, line, None if line is None else self.nodes[line], detail)
-        self.events.append(ev)
-        if self.on_event is not None:
-            self.on_event(ev)
-
-    def _fail(self, det: Detection) -> None:
-        if not self.healthy[det.line]:
-            return
-        self.detections.append(det)
-        self.healthy[det.line] = False
-        self._applied_by_failed[det.line] = det.kind in TORQUE_REPORTED_FAULTS
-        self.observer.reset()
-        remaining = int(self.healthy.sum())
-        conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)
-        if remaining < self.n or conditioning < self.config.fdir.min_remainder_conditioning:
-            # Too few lines, or a remainder close to rank loss: one joint direction is
-            # (almost) out of reach; stop under control.
-            self._enter_safe_stop(Detection(det.line, det.kind, det.cycle, f"{det.detail}; remaining lines: sigma_min/sigma_max = {conditioning:.3f}"))
-            return
-        if remaining == self.n:
-            # No antagonism left: the remaining drives must push both ways.
-            for i in np.flatnonzero(self.healthy):
-                if not self.bidirectional[i]:
-                    self.bidirectional[i] = True
-                    self._send_window(int(i))
-        spare = remaining - self.n
-        note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
-        self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
-        if spare > 0:
-            plan = self.failure_plans.get(det.line) if np.count_nonzero(~self.healthy) == 1 else None
-            if plan is None:
-                self._choose_sign_pattern(f"{self.model.lines[det.line].name} lost")
-            else:
-                self._apply_failure_plan(plan)
-
-    def _apply_failure_plan(self, plan) -> None:
-        """The reaction made at boot (patterns.failure_plans): new senses and, when the plan
-        needs it, the rest of the trajectory re-timed slower; no pattern search and no text
-        made here (the event is the plan's)."""
-        if plan.senses is None:
-            self._enter_safe_stop(None, plan.cause, plan.event)
-            return
-        if plan.rate < 1.0:
-            t_traj = max(self.t_s - self.config.startup_s, 0.0)
-            self.trajectory = patterns.SlowedDown(self.trajectory, t_traj, plan.rate, patterns.RETIME_RAMP_S)
-        for i in plan.flipped:
-            self.sense[i] = int(plan.senses[i])
-            self._send_window(i)
-        self._set_mode(self.mode, plan.cause, None, plan.event)
-
+    # -- the plan ahead --------------------------------------------------------
     def planned_motion(self, horizon_s: float | None = None) -> PlannedMotion:
         """The planned motion ahead (``patterns.planned_motion``)."""
         return patterns.planned_motion(self, horizon_s)
@@ -654,22 +440,6 @@ class Supervisor:
 
     def _choose_sign_pattern(self, why: str, report_kept: bool = True, horizon_s: float | None = None) -> None:
         patterns.choose_sign_pattern(self, why, report_kept, horizon_s)
-
-    def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
-        self.safe_stop_since = self.t_s
-        for i in range(self.k):
-            if not self.bidirectional[i] and self.healthy[i]:
-                self.bidirectional[i] = True
-                self._send_window(i)
-        if det is None:
-            self._set_mode(SAFE_STOP, cause, None, detail)
-        else:
-            self._set_mode(SAFE_STOP, det.kind, det.line, det.detail)
-
-    def request_safe_stop(self, cause: str = "operator") -> None:
-        """Controlled stop on request (Ctrl-C, end of a campaign run, ...)."""
-        if self.mode != SAFE_STOP:
-            self._enter_safe_stop(None, cause)
 
     # -- the cycle -------------------------------------------------------------
     def step(self) -> None:

@@ -43,7 +43,8 @@ import numpy as np
 
 from redundant_hil.protocol import units
 
-from .scenario import ACTUATOR_FAULTS, DETECTOR_OF, LATENCY_BUDGET_CYCLES
+from .evaluation import ACTUATOR_FAULTS, LATENCY_BUDGET_CYCLES
+from .scenario import DETECTOR_OF
 
 OUTCOMES = ("right", "late", "wrong_class", "wrong_actuator", "early", "missed", "not_observable")
 QUALITY_JSON, QUALITY_MD, CONFUSION_PNG, REPLAY_DIR = "quality.json", "quality.md", "confusion.png", "replay"

@@ -52,7 +52,8 @@ from redundant_hil.supervisor.master import WaitBounds
 from redundant_hil.supervisor.operation import Operation
 from redundant_hil.supervisor.stops import RunEnd, one_line
 
-from .scenario import Evaluation, RunResult, Scenario, ScenarioError, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
+from .evaluation import Evaluation, RunResult, evaluate, plant_summary, supervisor_summary
+from .scenario import Scenario, ScenarioError, build_rig, build_supervisor, load_scenario
 
 REALTIME_COLLECT_FRACTION = 0.6  # realtime: TPDOs are collected until 60 % of the period
 JOIN_SETTLE_S = 0.1  # the hub forwards to a new client 50 ms after its handshake

@@ -1,0 +1,154 @@
+"""The supervisor's fault detection in the cycle (a part of ``supervisor.Supervisor``):
+silent drives, drive faults, torque stuck and encoder frozen per line, a torque loss
+from the momentum residual, and the stop on TPDO timing that cannot be trusted."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import small_linalg
+from .fdir import LIM_FROZEN_ARMED, Detection, frozen_threshold_counts, isolate_by_column, update_line_detectors
+from .modes import REDUNDANT, SAFE_STOP
+
+
+def _sigma_max(a: np.ndarray) -> float:
+    """Spectral norm of a wide n x k matrix (as np.linalg.norm(a, 2))."""
+    every = np.ones(a.shape[1], bool)
+    return math.sqrt(max(small_linalg.gram_eigenvalue_range(a, every, np.ones(a.shape[0]), False)[1], 0.0))
+
+
+
+class LineDetection:
+    """The detectors of ``Supervisor.step``, on the supervisor's own state (``self``)."""
+
+    def _detect(self, fresh: np.ndarray, alive: np.ndarray, gap: bool = False) -> list[Detection]:
+        cycle = self.master.cycle
+        found: list[Detection] = []
+        for i in self.silence.update(alive, self.healthy):
+            found.append(Detection(i, "silent", cycle, f"no TPDO for {self.silence.cycles} SYNCs"))
+        for i, why in list(self.device_faults.items()):
+            if self.healthy[i]:
+                found.append(Detection(i, "drive_fault", cycle, why))
+        fd = self.config.fdir
+        expected = self.lag.sync()
+        # In a measurement gap (several drives silent, or late frames caught up) the
+        # samples' timing is unknown: the comparison detectors hold their counts.
+        live = self.healthy & fresh & (not gap)
+        if gap:
+            self.timing.restart()
+        # Torque stuck: the drive's own torque actual departs from the lagged command, at
+        # the TPDO age the lines agree on. Encoder frozen: counts still while the other
+        # lines say it moved.
+        n_live = np.count_nonzero(live)
+        # Predictions from the start (the frozen detector learns their noise), alarms after it.
+        if n_live > self.n:
+            predicted_counts = self._leave_one_out_phi(live) * self.counts_per_rad
+        else:
+            predicted_counts = self._no_prediction
+        self._detector_limits[LIM_FROZEN_ARMED] = 1.0 if self._started else 0.0
+        alarms = update_line_detectors(live, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
+                                       predicted_counts, self.counts, self._line_state, self._detector_limits,
+                                       self.timing.state, self.timing.score, self.timing.monitored)
+        self.timing.end_cycle(gap, n_live > 0, self.t_s)
+        if alarms:
+            age = self.timing.age_syncs
+            for i in np.flatnonzero(live).tolist():
+                if self.stuck_count[i] >= fd.torque_stuck_cycles:
+                    err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
+                    found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m "
+                                                                     f"(TPDOs {age} SYNCs old)"))
+                threshold = self.frozen_threshold_counts()[i]
+                if (self.frozen_count[i] >= fd.frozen_cycles and self.frozen_over[i] >= fd.frozen_confirm_cycles
+                        and not math.isnan(predicted_counts[i])):
+                    found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, the other lines "
+                                                                       f"say {self.frozen_motion[i]:.0f} counts off (threshold {threshold:.0f})"))
+        return found
+
+    def _stop_on_untrusted_timing(self) -> None:
+        """A controlled stop, on no drive, when the TPDO timing cannot be trusted: TPDOs
+        older than ``max_tpdo_age_syncs``, or fault detection waiting for steady timing
+        longer than ``max_unmonitored_s`` (no machine runs blind to a torque loss)."""
+        if self.mode == SAFE_STOP:
+            return
+        fd, t = self.config.fdir, self.timing
+        if t.too_old:
+            self._enter_safe_stop(None, "TPDO latency", f"the drives' TPDOs are {t.age_syncs} SYNCs old "
+                                  f"({t.age_syncs * self.config.period_s * 1e3:g} ms), more than max_tpdo_age_syncs = "
+                                  f"{fd.max_tpdo_age_syncs}: no loop is closed on data that old")
+        elif t.unmonitored_s > fd.max_unmonitored_s:
+            self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {t.unmonitored_s:.3f} s for steady TPDO timing "
+                                  f"({t.gaps_unmonitored} measurement gaps since): the bus, the drives or this host miss the cycle")
+
+    def frozen_threshold_counts(self) -> np.ndarray:
+        """Per line, the counts the other lines' prediction must be off a still encoder
+        before it counts as frozen (fdir.update_line_detectors)."""
+        return frozen_threshold_counts(self._line_state, self._detector_limits)
+
+    def torque_loss_threshold_nm(self, a: np.ndarray) -> float:
+        """The joint residual |r| a torque loss must exceed now (FdirConfig, torque loss):
+        the floor (joint torque per unit drive torque x drive size), the share of the
+        commanded wrench, and what a model error of ``model_error_bound`` can leave."""
+        fd = self.config.fdir
+        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
+        floor = fd.torque_residual_floor * a_norm * self._mean_max_torque_nm
+        commanded = a @ self.xi_cmd
+        return max(floor, fd.torque_residual_threshold * math.sqrt(commanded @ commanded), self.loss_bounds.model_error_nm)
+
+    def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
+        fd = self.config.fdir
+        self.loss_bounds.update(self._m, self.tracker.accel, self._bias, self.xi_cmd)
+        # Needs redundancy: with n bidirectional drives every torque reversal crosses a
+        # gap, during which the mesh carries nothing -- indistinguishable from a loss.
+        if not self._started or self.mode != REDUNDANT:
+            return []
+        if not self.timing.monitored:  # a stall's transient is not a loss
+            self.residual_count = 0
+            return []
+        a = self._a
+        scale = self.torque_loss_threshold_nm(a)
+        if math.sqrt(r @ r) < scale:
+            self.residual_count = 0
+            return []
+        live = np.flatnonzero(self.healthy).tolist()
+        if np.any((self.frozen_count >= 2) & (self.frozen_over >= 1)):
+            # An encoder that stands still while the others move explains the residual
+            # better than a torque loss: let the encoder detector decide.
+            self.residual_count = 0
+            return []
+        best = isolate_by_column(r, a, live, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance)
+        if best is None:
+            self.residual_count = 0
+            return []
+        j, alpha, misfit = best
+        if abs(alpha) < fd.loss_fraction * abs(self.loss_bounds.xi_seen[j]):
+            # Only part of line j's torque missing: a model error or a transient, not a loss.
+            self.residual_count = 0
+            return []
+        self.residual_count = self.residual_count + 1 if j == self.residual_line else 1
+        self.residual_line = j
+        if self.residual_count >= fd.torque_cycles:
+            unloaded = self._mesh_unloaded(j)
+            if unloaded is False:
+                # The residual looks like line j's torque, but its mesh is still loaded as
+                # commanded: an unmodelled load on the machine, not a lost drive. Wait.
+                self.unexplained_residual_cycles += 1
+                return []
+            how = "" if unloaded is None else "; its mesh has unloaded"
+            return [Detection(j, "torque_loss", self.master.cycle, f"joint residual {np.round(r, 3).tolist()} N m fits line {j + 1} (torque error {alpha:.4f} N m, misfit {misfit:.2f}){how}")]
+        return []
+
+    def _mesh_unloaded(self, j: int) -> bool | None:
+        """Parity check of a torque-loss candidate: from the *other* lines (redundancy),
+        is line j's mesh deflection still what its commanded torque would give?
+        True = unloaded (a loss), False = loaded as commanded, None = cannot tell."""
+        others = self.healthy.copy()
+        others[j] = False
+        q_others = self._estimate_q(others, self.q, steps=1)
+        if q_others is None or self.bidirectional[j]:
+            return None
+        load_deflection = abs(self.xi_cmd[j]) / self.stiffness[j]
+        if load_deflection * self.counts_per_rad[j] < 8.0:
+            return None  # a stiff mesh at a small torque: below what the encoders resolve
+        deflection = self.sense[j] * (self.phi[j] - self.model.phi(q_others)[j])
+        return bool(deflection < self.half_gap[j] + 0.5 * load_deflection)
