@@ -205,3 +205,38 @@ def test_allocation_is_made_for_the_pose_where_the_torque_acts():
     finally:
         for b in buses:
             b.shutdown()
+
+
+def test_failure_plans_made_at_boot_on_the_circle():
+    """Every single failure's reaction is decided at boot (patterns.failure_plans): where a
+    pattern within one flip holds it holds at the planned speed; where none does (b2, s1),
+    the plan is a controlled stop whose cause says how much preload is left even at rest."""
+    import re
+
+    from redundant_hil.supervisor import patterns
+
+    rig, master, sv, buses = build(load_scenario(SCENARIO_DIR / "rrr3_power_loss_b2.toml"))
+    try:
+        boot_senses = sv.model.array("preload_sense").astype(int)
+        sv.boot()
+        plans = {sv.model.lines[j].name: p for j, p in sv.failure_plans.items()}
+        assert set(plans) == {"b1", "b2", "b3", "s1", "s2", "s3"}
+        for kept in ("b1", "s2", "s3"):
+            p = plans[kept]
+            assert p.rate == 1.0 and p.flipped == () and p.cause == "sign pattern kept" and np.array_equal(p.senses, boot_senses)
+        s2 = [l.name for l in sv.model.lines].index("s2")
+        assert plans["b3"].flipped == (s2,) and plans["b3"].rate == 1.0 and plans["b3"].cause == "sign pattern re-chosen"
+        for stop in ("b2", "s1"):
+            p = plans[stop]
+            assert p.senses is None and p.cause == "no feasible sign pattern" and p.event.startswith(f"{stop} lost (plan made at boot): ")
+            left = float(re.search(r"at rest on the path the best of them keeps ([0-9.]+) N m of the 0.05 N m needed", p.detail).group(1))
+            assert left < sv.config.preload_margin_nm
+            healthy = np.ones(sv.k, bool)
+            healthy[[l.name for l in sv.model.lines].index(stop)] = False
+            assert patterns.at_rest_margin(sv, healthy, patterns.plan_span_s(sv), 1) == pytest.approx(left, abs=5e-4)
+        healthy = np.ones(sv.k, bool)
+        healthy[0] = False  # b1 lost: its kept pattern holds at rest as well
+        assert patterns.at_rest_margin(sv, healthy, patterns.plan_span_s(sv), 0) >= sv.config.preload_margin_nm
+    finally:
+        for b in buses:
+            b.shutdown()
