@@ -32,7 +32,7 @@ FAILURE_RATES = (1.0, 0.8, 0.65, 0.5, 0.4, 0.3, 0.2)
 # the three lines left hold no preload (the closed loop diverged); one after the other, each
 # crossing while the other four hold it, the closed loop still rang at the rotor-on-mesh
 # mode on a margin 16 mN m above the preload margin, and with tracking on the low-passed
-# deviation it tracked (1.3-1.9 mrad) but ten healthy meshes opened in the 70 ms after the
+# deviation it tracked (1.3-1.9 mm) but 10-12 healthy meshes opened in the 70 ms after the
 # failure. Such a failure is stopped under control instead.
 MAX_PLAN_FLIPS = 1
 FAILURE_PLAN_STARTS = 8  # failure times sampled over the planned motion, each with its transition
