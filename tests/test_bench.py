@@ -127,7 +127,7 @@ def test_failure_reaction_against_the_fault_free_cycles(report):
         assert 0 < r["fault_free_p50_us"] <= r["fault_free_max_us"]
         assert 0 < r["isolation_cycle_us"] <= r["reaction_max_us"]
         assert r["isolation_cycle"] <= r["reaction_max_cycle"] < r["isolation_cycle"] + WINDOW_CYCLES
-        assert r["ratio"] == pytest.approx(r["reaction_max_us"] / r["fault_free_max_us"], rel=2e-3)
+        assert r["ratio"] == pytest.approx(r["reaction_max_us"] / r["fault_free_max_us"], abs=1e-3)  # rounded to 3 decimals
         assert r["target_met"] is (r["reaction_max_us"] <= r["fault_free_max_us"])
 
 
