@@ -1,4 +1,5 @@
-"""The socketcand hub's resource policy (protocol/socketcand_hub.py), in one place.
+"""The socketcand hub's resource policy and default address (protocol/socketcand_hub.py), in
+one place, importable without python-can (`hil bus --help` shows them).
 
 * **Per client**: its pending output (frames *and* replies) is bounded by
   ``max_queue_bytes``. A frame that does not fit is dropped for that client and
@@ -24,6 +25,10 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 29536  # socketcand's default port
+DEFAULT_CHANNEL = "vcan0"
 
 COMMANDS_PER_TURN = 64
 BACKLOGGED = 64 * 1024

@@ -59,13 +59,9 @@ from dataclasses import dataclass, asdict
 
 import can
 
-from .hub_limits import BACKLOGGED, COMMANDS_PER_TURN, HubLimits, RateLimitedLog, TokenBucket
+from .hub_limits import BACKLOGGED, COMMANDS_PER_TURN, DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HubLimits, RateLimitedLog, TokenBucket
 
 log = logging.getLogger(__name__)
-
-DEFAULT_HOST = "127.0.0.1"
-DEFAULT_PORT = 29536  # socketcand's default port
-DEFAULT_CHANNEL = "vcan0"
 
 _READ = selectors.EVENT_READ
 _WRITE = selectors.EVENT_WRITE

@@ -561,7 +561,7 @@ def _active_set(A, t, lo, hi, c, s, v, n, k, max_iter, warm, warm_enabled, x, st
     drives, clipped or warm start, active set, back to ``x`` and ``state``.
     Returns (feasible, iterations)."""
     mv = np.empty(k, np.int64)
-    m = 0
+    m = np.int64(0)  # not the literal 0: numba would compile the callees once more for Literal[int](0)
     for i in range(k):
         x[i] = c[i]
         if lo[i] < hi[i]:
@@ -630,7 +630,8 @@ def _active_set(A, t, lo, hi, c, s, v, n, k, max_iter, warm, warm_enabled, x, st
         clipped = _clip(z, zstate, free, m, zf, zl, zu)
         spans = spans and not clipped
         if not spans:
-            spans, more = _lex_active_set(cols, h, zl, zu, n, m, z, zstate, pi, False, False,
+            # spans (False here), not the literal False: one specialization of _lex_active_set
+            spans, more = _lex_active_set(cols, h, zl, zu, n, m, z, zstate, pi, spans, spans,
                                           max_iter, tol1, tol_p, zscale, scale)
             iters += more
     if warm_enabled:

@@ -1,4 +1,4 @@
-"""Bus options of `hil rig` / `hil supervisor`, following python-can's own CLI conventions.
+"""The options of `hil rig` / `hil supervisor`; their bus options follow python-can's own CLI conventions.
 
 ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--fd``, ``--data-bitrate`` and
 ``--bus-kwargs key=value ...`` mean what they mean for ``python -m can.logger``; the bus is
@@ -8,22 +8,45 @@ fall back to python-can's configuration (environment, ``~/.canrc``) as there.
 python-can's ``add_bus_arguments`` cannot be reused as is: it also defines ``--timing``
 (bit timing), which these commands use for lockstep / real time. Bit timing, where an
 interface needs it, goes through ``--bus-kwargs``.
+
+python-can is imported when a bus is opened or an option is checked, not to build the
+parser (`hil --help` does not wait for it).
 """
 from __future__ import annotations
 
 import argparse
 import re
 import time
+from typing import TYPE_CHECKING
 
-import can
-from can.cli import create_bus_from_namespace
-from can.util import cast_from_string
+if TYPE_CHECKING:
+    import can
+
+TIMINGS = ("lockstep", "realtime")
+
+
+class _Interfaces:
+    """``choices`` of ``--interface``: python-can's interface names, looked up when argparse
+    first checks a value or writes the help."""
+
+    def _names(self) -> list[str]:
+        import can
+
+        return sorted(can.VALID_INTERFACES)
+
+    def __contains__(self, name) -> bool:
+        return name in self._names()
+
+    def __iter__(self):
+        return iter(self._names())
 
 
 class _BusKwargs(argparse.Action):
     """``key=value`` words -> dict; values cast as python-can casts them (int, float, bool)."""
 
     def __call__(self, parser, namespace, values, option_string=None):
+        from can.util import cast_from_string
+
         kwargs = {}
         for word in values:
             m = re.match(r"^(?P<name>[_a-zA-Z][_a-zA-Z0-9-]*)=(?P<value>\S*)$", word)
@@ -37,8 +60,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("bus arguments (as python -m can.logger)")
     group.add_argument("-c", "--channel", default=argparse.SUPPRESS, metavar="CHANNEL",
                        help='channel, e.g. "vcan0" (socketcand hub of `hil bus`, socketcan) or a serial port (slcan)')
-    group.add_argument("-i", "--interface", default=argparse.SUPPRESS, choices=sorted(can.VALID_INTERFACES),
-                       help="python-can interface (left out: python-can's configuration file / environment)")
+    group.add_argument("-i", "--interface", default=argparse.SUPPRESS, choices=_Interfaces(), metavar="INTERFACE",
+                       help="python-can interface: %(choices)s (left out: python-can's configuration file / environment)")
     group.add_argument("-b", "--bitrate", type=int, default=argparse.SUPPRESS, metavar="BITRATE", help="CAN bitrate")
     group.add_argument("--fd", action="store_true", default=argparse.SUPPRESS, help="CAN FD")
     group.add_argument("--data-bitrate", type=int, default=argparse.SUPPRESS, metavar="DATA_BITRATE", help="CAN FD data-phase bitrate")
@@ -48,6 +71,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 def open_bus(args: argparse.Namespace) -> can.BusABC:
     """The bus named by the options (python-can's ``create_bus_from_namespace``)."""
+    from can.cli import create_bus_from_namespace
+
     if getattr(args, "interface", None) == "socketcand":
         from redundant_hil.protocol.socketcand_hub import quiet_python_can_socketcand_logging
 
@@ -67,6 +92,8 @@ class LoggedBus:
     ``send``/``recv``/``shutdown`` are used by the rig and the master."""
 
     def __init__(self, bus: can.BusABC, path: str):
+        import can
+
         self.bus = bus
         self.channel_info = getattr(bus, "channel_info", "")
         try:
@@ -76,6 +103,8 @@ class LoggedBus:
             raise
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        import can
+
         self.bus.send(msg, timeout)
         self.logger(can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
                                 is_remote_frame=msg.is_remote_frame, dlc=msg.dlc, data=msg.data, is_rx=False, channel=msg.channel))
@@ -100,3 +129,17 @@ def add_log_argument(parser: argparse.ArgumentParser) -> None:
 def open_logged_bus(args: argparse.Namespace):
     bus = open_bus(args)
     return LoggedBus(bus, args.log) if getattr(args, "log", None) else bus
+
+
+def add_common_arguments(p) -> None:
+    """The arguments `hil rig` and `hil supervisor` share: scenario, python-can bus, log, priority."""
+    p.add_argument("scenario", nargs="?", help="a scenario .toml file, or the name of a shipped scenario")
+    p.add_argument("--machine", metavar="M.toml", help="a machine file (docs/machine.md) instead of a scenario: hold the start "
+                                                       "pose until stopped (SIGINT/SIGTERM); its [bus] unless bus arguments are given")
+    add_bus_arguments(p)
+    add_log_argument(p)
+    p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
+    p.add_argument("--spin", action="store_true",
+                   help="busy-poll the bus (and in real time the clock) instead of sleeping. A process that sleeps "
+                        "every cycle wakes up with cold caches (2x slower on a VM) and a wake-up latency; spinning costs "
+                        "a whole core, so give each spinning process its own")

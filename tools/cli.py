@@ -1,7 +1,10 @@
 """The `hil` command line: one sub-command per module in tools/.
 
 Each command module exposes ``register(subparsers)`` which adds its parser and
-sets ``func`` (called with the parsed namespace, returns the exit code).
+sets ``func`` (called with the parsed namespace, returns the exit code). Command modules
+import only light modules at the top (argparse, the standard library, small option
+helpers): numpy, numba, cvxpy, scipy, python-can and the rest are imported by the command
+function that runs, so that `hil --help` and `hil COMMAND --help` answer at once.
 """
 from __future__ import annotations
 
@@ -27,14 +30,25 @@ COMMAND_MODULES = [
 ]
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: the installed distribution's version, looked up only when asked."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from redundant_hil import __version__
+
+        print(f"hil (redundant-hil) {__version__}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hil",
         description="HIL emulation of redundantly actuated, backlash-free geared machines on CAN.",
     )
-    from redundant_hil import __version__
-
-    parser.add_argument("--version", action="version", version=f"hil (redundant-hil) {__version__}")
+    parser.add_argument("--version", action=_VersionAction, help="show the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMAND_MODULES:

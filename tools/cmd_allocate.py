@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import json
 import sys
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from redundant_hil import mechanism
-from redundant_hil.supervisor.allocation import TorqueAllocator
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def register(sub) -> None:
@@ -27,6 +26,8 @@ def register(sub) -> None:
 
 
 def _numbers(text: str, n: int, what: str) -> np.ndarray:
+    import numpy as np
+
     try:
         values = np.array([float(v) for v in text.split(",")], dtype=float)
     except ValueError:
@@ -37,6 +38,11 @@ def _numbers(text: str, n: int, what: str) -> np.ndarray:
 
 
 def allocate(mech_name: str, tau_text: str, failed: list[str], pose_text: str | None, preload_nm: float) -> dict:
+    import numpy as np
+
+    from redundant_hil import mechanism
+    from redundant_hil.supervisor.allocation import TorqueAllocator
+
     mech = mechanism.load(mech_name)
     n, k = mech.n, mech.k
     tau = _numbers(tau_text, n, "--tau")
@@ -72,6 +78,10 @@ def allocate(mech_name: str, tau_text: str, failed: list[str], pose_text: str | 
 
 
 def run(args) -> int:
+    import numpy as np
+
+    from redundant_hil import mechanism
+
     try:
         out = allocate(args.mech, args.tau, args.failed, args.pose, args.preload)
     except (ValueError, mechanism.MechanismError) as exc:

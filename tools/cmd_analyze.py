@@ -13,11 +13,10 @@ import json
 import math
 import os
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from redundant_hil.mechanism import analysis
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def register(subparsers) -> None:
@@ -99,6 +98,8 @@ def _senses(text: str, k: int) -> list[int]:
 
 
 def _box(text: str, n: int) -> np.ndarray:
+    from redundant_hil.mechanism import analysis
+
     parts = text.replace(" ", "").split(",")
     if len(parts) != n:
         raise UsageError(f"--require-box: expected {n} entries (one per joint), got {len(parts)}")
@@ -137,6 +138,10 @@ def _load_mechanism(name: str):
 
 def build_request(args: argparse.Namespace) -> dict:
     """Resolve MECH / --matrix and the options into keyword arguments of analysis.analyze."""
+    import numpy as np
+
+    from redundant_hil.mechanism import analysis
+
     if args.matrix is not None and args.mech is not None:
         raise UsageError("give either MECH or --matrix, not both")
     if args.matrix is None and args.mech is None:
@@ -211,6 +216,8 @@ def build_request(args: argparse.Namespace) -> dict:
 
 def _clean(x: Any) -> Any:
     """Replace non-finite floats by None so the JSON is strict."""
+    import numpy as np
+
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
@@ -225,6 +232,8 @@ def _clean(x: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from redundant_hil.mechanism import analysis
+
     try:
         req = build_request(args)
         report = analysis.analyze(**req["kwargs"])

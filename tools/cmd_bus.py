@@ -18,8 +18,7 @@ import sys
 import threading
 import time
 
-from redundant_hil.protocol.hub_limits import HubLimits
-from redundant_hil.protocol.socketcand_hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, SocketcandHub
+from redundant_hil.protocol.hub_limits import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, HubLimits
 
 
 def register(subparsers) -> None:
@@ -65,6 +64,8 @@ def _channels(args: argparse.Namespace) -> list[str] | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from redundant_hil.protocol.socketcand_hub import SocketcandHub
+
     level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     channels = _channels(args)

@@ -13,9 +13,6 @@ import json
 import sys
 from pathlib import Path
 
-from .campaign import CampaignError, csv_row, expand, run_campaign, summary_rows, summary_text
-from .campaign_quality import QUALITY_MD
-
 
 def register(sub) -> None:
     p = sub.add_parser("campaign", help="many scenarios or a parameter sweep, resumable, on a process pool or a Dask cluster")
@@ -30,6 +27,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from .campaign import CampaignError, csv_row, expand, run_campaign, summary_rows, summary_text
+    from .campaign_quality import QUALITY_MD
+
     if args.workers is not None and args.workers < 1:
         print(f"hil campaign: error: --workers {args.workers}: expected at least 1", file=sys.stderr)
         return 2

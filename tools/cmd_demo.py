@@ -4,11 +4,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .runner import run_with_logs, summary_text
-from .scenario import SCENARIO_DIR, load_scenario
-
-DEMO_SCENARIO = SCENARIO_DIR / "demo.toml"
-
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="arm2 with a mid-run silent torque loss on drive m2: summary, logs and plot")
@@ -17,7 +12,10 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    sc = load_scenario(DEMO_SCENARIO)
+    from .runner import run_with_logs, summary_text
+    from .scenario import SCENARIO_DIR, load_scenario
+
+    sc = load_scenario(SCENARIO_DIR / "demo.toml")
     folder = Path(args.out or f"hil-demo-{time.strftime('%Y%m%d-%H%M%S')}")
     plot = folder / "demo.png"
     result = run_with_logs(sc, folder, can_log="can.log", plot=plot, prog="hil demo")

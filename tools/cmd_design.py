@@ -18,10 +18,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from redundant_hil.mechanism import design, nonreversing, synthesis
-
 EXIT_USAGE = 2
 
 
@@ -61,6 +57,8 @@ def _fail(msg: str) -> int:
 
 
 def _clean(obj):
+    import numpy as np
+
     if isinstance(obj, dict):
         return {str(k): _clean(v) for k, v in obj.items() if k not in ("mechanism", "statics")}
     if isinstance(obj, (list, tuple)):
@@ -75,6 +73,8 @@ def _clean(obj):
 
 
 def run(args) -> int:
+    from redundant_hil.mechanism import design
+
     try:
         return {"task": _task, "example": _example, "chen": _chen, "chang-tsai": _chang_tsai, "mao": _mao}[args.design_command](args)
     except (ValueError, design.TaskError) as exc:
@@ -82,6 +82,8 @@ def run(args) -> int:
 
 
 def _example(args) -> int:
+    from redundant_hil.mechanism import design
+
     print(design.example_task_toml(), end="")
     return 0
 
@@ -91,6 +93,8 @@ def _fmt(v) -> str:
 
 
 def _task(args) -> int:
+    from redundant_hil.mechanism import design
+
     task = design.load_task(args.file)
     d = design.synthesise(task)
     out = {k: v for k, v in d.items() if k != "mechanism_toml"}
@@ -135,6 +139,10 @@ def _task(args) -> int:
 
 
 def _chen(args) -> int:
+    import numpy as np
+
+    from redundant_hil.mechanism import synthesis
+
     r2, r3 = synthesis.chen_6_2(), synthesis.chen_6_3()
     if args.json:
         print(json.dumps(_clean({"section_6_2": r2, "section_6_3": r3}), indent=1))
@@ -160,7 +168,10 @@ def _chen(args) -> int:
 
 def chang_tsai_example(accel: float, speed: float, elbow_deg, preload: float) -> dict:
     """Chang & Tsai sec. 6 for the 2-DOF arm: A of eq. (17) (tooth numbers, arm2), Chen's 2R geometry."""
+    import numpy as np
+
     from redundant_hil import mechanism
+    from redundant_hil.mechanism import synthesis
     arm = mechanism.load("arm2")
     poses = [np.array([0.0, math.radians(float(e))]) for e in elbow_deg]
     specs = [synthesis.dynamics_coefficients(arm, q) for q in poses]
@@ -172,6 +183,8 @@ def chang_tsai_example(accel: float, speed: float, elbow_deg, preload: float) ->
 
 
 def _chang_tsai(args) -> int:
+    import numpy as np
+
     try:
         elbows = [float(x) for x in args.poses.split(",")]
     except ValueError:
@@ -194,6 +207,7 @@ def plot_torque_curves(result: dict, path: Path) -> None:
     """One PNG: each actuator's joint torque (or force) along the path for every solution, zero
     crossings marked."""
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -227,6 +241,7 @@ def plot_torque_curves(result: dict, path: Path) -> None:
 
 def _mao(args) -> int:
     from redundant_hil import mechanism
+    from redundant_hil.mechanism import nonreversing
     mech = mechanism.load(args.mech)
     paths = ("circle", "spiral", "arc") if args.path == "all" else (args.path,)
     combos = None

@@ -10,8 +10,6 @@ import argparse
 import json
 import sys
 
-from redundant_hil.mechanism import enumeration
-
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -38,6 +36,8 @@ def rules_text(n: int, k: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from redundant_hil.mechanism import enumeration
+
     try:
         patterns = enumeration.enumerate_patterns(args.dof, args.actuators)
     except ValueError as exc:

@@ -21,7 +21,7 @@ import sys
 import time
 
 from . import busargs
-from .crossprocess import add_common_arguments, JOIN_SETTLE_S, TIMINGS, serve_rig, start_command, write_json
+from .busargs import TIMINGS, add_common_arguments
 
 
 def register(sub) -> None:
@@ -39,6 +39,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from .crossprocess import JOIN_SETTLE_S, serve_rig, start_command, write_json
+
     started = start_command(args, "hil rig")
     if isinstance(started, int):
         return started

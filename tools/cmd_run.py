@@ -7,9 +7,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .runner import print_json, run_with_logs, summary_text
-from .scenario import SCENARIO_DIR, ScenarioError, load_scenario
-
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="run one scenario file (lockstep, embedded virtual bus)")
@@ -21,6 +18,8 @@ def register(sub) -> None:
 
 
 def resolve(name: str) -> Path:
+    from .scenario import SCENARIO_DIR
+
     path = Path(name)
     if path.exists() or path.suffix == ".toml":
         return path
@@ -28,6 +27,9 @@ def resolve(name: str) -> Path:
 
 
 def run(args) -> int:
+    from .runner import print_json, run_with_logs, summary_text
+    from .scenario import ScenarioError, load_scenario
+
     try:
         sc = load_scenario(resolve(args.scenario))
     except ScenarioError as exc:

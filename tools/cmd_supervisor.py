@@ -22,10 +22,9 @@ import sys
 import time
 from pathlib import Path
 
-from redundant_hil.supervisor.master import WaitBounds
-from redundant_hil.supervisor.stops import RunEnd
+from redundant_hil.supervisor.waits import WaitBounds
 
-from .crossprocess import add_common_arguments, start_command, TIMINGS, combine, run_supervisor, write_json
+from .busargs import TIMINGS, add_common_arguments
 
 _WAITS = WaitBounds()
 
@@ -53,6 +52,9 @@ def register(sub) -> None:
 def run(args) -> int:
     import dataclasses
 
+    from redundant_hil.supervisor.stops import RunEnd
+
+    from .crossprocess import combine, run_supervisor, start_command, write_json
     from .recording import EventLog
     from .runner import _progress_bar, print_end, print_json, summary_text
 

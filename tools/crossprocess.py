@@ -52,11 +52,11 @@ from redundant_hil.supervisor.master import WaitBounds
 from redundant_hil.supervisor.operation import Operation
 from redundant_hil.supervisor.stops import RunEnd, one_line
 
+from .busargs import TIMINGS
 from .scenario import Evaluation, RunResult, Scenario, ScenarioError, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
 
 REALTIME_COLLECT_FRACTION = 0.6  # realtime: TPDOs are collected until 60 % of the period
 JOIN_SETTLE_S = 0.1  # the hub forwards to a new client 50 ms after its handshake
-TIMINGS = ("lockstep", "realtime")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -130,7 +130,7 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
     run on the wall clock; in lockstep the rig watches for master silence on the wall clock
     (``LOCKSTEP_MASTER_SILENCE_S``). Either way the drives react per 0x6007 with EMCY 0x8130,
     and physical time then goes on without SYNC (``Rig.free_period``) so their quick stops
-    complete. ``spin``: poll the bus without blocking (see ``add_common_arguments``).
+    complete. ``spin``: poll the bus without blocking (see ``busargs.add_common_arguments``).
     Returns the rig report: the plant truth per cycle (true q, contact losses), totals, the
     drives' final states and EMCYs, and how the master's loss was handled."""
     if timing not in TIMINGS:
@@ -269,7 +269,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
     rig or bus, an exception). ``waits``: the lockstep waits for a cycle's TPDOs.
     ``time_scale`` < 1 runs the real-time loop on a slowed wall clock (SYNC every period /
     time_scale), e.g. to try it on a loaded machine. ``spin``: wait for the TPDOs (and in real
-    time for the next SYNC time) by polling, never sleeping (see ``add_common_arguments``).
+    time for the next SYNC time) by polling, never sleeping (see ``busargs.add_common_arguments``).
     Returns the supervisor report (``end``: why it ended, ``RunEnd.as_dict``)."""
     if timing not in TIMINGS:
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
@@ -575,22 +575,6 @@ def realtime_crossprocess(seconds: float = 30.0, scenario: str | Path | None = N
         "end": sup["end"],
         "rig_stop_reason": rig_report["stop_reason"],
     }
-
-
-def add_common_arguments(p) -> None:
-    """The arguments `hil rig` and `hil supervisor` share: scenario, python-can bus, log, priority."""
-    from . import busargs
-
-    p.add_argument("scenario", nargs="?", help="a scenario .toml file, or the name of a shipped scenario")
-    p.add_argument("--machine", metavar="M.toml", help="a machine file (docs/machine.md) instead of a scenario: hold the start "
-                                                       "pose until stopped (SIGINT/SIGTERM); its [bus] unless bus arguments are given")
-    busargs.add_bus_arguments(p)
-    busargs.add_log_argument(p)
-    p.add_argument("--rt-priority", type=int, metavar="N", help="run at SCHED_FIFO priority N (1..99; Linux, needs CAP_SYS_NICE)")
-    p.add_argument("--spin", action="store_true",
-                   help="busy-poll the bus (and in real time the clock) instead of sleeping. A process that sleeps "
-                        "every cycle wakes up with cold caches (2x slower on a VM) and a wake-up latency; spinning costs "
-                        "a whole core, so give each spinning process its own")
 
 
 def _bus_of_machine(args, bus: dict) -> None:

@@ -1,0 +1,59 @@
+"""The `hil` command line itself: what building its parser costs, --version."""
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+from redundant_hil.tools.cli import COMMAND_MODULES
+
+# What a command imports when it runs, never to build the parser or print a help.
+HEAVY = ("numpy", "scipy", "cvxpy", "numba", "can", "canopen", "cantools", "matplotlib", "toppra", "pydantic")
+COMMANDS = [name.rsplit("cmd_", 1)[1] for name in COMMAND_MODULES]
+TIMEOUT_S = 120  # a loaded machine: far above the fraction of a second this takes idle
+
+
+def _modules_after(code: str) -> set[str]:
+    """Top-level packages in sys.modules after running ``code`` in a fresh interpreter."""
+    script = code + "\nimport json, sys\nprint(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n"
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=TIMEOUT_S, check=True).stdout
+    return set(json.loads(out.splitlines()[-1]))
+
+
+def test_building_the_parser_imports_no_numeric_or_can_stack():
+    loaded = _modules_after("from redundant_hil.tools.cli import build_parser\nbuild_parser()")
+    assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
+
+
+def test_each_command_help_imports_no_numeric_stack():
+    # python-can is allowed where a command's help lists python-can's interfaces (rig, supervisor)
+    numeric = set(HEAVY) - {"can"}
+    for command in COMMANDS:
+        code = ("import contextlib, io\nfrom redundant_hil.tools.cli import build_parser\n"
+                "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+                f"    build_parser().parse_args([{command!r}, '--help'])")
+        loaded = _modules_after(code)
+        assert not loaded & numeric, (command, sorted(loaded & numeric))
+
+
+def test_help_lists_every_command():
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "--help"], capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert out.returncode == 0, out.stderr
+    for command in COMMANDS:
+        assert re.search(rf"^ +{command}\b", out.stdout, re.M), command
+
+
+def test_version_names_the_installed_distribution():
+    from importlib.metadata import version
+
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "--version"], capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"hil (redundant-hil) {version('redundant-hil')}"
+
+
+def test_rig_refuses_an_unknown_interface_with_the_known_ones():
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "rig", "demo", "-i", "no-such-bus"],
+                         capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert out.returncode == 2
+    assert "invalid choice: 'no-such-bus'" in out.stderr and "'socketcand'" in out.stderr and "Traceback" not in out.stderr
