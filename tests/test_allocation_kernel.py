@@ -307,3 +307,4 @@ def test_per_cycle_preload_same_on_both_paths():
                 np.testing.assert_array_equal(got, want)
             for got, want in zip(rr.box_nm, (lo, hi)):
                 np.testing.assert_array_equal(got, want)
+

@@ -14,12 +14,13 @@ import pytest
 from redundant_hil.protocol import busload
 
 ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timeout(900)  # the report's fixture runs `hil bench --quick`: minutes on a loaded machine
 
 
 @pytest.fixture(scope="module")
 def report():
     proc = subprocess.run([sys.executable, "-m", "redundant_hil", "bench", "--quick", "--json"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout)
 
@@ -29,7 +30,11 @@ def test_report_names_date_machine_and_every_section(report):
     assert m["date_utc"] and m["nproc"] >= 1 and m["python"] and m["numpy"] and m["numba"]
     assert report["quick"] is True
     assert set(report["sections"]) == {"allocation", "plant", "lockstep", "bus_load", "memory",
-                                       "realtime_cross_process", "campaign_throughput"}
+                                       "realtime_cross_process", "campaign_throughput", "startup"}
+    start = report["sections"]["startup"]  # whole processes: `hil --help`, a warm `hil demo`
+    assert 0 < start["help_s"] == min(start["help_all_runs_s"]) and len(start["help_all_runs_s"]) == 3
+    assert 0 < start["warm_demo_s"] == min(start["warm_demo_all_runs_s"]) and len(start["warm_demo_all_runs_s"]) == 1
+    assert isinstance(start["help_target_met"], bool) and isinstance(start["warm_demo_target_met"], bool)
     rt = report["sections"]["realtime_cross_process"]
     assert rt["cycles"] > 0 and rt["achieved_rate_hz"] > 0 and rt["cycle_time_us"]["p50_us"] > 0
     # the supervisor's own compute + I/O is part of the full SYNC -> RPDO cycle

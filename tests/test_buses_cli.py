@@ -18,6 +18,11 @@ from bus_helpers import recv_all
 REPO = Path(__file__).resolve().parents[1]
 
 
+# How long a `hil bus` process may take to say something or to stop: a process start on a
+# loaded machine (imports included) takes seconds, not the tenth of a second it takes idle.
+PROCESS_WAIT_S = 60.0
+
+
 class HubProcess:
     """`python -m redundant_hil bus ...` with its stdout lines readable with a timeout."""
 
@@ -34,7 +39,7 @@ class HubProcess:
         for line in self.proc.stdout:
             self.lines.put(line)
 
-    def expect(self, pattern: str, timeout: float = 10.0) -> re.Match:
+    def expect(self, pattern: str, timeout: float = PROCESS_WAIT_S) -> re.Match:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
@@ -53,14 +58,14 @@ class HubProcess:
     def stderr_if_done(self) -> str:
         return self.proc.stderr.read() if self.proc.poll() is not None else "(running)"
 
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = PROCESS_WAIT_S) -> int:
         self.proc.send_signal(sig)
         return self.proc.wait(timeout)
 
     def kill(self) -> None:
         if self.proc.poll() is None:
             self.proc.kill()
-            self.proc.wait(5)
+            self.proc.wait(PROCESS_WAIT_S)
 
 
 @pytest.fixture
@@ -123,7 +128,7 @@ def test_hil_bus_refuses_a_busy_port(hub_process):
         busy.listen(1)
         port = busy.getsockname()[1]
         hub = hub_process("--port", str(port))
-        assert hub.proc.wait(10) == 2
+        assert hub.proc.wait(PROCESS_WAIT_S) == 2
         assert f"cannot listen on 127.0.0.1:{port}" in hub.proc.stderr.read()
 
 

@@ -251,7 +251,7 @@ def test_ctrl_c_keeps_finished_runs(sweep3, tmp_path):
             assert proc.poll() is None and time.monotonic() < deadline, "campaign ended before a run finished"
             time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=30)
+        stdout, stderr = proc.communicate(timeout=120)
     finally:
         proc.kill()
     finished = jsonl_lines(out / "results.jsonl")

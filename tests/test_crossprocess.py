@@ -40,7 +40,7 @@ def _run_two_processes(scenario: Path, bus_args: list[str], tmp_path: Path, timi
         sv = subprocess.run([sys.executable, "-m", "redundant_hil", "supervisor", str(scenario), *bus_args, "--timing", timing,
                              "--json", "--rig-report", str(report), "--out", str(tmp_path / "supervisor.json")],
                             capture_output=True, text=True, timeout=120)
-        rig_out, _ = rig.communicate(timeout=30)
+        rig_out, _ = rig.communicate(timeout=120)
     finally:
         if rig.poll() is None:
             rig.kill()
@@ -92,7 +92,7 @@ def test_lockstep_with_the_rig_hosting_the_bus_gives_the_in_process_verdict(tmp_
         sv = subprocess.run([sys.executable, "-m", "redundant_hil", "supervisor", str(path), *socketcand_args(port),
                              "--timing", "lockstep", "--json", "--rig-report", str(report)],
                             capture_output=True, text=True, timeout=120)
-        rig_out, _ = rig.communicate(timeout=30)
+        rig_out, _ = rig.communicate(timeout=120)
     finally:
         if rig.poll() is None:
             rig.kill()

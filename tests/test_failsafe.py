@@ -120,7 +120,7 @@ def hub():
     sniffer.close()
     if proc.poll() is None:
         proc.terminate()
-        proc.wait(timeout=10)
+        proc.wait(timeout=60)
 
 
 def _start_pair(hub, tmp_path: Path, timing: str = "lockstep", scenario: Path | None = None, rig_args: tuple[str, ...] = ()):
@@ -133,7 +133,7 @@ def _start_pair(hub, tmp_path: Path, timing: str = "lockstep", scenario: Path | 
     return rig, sv
 
 
-def _finish(proc: subprocess.Popen, timeout_s: float = 30.0) -> tuple[str, str]:
+def _finish(proc: subprocess.Popen, timeout_s: float = 120.0) -> tuple[str, str]:
     try:
         return proc.communicate(timeout=timeout_s)
     finally:
@@ -326,7 +326,7 @@ def test_wall_clock_drives_see_no_heartbeat_loss_in_a_baseline(hub, tmp_path):
     scenario = _scenario(tmp_path, duration_s=3.0, period_s=0.004, mode="realtime")
     rig = start_rig_process(scenario, socketcand_args(port), "realtime", tmp_path / "rig.json")
     sv = _supervisor(scenario, port, tmp_path, "realtime", "--out", str(tmp_path / "sup.json"))
-    out, err = _finish(sv, 60.0)
+    out, err = _finish(sv)
     _finish(rig)
     report = json.loads((tmp_path / "rig.json").read_text())
     assert report["master_loss"] is None, report["master_loss"]

@@ -89,12 +89,12 @@ def test_hil_supervisor_machine_holds_the_pose_until_sigint_then_stops_each_node
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 60
         while sum(1 for m in frames if m.arbitration_id == cia301.COB_SYNC) < 300:  # 1.2 s of holding
-            assert sv.poll() is None and time.monotonic() < deadline, sv.communicate(timeout=5)
+            assert sv.poll() is None and time.monotonic() < deadline, sv.communicate(timeout=60)
             time.sleep(0.05)
         sv.send_signal(signal.SIGINT)
-        out, err = sv.communicate(timeout=30)
+        out, err = sv.communicate(timeout=120)
         rig.send_signal(signal.SIGTERM)
-        rig.communicate(timeout=30)
+        rig.communicate(timeout=120)
     finally:
         done.set()
         thread.join(2)

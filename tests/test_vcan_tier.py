@@ -112,7 +112,7 @@ def _run_two_processes(scenario: Path, tmp_path: Path) -> tuple[dict, str]:
     try:
         sv = subprocess.run([sys.executable, "-m", "redundant_hil", "supervisor", str(scenario), *VCAN, "--timing", "lockstep",
                              *SV_WAITS, "--json", "--rig-report", str(report)], capture_output=True, text=True, timeout=180, cwd=REPO)
-        rig_out, _ = rig.communicate(timeout=30)
+        rig_out, _ = rig.communicate(timeout=120)
     finally:
         if rig.poll() is None:
             rig.kill()
@@ -196,7 +196,7 @@ def test_nmt_stop_by_cansend_isolates_the_drive_as_a_power_loss(tmp_path):
             _run([cansend, "vcan0", f"000#02{node:02X}"])  # NMT stop, this node only
             stopped_after = syncs
             out, err = sv.communicate(timeout=120)
-            rig_out, _ = rig.communicate(timeout=30)
+            rig_out, _ = rig.communicate(timeout=120)
         finally:
             for p in (sv, rig):
                 if p.poll() is None:
@@ -262,7 +262,7 @@ def test_rig_behind_slcand_routed_by_cangw_runs_the_baseline(tmp_path):
             routes = True
             sv = subprocess.run([sys.executable, "-m", "redundant_hil", "supervisor", str(path), *VCAN, "--timing", "lockstep",
                                  *SV_WAITS, "--json", "--rig-report", str(report)], capture_output=True, text=True, timeout=180, cwd=REPO)
-            rig_out, rig_err = rig.communicate(timeout=30)
+            rig_out, rig_err = rig.communicate(timeout=120)
     finally:
         if routes:
             subprocess.run([cangw, "-F"], capture_output=True, timeout=10)

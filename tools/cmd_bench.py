@@ -6,7 +6,7 @@ import sys
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks: allocation, plant, lockstep speed, bus load, memory")
+    p = sub.add_parser("bench", help="benchmarks: allocation, plant, lockstep speed, bus load, memory, start-up")
     p.add_argument("--json", action="store_true", help="print every number as JSON (with date and machine)")
     p.add_argument("--quick", action="store_true", help="short runs (about a minute): for CI, not for the README table")
     p.add_argument("--memory-long-s", type=float, metavar="S", default=None,
@@ -15,7 +15,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from .bench import run_bench, summary_text
+    from .bench import run_bench
+    from .bench_summary import summary_text
 
     report = run_bench(quick=args.quick, memory_long_s=args.memory_long_s, log=lambda text: print(text, file=sys.stderr))
     if args.json:

@@ -446,7 +446,7 @@ def start_hub_process(channel: str = "vcan0") -> tuple[subprocess.Popen, int]:
 
 
 def start_rig_process(scenario: str | Path, bus_args: list[str], timing: str, report: str | Path,
-                      ready_timeout_s: float = 20.0, extra_args: tuple[str, ...] = ()) -> subprocess.Popen:
+                      ready_timeout_s: float = 120.0, extra_args: tuple[str, ...] = ()) -> subprocess.Popen:
     """`hil rig` as a subprocess, returned once it says it is ready."""
     proc = subprocess.Popen(_cli("rig", str(scenario), *bus_args, "--timing", timing, "--report", str(report), *extra_args),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

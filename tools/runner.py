@@ -11,6 +11,7 @@ import can
 
 from redundant_hil.supervisor.stops import RunEnd
 
+from .compile_notice import compile_notice
 from .scenario import RunResult, Scenario, _run, build, open_lockstep_bus
 
 
@@ -44,8 +45,17 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", p
                   prog: str = "hil run") -> RunResult:
     """Run ``sc`` in lockstep; with ``folder``, write signals.csv, events.jsonl and the CAN log
     there (kept up to a failure), and a PNG when ``plot`` is given. SIGINT/SIGTERM end the run
-    through its way out; a run ended by the system or the operator prints one line."""
-    rig, master, sv, buses = build(sc)
+    through its way out; a run ended by the system or the operator prints one line.
+    Every compiled kernel of the run is compiled (said on stderr) or loaded before its
+    first cycle, so the progress bar starts when the run does."""
+    with compile_notice(prog):
+        rig, master, sv, buses = build(sc)
+        try:
+            sv.warm_up()
+        except BaseException:
+            for b in buses:
+                b.shutdown()
+            raise
     recorder = None
     try:
         if folder is not None:
