@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import array
 import collections
+import contextlib
 import dataclasses
 import gc
 import json
@@ -53,6 +54,7 @@ from redundant_hil.supervisor.operation import Operation
 from redundant_hil.supervisor.stops import RunEnd, one_line
 
 from .busargs import TIMINGS
+from .compile_notice import compile_notice
 from .scenario import Evaluation, RunResult, Scenario, ScenarioError, build_rig, build_supervisor, evaluate, load_scenario, plant_summary, supervisor_summary
 
 REALTIME_COLLECT_FRACTION = 0.6  # realtime: TPDOs are collected until 60 % of the period
@@ -136,7 +138,8 @@ def serve_rig(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop: thr
     if timing not in TIMINGS:
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
     realtime = timing == "realtime"
-    rig = build_rig(sc, bus, consumer_clock=time.perf_counter if realtime else None)
+    with compile_notice("hil rig"):
+        rig = build_rig(sc, bus, consumer_clock=time.perf_counter if realtime else None)
     rig.defer_sync_output = not realtime
     q_true = array.array("d")
     loss_changes: list[list] = []  # [cycle index, cumulative contact losses per line] when they change
@@ -274,7 +277,15 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
     if timing not in TIMINGS:
         raise ValueError(f"timing {timing!r}: expected one of {TIMINGS}")
     realtime = timing == "realtime"
-    master, sv = build_supervisor(sc, bus, waits=waits, realtime=realtime)
+    # a first run compiles the allocation here and the cycle's kernels in the warm-up of
+    # op.run (before the boot): said on stderr, the total once the run is over
+    compiling = contextlib.ExitStack()
+    compiling.enter_context(compile_notice("hil supervisor"))
+    try:
+        master, sv = build_supervisor(sc, bus, waits=waits, realtime=realtime)
+    except BaseException:
+        compiling.close()
+        raise
     master.on_boot_note = lambda line: print(f"hil supervisor: boot: {line}", file=sys.stderr, flush=True)
     if on_event is not None:
         sv.on_event = on_event
@@ -352,6 +363,7 @@ def run_supervisor(sc: Scenario, bus: can.BusABC, timing: str = "lockstep", stop
     try:
         end = op.run(cycles, after_cycle)
     finally:
+        compiling.close()
         if realtime and wall0 is not None:
             gc.unfreeze()
     recorded = len(q_ref) // sc.mechanism.n
