@@ -57,3 +57,17 @@ def test_rig_refuses_an_unknown_interface_with_the_known_ones():
                          capture_output=True, text=True, timeout=TIMEOUT_S)
     assert out.returncode == 2
     assert "invalid choice: 'no-such-bus'" in out.stderr and "'socketcand'" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_demo_passes_and_writes_its_logs_and_plot(tmp_path):
+    out_dir = tmp_path / "demo"
+    out = subprocess.run([sys.executable, "-m", "redundant_hil", "demo", "--out", str(out_dir)],
+                         capture_output=True, text=True, timeout=600)  # a first run compiles the kernels
+    assert out.returncode == 0, out.stderr
+    assert "modes: REDUNDANT -> DEGRADED" in out.stdout and out.stdout.rstrip().splitlines()[-3] == "RESULT: PASS"
+    for name in ("signals.csv", "events.jsonl", "can.log", "demo.png"):
+        assert (out_dir / name).stat().st_size > 0, name
+    # what stderr may hold: the compile notice of a first run, and the run's end line
+    for line in out.stderr.splitlines():
+        assert line.startswith(("hil demo: compiling kernels (first run only) ", "hil demo: kernels compiled in ",
+                                "hil demo: run ended at t = 3.000 s")), line
