@@ -73,10 +73,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hil {args.command}: error: {text}", file=sys.stderr)
         return 2
     if getattr(args, "exit_at_once", False) and argv is None:
-        # `hil rig` / `hil supervisor` have closed their bus and files: leave now. The
-        # interpreter's own teardown of the numeric stack (numba, cvxpy, scipy) takes 0.1 s
-        # idle and over 1 s on a loaded host -- a process whose drives are stopped should be
-        # gone when it says so (a peer waiting for it, a test, a shell script).
+        # `hil rig` / `hil supervisor` / `hil run` / `hil demo` have closed their buses and
+        # files: leave now. The interpreter's own teardown of the numeric stack (numba,
+        # cvxpy, scipy, matplotlib) takes 0.1-0.4 s idle and over 1 s on a loaded host -- a
+        # process whose drives are stopped should be gone when it says so (a peer waiting
+        # for it, a test, a shell script), and a user should not wait for it.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

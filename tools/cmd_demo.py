@@ -8,7 +8,7 @@ from pathlib import Path
 def register(sub) -> None:
     p = sub.add_parser("demo", help="arm2 with a mid-run silent torque loss on drive m2: summary, logs and plot")
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./hil-demo-<date>-<time>)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, exit_at_once=True)
 
 
 def run(args) -> int:

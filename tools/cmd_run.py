@@ -14,7 +14,7 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable results")
     p.add_argument("--log", metavar="FILE", help="CAN log file (.log, .asc, .blf); signals.csv and events.jsonl go beside it")
     p.add_argument("--plot", metavar="FILE", help="write a PNG of the run")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, exit_at_once=True)
 
 
 def resolve(name: str) -> Path:
