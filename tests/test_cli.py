@@ -60,12 +60,12 @@ def test_rig_refuses_an_unknown_interface_with_the_known_ones():
 
 
 def test_demo_passes_and_writes_its_logs_and_plot(tmp_path):
-    out_dir = tmp_path / "demo"
+    out_dir = tmp_path
     out = subprocess.run([sys.executable, "-m", "redundant_hil", "demo", "--out", str(out_dir)],
                          capture_output=True, text=True, timeout=600)  # a first run compiles the kernels
     assert out.returncode == 0, out.stderr
     assert "modes: REDUNDANT -> DEGRADED" in out.stdout and out.stdout.rstrip().splitlines()[-3] == "RESULT: PASS"
-    for name in ("signals.csv", "events.jsonl", "can.log", "demo.png"):
+    for name in ("signals.csv", "events.jsonl", "can.log", "plot.png", "run.json"):
         assert (out_dir / name).stat().st_size > 0, name
     # what stderr may hold: the compile notice of a first run, and the run's end line
     for line in out.stderr.splitlines():

@@ -36,8 +36,10 @@ def bench_startup(quick: bool) -> dict:
     """Wall seconds of ``hil --help`` and of a warm ``hil demo``, subprocesses, fastest of a few.
     Run after the sections that load the kernels, so the demo finds them cached."""
     help_runs = [_wall_s(_hil("--help")) for _ in range(3 if quick else 5)]
-    with tempfile.TemporaryDirectory(prefix="hil-bench-demo-") as out:
-        demo_runs = [_wall_s(_hil("demo", "--out", f"{out}/{i}")) for i in range(1 if quick else 3)]
+    demo_runs = []
+    for _ in range(1 if quick else 3):
+        with tempfile.TemporaryDirectory(prefix="hil-bench-demo-") as out:  # --out: an existing folder
+            demo_runs.append(_wall_s(_hil("demo", "--out", out)))
     return {
         "help_s": round(min(help_runs), 3), "help_all_runs_s": [round(x, 3) for x in help_runs],
         "help_target_s": HELP_TARGET_S, "help_target_met": min(help_runs) <= HELP_TARGET_S,

@@ -1,18 +1,16 @@
 """Run a scenario with its logs and plot: the shared path of `hil run` and `hil demo`."""
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import threading
 from pathlib import Path
 
-import can
 
 from redundant_hil.supervisor.stops import RunEnd
 
 from .compile_notice import compile_notice
-from .scenario import RunResult, Scenario, _run, build, open_lockstep_bus
+from .scenario import RunResult, Scenario, _run, build
 
 
 class OperatorStop:
@@ -41,13 +39,29 @@ def print_end(prog: str, end: RunEnd) -> None:
     print(f"{prog}: {end.line()}", file=sys.stderr, flush=True)
 
 
-def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", plot: Path | None = None, show_progress: bool = True,
-                  prog: str = "hil run") -> RunResult:
-    """Run ``sc`` in lockstep; with ``folder``, write signals.csv, events.jsonl and the CAN log
-    there (kept up to a failure), and a PNG when ``plot`` is given. SIGINT/SIGTERM end the run
-    through its way out; a run ended by the system or the operator prints one line.
-    Every compiled kernel of the run is compiled (said on stderr) or loaded before its
-    first cycle, so the progress bar starts when the run does."""
+def run_with_logs(sc: Scenario, folder: Path | None, can_log: Path | str | None = "can.log", plot: Path | None = None,
+                  show_progress: bool = True, prog: str = "hil run", channel: str = "can0") -> RunResult:
+    """Run ``sc`` in lockstep and write what is asked, nothing else:
+
+    - ``folder``: signals.csv, events.jsonl and run.json there (kept up to a failure), and the
+      CAN log ``can_log`` (a name inside ``folder`` or a path);
+    - no ``folder``: the CAN log ``can_log`` alone (None: none), and the PNG ``plot`` drawn from
+      a recording in a temporary folder that is removed afterwards.
+
+    The CAN log is the traffic seen by the supervisor (its frames Tx, the drives' Rx) on
+    ``channel``, stamped on the wall clock: the run's start time plus the run time (see
+    tools/canlog.py). SIGINT/SIGTERM end the run through its way out; a run ended by the system
+    or the operator prints one line. Every compiled kernel of the run is compiled (said on
+    stderr) or loaded before its first cycle, so the progress bar starts when the run does."""
+    import tempfile
+
+    from redundant_hil.protocol import lockstep_bus
+
+    from .canlog import CanLog, epoch_now_s
+    from .recording import RunRecorder
+
+    start_epoch_s = epoch_now_s()
+    scratch = tempfile.TemporaryDirectory(prefix="hil-plot-") if folder is None and plot is not None else None
     with compile_notice(prog):
         rig, master, sv, buses = build(sc)
         try:
@@ -56,41 +70,47 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: str = "can.log", p
             for b in buses:
                 b.shutdown()
             raise
-    recorder = None
+    sv_bus = buses[1]
+    recorder = can_file = tap = None
     try:
+        names = (sc.mechanism.joint_names, [l.name for l in sc.mechanism.lines])
         if folder is not None:
-            from .recording import RunRecorder
+            recorder = RunRecorder(folder, *names, can_log=can_log, channel=channel, start_epoch_s=start_epoch_s)
+            log_frame = recorder.on_frame if can_log is not None else None
+        else:
+            if scratch is not None:
+                recorder = RunRecorder(scratch.name, *names, can_log=None)
+            can_file = None if can_log is None else CanLog(can_log, channel, start_epoch_s)
+            log_frame = None if can_file is None else can_file.write
+        if log_frame is not None:
+            def tap(msg, sender) -> None:  # every frame on the bus, in send order, with its sender
+                log_frame(msg, rig.t_s, sender is not sv_bus)
 
-            recorder = RunRecorder(folder, sc.mechanism.joint_names, [l.name for l in sc.mechanism.lines], can_log=can_log)
-            # A passive node on the same virtual channel sees every frame, both directions.
-            sniffer = open_lockstep_bus(buses[0].channel_id)
-            buses = (*buses, sniffer)
-            rig.on_cycle = lambda: _drain_into(sniffer, recorder, rig.t_s)
+            lockstep_bus.add_tap(sv_bus.channel_id, tap)
         progress = _progress_bar(sc) if show_progress else None
         with OperatorStop() as stop:
             result = _run(sc, rig, master, sv, recorder, progress, stop, on_end=lambda end: print_end(prog, end))
         if progress is not None:
             progress(1.0)
         if recorder is not None:
-            _drain_into(sniffer, recorder, rig.t_s)  # the way out's frames, after the last SYNC
-            recorder.event("result", result.end["t_s"], passed=result.passed, criteria=result.criteria)
+            recorder.event("result", result.end["t_s"], passed=result.passed, criteria=result.criteria,
+                           contact_losses=result.metrics["contact_losses_by_phase"])
         return result
     finally:
+        if tap is not None:
+            lockstep_bus.remove_tap(sv_bus.channel_id, tap)
+        if can_file is not None:
+            can_file.close()
         if recorder is not None:
             recorder.close()
             if plot is not None:
                 from .plotting import plot_run
 
-                plot_run(folder, plot, title=f"{sc.name}: {sc.description}")
+                plot_run(recorder.folder, plot, title=f"{sc.name}: {sc.description}")
+        if scratch is not None:
+            scratch.cleanup()
         for b in buses:
             b.shutdown()
-
-
-def _drain_into(bus: can.BusABC, recorder, t_s: float) -> None:
-    msg = bus.recv(0.0)
-    while msg is not None:
-        recorder.on_frame(msg, t_s)
-        msg = bus.recv(0.0)
 
 
 def _progress_bar(sc: Scenario):
@@ -107,45 +127,3 @@ def _progress_bar(sc: Scenario):
             bar.close()
 
     return update
-
-
-def summary_text(result: RunResult, sc: Scenario) -> str:
-    m = result.metrics
-    lines = [f"scenario {sc.name} ({sc.mechanism.name}, {sc.duration_s:g} s simulated in {m['wall_s']:.2f} s wall, {m['real_time_factor']}x real time)"]
-    lines += [f"warning: {w}" for w in sc.warnings]
-    lines.append("modes: " + " -> ".join(m["modes"]))
-    for ev in result.events[1:]:
-        who = "" if ev["actuator"] is None else f" drive {sc.mechanism.lines[ev['actuator']].name} (node {ev['node_id']})"
-        lines.append(f"  t = {ev['t_s']:.3f} s  {ev['mode']}: {ev['cause']}{who}  {ev['detail']}")
-    for key, lat in m["detection_latency_s"].items():
-        lines.append(f"detection latency {key.removeprefix('detection_')}: {lat * 1e3:.1f} ms")
-    of = f" of the {m['tracking_error_of']}" if "tracking_error_of" in m else ""
-    lines.append(f"tracking error{of} (max |q_ref - q|): before fault {m['tracking_error_before_fault_rad'] * 1e3:.2f} mrad, after {m['tracking_error_after_fault_rad'] * 1e3:.2f} mrad")
-    if m["contact_losses"] is None:
-        lines.append("contact losses per line: unknown (no plant truth)")
-    else:
-        lines.append("contact losses per line:")
-        for mode, per_line in m["contact_losses"].items():
-            lines.append(f"  {mode:<10} " + "  ".join(f"{name}={v}" for name, v in per_line.items()))
-    ages = {age: n for age, n in m["tpdo_age_cycles"].items() if age != "0"}
-    if ages or m["bus_suspect_cycles"]:
-        shown = ", ".join(f"{n} cycles {'being acquired' if age == '-1' else f'{age} SYNCs old'}" for age, n in ages.items())
-        lines.append(f"TPDO timing: {m['bus_suspect_cycles']} cycles with several drives silent" + (f"; TPDOs {shown}" if shown else ""))
-    t = m.get("timing")
-    if t is not None:
-        ct = t["cycle_time"]
-        lines.append(f"timing ({t['mode']}): {t['cycles']} cycles at {t['achieved_rate_hz']} Hz; cycle time p50/p99/max "
-                     f"{ct['p50_us']}/{ct['p99_us']}/{ct['max_us']} us; overruns {t['overruns']}, skipped slots {t['skipped_slots']}, "
-                     f"cycles with TPDOs missing at the deadline {t['late_tpdo_cycles']}")
-    lines.append("criteria:")
-    for name, c in result.criteria.items():
-        lines.append(f"  [{'PASS' if c['passed'] else 'FAIL'}] {name}: {c['value']} (limit {c['limit']})")
-    end = result.end or {}
-    if end and end["cause"] not in ("end", "safe_stop"):
-        lines.append(f"ended: {end['cause']}: {end['detail']}; controlled stop: {'; '.join(end['stop_frames']) or 'nothing sent'}")
-    lines.append("RESULT: " + ("PASS" if result.passed else "FAIL"))
-    return "\n".join(lines)
-
-
-def print_json(result: RunResult) -> None:
-    print(json.dumps(result.as_dict(), indent=2, default=str))
