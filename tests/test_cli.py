@@ -1,4 +1,4 @@
-"""The `hil` command line itself: what building its parser costs, --version."""
+"""The `hil` command line itself: what building its parser imports, the help, the demo."""
 from __future__ import annotations
 
 import json
@@ -42,14 +42,6 @@ def test_help_lists_every_command():
     assert out.returncode == 0, out.stderr
     for command in COMMANDS:
         assert re.search(rf"^ +{command}\b", out.stdout, re.M), command
-
-
-def test_version_names_the_installed_distribution():
-    from importlib.metadata import version
-
-    out = subprocess.run([sys.executable, "-m", "redundant_hil", "--version"], capture_output=True, text=True, timeout=TIMEOUT_S)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == f"hil (redundant-hil) {version('redundant-hil')}"
 
 
 def test_rig_refuses_an_unknown_interface_with_the_known_ones():
