@@ -63,3 +63,33 @@ def test_demo_passes_and_writes_its_logs_and_plot(tmp_path):
     for line in out.stderr.splitlines():
         assert line.startswith(("hil demo: compiling kernels (first run only) ", "hil demo: kernels compiled in ",
                                 "hil demo: run ended at t = 3.000 s")), line
+
+
+SHORT_RUN = """
+name = "arm2_short"
+description = "arm2 holding still for a tenth of a second"
+mechanism = "arm2"
+[timing]
+period_s = 0.001
+duration_s = 0.1
+[trajectory]
+kind = "sine"
+offset_rad = [0.0, 1.0]
+amplitude_rad = [0.0, 0.0]
+frequency_hz = [0.5, 0.5]
+[control]
+q0_rad = [0.0, 1.0]
+"""
+
+
+def test_a_run_under_cprofile_leaves_through_the_interpreter_so_the_profile_is_written(tmp_path):
+    # `hil run` leaves at once when done (no teardown of the numeric stack), except under a
+    # profiler, whose report is written at the interpreter's exit
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(SHORT_RUN)
+    profile = tmp_path / "run.prof"
+    out = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(profile), "-m", "redundant_hil", "run", str(scenario), "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode in (0, 1), out.stderr
+    assert json.loads(out.stdout)["scenario"] == "arm2_short"
+    assert profile.stat().st_size > 0

@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
         text = " ".join(str(exc).split()) or type(exc).__name__
         print(f"hil {args.command}: error: {text}", file=sys.stderr)
         return 2
-    if getattr(args, "exit_at_once", False) and argv is None:
+    profiled = sys.getprofile() is not None or sys.gettrace() is not None  # cProfile, coverage: let them report
+    if getattr(args, "exit_at_once", False) and argv is None and not profiled:
         # `hil rig` / `hil supervisor` / `hil run` / `hil demo` have closed their buses and
         # files: leave now. The interpreter's own teardown of the numeric stack (numba,
         # cvxpy, scipy, matplotlib) takes 0.1-0.4 s idle and over 1 s on a loaded host -- a
