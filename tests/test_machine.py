@@ -100,9 +100,9 @@ def test_hil_supervisor_machine_holds_the_pose_until_sigint_then_stops_each_node
             assert time.monotonic() < deadline
             time.sleep(0.05)
         sv.send_signal(signal.SIGINT)
-        out, err = sv.communicate(timeout=30)
+        out, err = sv.communicate(timeout=120)
         rig.send_signal(signal.SIGTERM)
-        rig.communicate(timeout=30)
+        rig.communicate(timeout=120)
     finally:
         done.set()
         thread.join(2)

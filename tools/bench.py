@@ -1,4 +1,5 @@
-"""`hil bench` measurements, each comparison side by side in one run.
+"""`hil bench` measurements, each comparison side by side in one run (the text
+summary: tools/bench_text.py).
 
 Sections:
   1 allocation   fast path vs plain cvxpy (supervisor.allocation.benchmark_allocation)
@@ -12,9 +13,10 @@ Sections:
   6 memory       resident memory of a long run at the short run's length and at its end
   7 failure_reaction  the longest cycle of a failure's reaction against the longest cycle
                  without a failure, same runs (tools/bench_reaction.py)
+  8 startup      `hil --help` and a warm `hil demo`, whole processes (tools/bench_startup.py)
 
-Numbers only, no pass/fail on timing (the machine and its load vary): the issue's
-targets are listed beside them as "met" flags. ``checks`` holds the exactness
+Numbers only, no pass/fail on timing (the machine and its load vary): the product's
+speed targets are listed beside them as "met" flags. ``checks`` holds the exactness
 checks that must hold on any machine (no constraint violation, agreement, ...).
 """
 from __future__ import annotations
@@ -35,6 +37,7 @@ from redundant_hil import mechanism
 from redundant_hil.protocol import busload
 
 from .bench_reaction import bench_reaction
+from .bench_startup import bench_startup
 from .scenario import SCENARIO_DIR, build, load_scenario, open_lockstep_bus, run_scenario, shipped_scenarios
 
 DEMO_SCENARIO = "demo"  # what `hil demo` runs (scenarios/demo.toml)
@@ -114,7 +117,7 @@ def bench_allocation(quick: bool) -> dict:
             a = np.array([mech.structure_matrix(p) for p in poses])
         kw = dict(preload_nm=ALLOCATION_PRELOAD_NM, max_torque_nm=mech.array("max_torque_nm"),
                   n_samples=n_samples, seed=0)
-        # the issue's numbers: independent random demands (cold: no useful warm start)
+        # the target's numbers: independent random demands (cold: no useful warm start)
         res = benchmark_allocation(a, mech.array("preload_sense"), **kw)
         # and a smooth 1 kHz sequence as the supervisor sees it (warm start applies)
         traj = benchmark_allocation(a, mech.array("preload_sense"), demands="trajectory", **kw)
@@ -432,7 +435,7 @@ def _rss_bytes() -> int:
 
 
 def bench_memory(quick: bool, long_s: float | None = None) -> dict:
-    """Resident memory during one long run (the issue's 10 simulated minutes by default),
+    """Resident memory during one long run (10 simulated minutes by default),
     sampled as it goes. A run that does not grow with its length has a flat second half:
     ``growth_bytes_per_simulated_s`` is measured from the half-way point to the end, so
     the warm-up does not count as growth: about 1.5 MB over the first ~65 simulated s,
@@ -513,7 +516,7 @@ def step_time_with_idle_gap(cycles: int, gap_s: float = 0.0005) -> dict:
     return out
 
 
-REALTIME_BUDGET_US = 300.0  # the issue's p99 compute + I/O per 1 ms cycle
+REALTIME_BUDGET_US = 300.0  # the target: p99 compute + I/O per 1 ms cycle
 
 
 def wake_lateness(seconds: float, period_s: float = 1e-3, spin: bool = False) -> dict:
@@ -543,7 +546,7 @@ def wake_lateness(seconds: float, period_s: float = 1e-3, spin: bool = False) ->
 
 
 def _realtime_targets(r: dict) -> dict:
-    """The issue's targets on one real-time run. "p99 cycle time <= 300 us of compute + I/O":
+    """The real-time targets on one run. "p99 cycle time <= 300 us of compute + I/O":
     the supervisor's own work in a cycle (SYNC out, step, RPDOs out), not the drives' answer
     time it waits through; the full SYNC -> RPDO cycle is reported beside it (cycle_time_us)
     and bounded by the deadline-miss count."""
@@ -559,8 +562,8 @@ def _realtime_targets(r: dict) -> dict:
 
 
 def bench_realtime(quick: bool) -> dict:
-    """Item 3: the real-time closed loop across processes (tools.crossprocess) as the issue
-    names it -- hub, rig and supervisor, three processes that sleep between cycles -- and as
+    """Section 3: the real-time closed loop across processes (tools.crossprocess) in its
+    reference topology -- hub, rig and supervisor, three processes that sleep between cycles -- and as
     a bench without SocketCAN runs it best: the rig hosting the bus (two processes, one hop
     fewer each way), both busy-polling (``--spin``; each takes a core). Plus the supervisor
     step with and without an idle gap before it (in process)."""
@@ -634,6 +637,7 @@ def run_bench(quick: bool = False, memory_long_s: float | None = None, log=None)
         ("campaign_throughput", lambda: bench_campaign(quick)),
         ("realtime_cross_process", lambda: bench_realtime(quick)),
         ("failure_reaction", lambda: bench_reaction(quick)),
+        ("startup", lambda: bench_startup(quick)),  # last: the kernels are cached by then
     ]
     for name, fn in steps:
         t0 = time.perf_counter()
@@ -661,10 +665,3 @@ def checks(report: dict) -> dict:
     for name, r in s["bus_load"].items():
         out[f"bus_load_{name}_measured"] = "error" not in r  # the load itself is a finding (status), not a check
     return out
-
-
-def summary_text(report: dict) -> str:
-    """The report as the text table (tools/bench_text.py)."""
-    from .bench_text import summary_text as text
-
-    return text(report)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from .bench import REALTIME_BUDGET_US
 from .bench_reaction import reaction_text
+from .bench_startup import summary_line as startup_line
 
 
 def _realtime_verdict(r: dict) -> str:
@@ -89,6 +90,8 @@ def summary_text(report: dict) -> str:
                  f"second-half slope {mem['growth_bytes_per_simulated_s'] / 1e3:.1f} kB per simulated s")
     if "failure_reaction" in s:
         lines += reaction_text(s["failure_reaction"])
+    if "startup" in s:
+        lines.append(startup_line(s["startup"]))
     failed = [k for k, ok in report["checks"].items() if not ok]
     lines.append("checks: " + ("all passed" if not failed else "FAILED " + ", ".join(failed)))
     return "\n".join(lines)

@@ -1,7 +1,10 @@
 """The `hil` command line: one sub-command per module in tools/.
 
 Each command module exposes ``register(subparsers)`` which adds its parser and
-sets ``func`` (called with the parsed namespace, returns the exit code).
+sets ``func`` (called with the parsed namespace, returns the exit code). Command modules
+import only light modules at the top (argparse, the standard library, small option
+helpers): numpy, numba, cvxpy, scipy, python-can and the rest are imported by the command
+function that runs, so that `hil --help` and `hil COMMAND --help` answer at once.
 """
 from __future__ import annotations
 
@@ -29,14 +32,25 @@ COMMAND_MODULES = [
 ]
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: the installed distribution's version, looked up only when asked."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from redundant_hil import __version__
+
+        print(f"hil (redundant-hil) {__version__}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hil",
         description="HIL emulation of redundantly actuated, backlash-free geared machines on CAN.",
     )
-    from redundant_hil import __version__
-
-    parser.add_argument("--version", action="version", version=f"hil (redundant-hil) {__version__}")
+    parser.add_argument("--version", action=_VersionAction, help="show the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMAND_MODULES:
@@ -60,11 +74,13 @@ def main(argv: list[str] | None = None) -> int:
         text = " ".join(str(exc).split()) or type(exc).__name__
         print(f"hil {args.command}: error: {text}", file=sys.stderr)
         return 2
-    if getattr(args, "exit_at_once", False) and argv is None:
-        # `hil rig` / `hil supervisor` have closed their bus and files: leave now. The
-        # interpreter's own teardown of the numeric stack (numba, cvxpy, scipy) takes 0.1 s
-        # idle and over 1 s on a loaded host -- a process whose drives are stopped should be
-        # gone when it says so (a peer waiting for it, a test, a shell script).
+    profiled = sys.getprofile() is not None or sys.gettrace() is not None  # cProfile, coverage: let them report
+    if getattr(args, "exit_at_once", False) and argv is None and not profiled:
+        # `hil rig` / `hil supervisor` / `hil run` / `hil demo` have closed their buses and
+        # files: leave now. The interpreter's own teardown of the numeric stack (numba,
+        # cvxpy, scipy, matplotlib) takes 0.1-0.4 s idle and over 1 s on a loaded host -- a
+        # process whose drives are stopped should be gone when it says so (a peer waiting
+        # for it, a test, a shell script), and a user should not wait for it.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

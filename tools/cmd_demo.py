@@ -11,7 +11,7 @@ from .outputs import add_output_arguments
 def register(sub) -> None:
     p = sub.add_parser("demo", help="arm2 with a mid-run silent torque loss on drive m2: summary, logs and plot")
     add_output_arguments(p, "write the run's files here, an existing folder (default: a new ./hil-demo-<date>-<time>)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, exit_at_once=True)
 
 
 def run(args) -> int:

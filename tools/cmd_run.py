@@ -17,7 +17,7 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable results")
     add_output_arguments(p, "write the run's files here (an existing folder): run.json, signals.csv, events.jsonl, "
                             "the CAN log and the plot")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, exit_at_once=True)
 
 
 def resolve(name: str) -> Path:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from redundant_hil.supervisor.stops import RunEnd
 
+from .compile_notice import compile_notice
 from .scenario import RunResult, Scenario, _run, build
 
 
@@ -50,7 +51,8 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: Path | str | None 
     The CAN log is the traffic seen by the supervisor (its frames Tx, the drives' Rx) on
     ``channel``, stamped on the wall clock: the run's start time plus the run time (see
     tools/canlog.py). SIGINT/SIGTERM end the run through its way out; a run ended by the system
-    or the operator prints one line."""
+    or the operator prints one line. Every compiled kernel of the run is compiled (said on
+    stderr) or loaded before its first cycle, so the progress bar starts when the run does."""
     import tempfile
 
     from redundant_hil.protocol import lockstep_bus
@@ -60,7 +62,14 @@ def run_with_logs(sc: Scenario, folder: Path | None, can_log: Path | str | None 
 
     start_epoch_s = epoch_now_s()
     scratch = tempfile.TemporaryDirectory(prefix="hil-plot-") if folder is None and plot is not None else None
-    rig, master, sv, buses = build(sc)
+    with compile_notice(prog):
+        rig, master, sv, buses = build(sc)
+        try:
+            sv.warm_up()
+        except BaseException:
+            for b in buses:
+                b.shutdown()
+            raise
     sv_bus = buses[1]
     recorder = can_file = tap = None
     try:
