@@ -586,7 +586,7 @@ def bench_realtime(quick: bool) -> dict:
 
 
 def bench_campaign(quick: bool) -> dict:
-    """Item 5: campaign throughput, 1 vs 2 workers on the same runs (tools.campaign)."""
+    """Section 5: campaign throughput, 1 vs 2 workers on the same runs (tools.campaign)."""
     from .campaign import campaign_throughput
 
     duration = 0.8 if quick else None
