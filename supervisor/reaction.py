@@ -21,9 +21,16 @@ class Reaction:
         senses, or every healthy line bidirectional (non-redundant, SAFE_STOP) -- cached now,
         so that the reaction's cycle is no longer than any other; the degraded tracking gains too."""
         self.tracker.prepare(self.config.degraded_gain_scale, self.config.non_redundant_gain_scale)
+        # The remainder's conditioning after each single failure: a constant where A is (and
+        # the first call loads its kernel now, not at the failure, where A depends on q).
+        a = self.model.structure_matrix(self.q)
+        self._remainder_conditioning = {}
         for j in range(self.k):
             healthy = np.ones(self.k, bool)
             healthy[j] = False
+            value = self.conditioning(a, healthy)
+            if not self._pose_dependent:
+                self._remainder_conditioning[j] = value
             plan = self.failure_plans.get(j)
             senses = self.sense if plan is None or plan.senses is None else plan.senses
             self.allocator.prepare(np.where(self.bidirectional, 0, senses), healthy)
@@ -44,8 +51,10 @@ class Reaction:
         self.healthy[det.line] = False
         self._applied_by_failed[det.line] = det.kind in TORQUE_REPORTED_FAULTS
         self.observer.reset()
-        remaining = int(self.healthy.sum())
-        conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)
+        remaining = int(np.count_nonzero(self.healthy))
+        conditioning = self._remainder_conditioning.get(det.line) if remaining == self.k - 1 else None
+        if conditioning is None:
+            conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)
         if remaining < self.n or conditioning < self.config.fdir.min_remainder_conditioning:
             # Too few lines, or a remainder close to rank loss: one joint direction is
             # (almost) out of reach; stop under control.

@@ -172,6 +172,7 @@ class Supervisor(LineDetection, Reaction):
         self._booted = False
         self.trajectory = config.trajectory  # re-timed (patterns.SlowedDown) by a failure plan
         self.failure_plans: dict = {}  # line -> patterns.FailurePlan, made at boot
+        self._remainder_conditioning: dict = {}  # line -> sigma ratio of the rest, made at boot (constant A)
         self._legs = getattr(model.transmission, "leg_singularity", None)
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
         self.events: list[ModeEvent] = [ModeEvent(0.0, self.mode, "start", None, None)]
