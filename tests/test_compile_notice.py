@@ -31,12 +31,16 @@ def test_a_compile_is_announced_and_a_compiled_kernel_is_not():
     assert again.getvalue() == ""
 
 
+PACKAGES = ("drive", "mechanism", "plant", "protocol", "scenarios", "supervisor", "tools")
+
+
 def test_every_kernel_module_of_the_project_belongs_to_a_group():
     # a module with compiled kernels that no group names would print its own line with
     # no "i/N" progress: each belongs to one of the groups a run goes through
     kernel_modules = []
-    for path in ROOT.rglob("*.py"):
-        if "tests" in path.parts or path.name.startswith("."):
+    # the project's packages only (not a build/ tree that `pip install .` leaves behind)
+    for path in (p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")):
+        if path.name.startswith("."):
             continue
         text = path.read_text()
         if "@njit" in text or "@compiled_lazily" in text:
