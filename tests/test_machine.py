@@ -54,9 +54,8 @@ def test_machine_file_errors_name_file_key_and_expectation(tmp_path, data, messa
 
 @pytest.fixture
 def machine_file(tmp_path):
-    # 10 ms: what a loaded 2-core host keeps in real time across three processes (the SIGINT
-    # path is the point here, not the timing)
-    text = EXAMPLE.read_text().replace("period_s = 0.002", "period_s = 0.010")
+    # 4 ms: what a 2-core host keeps in real time across three processes
+    text = EXAMPLE.read_text().replace("period_s = 0.002", "period_s = 0.004")
     path = tmp_path / "bench.toml"
     path.write_text(text)
     return path
@@ -90,11 +89,11 @@ def test_hil_supervisor_machine_holds_the_pose_until_sigint_then_stops_each_node
         sv = subprocess.Popen([sys.executable, "-m", "redundant_hil", "supervisor", "--machine", str(machine_file), *bus, "--json"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 60
-        while sum(1 for m in frames if m.arbitration_id == cia301.COB_SYNC) < 120:  # 1.2 s of holding
+        while sum(1 for m in frames if m.arbitration_id == cia301.COB_SYNC) < 300:  # 1.2 s of holding
             if sv.poll() is not None:
                 out, err = sv.communicate(timeout=5)
                 if "TPDO timing" in err or "TPDO latency" in err:
-                    # the supervisor's own timing stop: this host did not keep 10 ms in real time
+                    # the supervisor's own timing stop: this host did not keep 4 ms in real time
                     pytest.skip(f"host too loaded for real time: {err.strip().splitlines()[-1]}")
                 raise AssertionError(err)
             assert time.monotonic() < deadline
