@@ -93,3 +93,14 @@ def test_a_run_under_cprofile_leaves_through_the_interpreter_so_the_profile_is_w
     assert out.returncode in (0, 1), out.stderr
     assert json.loads(out.stdout)["scenario"] == "arm2_short"
     assert profile.stat().st_size > 0
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly():
+    # `hil scenarios | head -0`: the reader is gone before the listing; no error line, no traceback
+    proc = subprocess.Popen([sys.executable, "-m", "redundant_hil", "scenarios"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=120)
+    assert err == "", err
+    assert proc.returncode == 141

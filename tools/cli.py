@@ -66,6 +66,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader of stdout went away (`hil scenarios | head`): as a Unix tool does, stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
     except (OSError, ValueError, RecursionError, OverflowError) as exc:
         # Bad input a command did not catch itself: one line, never a traceback
         # (HIL_TRACEBACK=1 shows it, for a bug report).
