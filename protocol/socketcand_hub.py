@@ -671,6 +671,7 @@ class SocketcandHub:
             for client in self._receivers_of(channel):
                 if client.receive_from > now:
                     continue
+                lines = None  # this client's lines, when they are not the whole turn's
                 if client in senders:
                     lines = [line for s, line in frames if s is not client]
                     if not lines:
@@ -680,21 +681,17 @@ class SocketcandHub:
                     data, count = whole, len(frames)
                 queued = len(client.outbuf)
                 if self._buffered > self.max_total_bytes and queued >= BACKLOGGED:
-                    client.stats.drops += count - 1  # _stall counts one; later ones when it is back
-                    self.frames_dropped += count - 1
-                    self._stall(client, now)
+                    self._stall(client, now, count)
                     continue
                 if queued + len(data) > self.max_queue_bytes:
                     # what fits goes out, as frame by frame; the rest is dropped and it stalls
-                    lines = [line for s, line in frames if s is not client]
+                    lines = lines or [line for _, line in frames]
                     room, fit = self.max_queue_bytes - queued, 0
                     while fit < len(lines) and len(lines[fit]) <= room:
                         room -= len(lines[fit])
                         fit += 1
-                    data, count, dropped = b"".join(lines[:fit]), fit, len(lines) - fit
-                    client.stats.drops += dropped - 1  # _stall counts one; later ones when it is back
-                    self.frames_dropped += dropped - 1
-                    self._stall(client, now)
+                    data, count = b"".join(lines[:fit]), fit
+                    self._stall(client, now, len(lines) - fit)
                 if not count:
                     continue
                 client.outbuf += data
@@ -711,11 +708,12 @@ class SocketcandHub:
                     self._receivers.setdefault(c.stats.channel, []).append(c)
         return self._receivers.get(channel, ())
 
-    def _stall(self, client: _Client, now: float) -> None:
-        """``client``'s queue is full: it gets no frames until it has read some (each one it
-        misses is a drop, counted when it is back or gone)."""
-        client.stats.drops += 1
-        self.frames_dropped += 1
+    def _stall(self, client: _Client, now: float, dropped: int = 1) -> None:
+        """``client``'s queue is full: ``dropped`` frames of this turn did not fit; it gets no
+        frames until it has read some (each one it misses is a drop, counted when it is back
+        or gone)."""
+        client.stats.drops += dropped
+        self.frames_dropped += dropped
         client.stalled_since = now
         client.stalled_at = self._channel_frames.get(client.stats.channel, 0)
         client.own_since_stall = 0
