@@ -38,7 +38,7 @@ BACKLOGGED = 64 * 1024
 class HubLimits:
     max_queue_bytes: int = 1 << 20
     max_clients: int = 256
-    max_total_bytes: int = 32 << 20
+    max_total_bytes: int = 16 << 20
     max_rate: float = 20_000.0  # frames/s a client may send; 0: no limit
     stall_timeout_s: float = 10.0
     accept_backoff_s: float = 1.0

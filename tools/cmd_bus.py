@@ -42,7 +42,7 @@ def register(subparsers) -> None:
     p.add_argument("--max-clients", type=int, default=HubLimits.max_clients, metavar="N",
                    help=f"connections served at once; more are refused (default {HubLimits.max_clients})")
     p.add_argument("--max-total", type=int, default=HubLimits.max_total_bytes, metavar="BYTES",
-                   help="output queued for all clients; beyond it backlogged clients get no more frames (default 32 MiB)")
+                   help="output queued for all clients; beyond it backlogged clients get no more frames (default 16 MiB)")
     p.add_argument("--max-rate", type=float, default=HubLimits.max_rate, metavar="FRAMES_PER_S",
                    help=f"frames/s one client may send; a faster one is throttled, not dropped (default {HubLimits.max_rate:g}; 0: no limit)")
     p.add_argument("--stall-timeout", type=float, default=HubLimits.stall_timeout_s, metavar="S",
