@@ -9,6 +9,7 @@ import numpy as np
 
 from . import small_linalg
 from .fdir import LIM_FROZEN_ARMED, Detection, frozen_threshold_counts, isolate_by_column, update_line_detectors
+from .master import PROBE_INDEX
 from .modes import REDUNDANT, SAFE_STOP
 
 
@@ -25,8 +26,16 @@ class LineDetection:
     def _detect(self, fresh: np.ndarray, alive: np.ndarray, gap: bool = False) -> list[Detection]:
         cycle = self.master.cycle
         found: list[Detection] = []
-        for i in self.silence.update(alive, self.healthy):
-            found.append(Detection(i, "silent", cycle, f"no TPDO for {self.silence.cycles} SYNCs"))
+        silence = self.silence
+        unanswered = self._unanswered_probes() if silence.missing.any() else None
+        for i in silence.update(alive, self.healthy, unanswered):
+            probes = "" if unanswered is None or not unanswered[i] else \
+                f", no answer to {int(unanswered[i])} SDO probes of 0x{PROBE_INDEX:04X}"
+            found.append(Detection(i, "silent", cycle, f"no TPDO for {int(silence.missing[i])} SYNCs{probes}"))
+        if silence.missing.any():  # the lines still silent and not isolated now: probe them
+            for i in np.flatnonzero(silence.missing).tolist():
+                if self.healthy[i] and not any(d.line == i for d in found):
+                    self.master.probe(self.nodes[i])
         for i, why in list(self.device_faults.items()):
             if self.healthy[i]:
                 found.append(Detection(i, "drive_fault", cycle, why))
@@ -64,6 +73,13 @@ class LineDetection:
                     found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, the other lines "
                                                                        f"say {self.frozen_motion[i]:.0f} counts off (threshold {threshold:.0f})"))
         return found
+
+    def _unanswered_probes(self) -> np.ndarray:
+        """Per line, the liveness probes of its current silence left unanswered."""
+        out = np.zeros(self.k, int)
+        for i in np.flatnonzero(self.silence.missing).tolist():
+            out[i] = self.master.unanswered_probes(self.nodes[i], self._probe_answer_cycles)
+        return out
 
     def _stop_on_untrusted_timing(self) -> None:
         """A controlled stop, on no drive, when the TPDO timing cannot be trusted: TPDOs

@@ -75,6 +75,13 @@ class FdirConfig:
     # silent_prior_cycles, as the prior; at most silent_max_cycles.
     # At 1 % loss: 5 SYNCs instead of 3 (p^3 = 1e-6 per drive-cycle would isolate a healthy
     # drive about once in 130 runs of arm2's 2.5 s).
+    # A silent drive is also probed once per silent SYNC (an SDO upload of 0x1001,
+    # CanopenMaster.probe): a powered drive answers within probe_answer_cycles (the emulated
+    # one before its next TPDO; real time adds WaitBounds.probe_answer_s), and each probe left
+    # unanswered counts as one more lost frame, the probe's path taken to lose frames as the
+    # TPDOs do. At 1 % loss the 5 of p^5 <= 1e-9 are then 3 silent SYNCs and 2 unanswered
+    # probes: 3 SYNCs, as on a clean bus.
+    probe_answer_cycles: int = 1
     silent_false_alarm_per_cycle: float = 1e-9
     silent_prior_cycles: float = 1000.0
     silent_max_cycles: int = 8
@@ -120,7 +127,9 @@ class SilenceDetector:
     """Power loss: a drive's TPDOs missing on ``cycles`` consecutive SYNCs -- more on a bus
     that loses frames (decision rule at FdirConfig.silent_false_alarm_per_cycle): with the
     rate p of lost frames seen so far (``loss_rate``), ``cycles`` is raised to the least n
-    with p^n <= the allowed false isolations per drive-cycle."""
+    with p^n <= the allowed false isolations per drive-cycle. Each liveness probe the drive
+    left unanswered (``unanswered``) counts as one more lost frame, never below
+    ``min_cycles`` silent SYNCs."""
 
     def __init__(self, k: int, cycles: int, false_alarm_per_cycle: float = 1e-9, prior_cycles: float = 1000.0,
                  max_cycles: int = 8):
@@ -137,8 +146,9 @@ class SilenceDetector:
         """Per-frame loss rate seen (posterior mean from the clean-bus prior)."""
         return (self.lost + 1.0) / (self.drive_cycles + self.prior_cycles)
 
-    def update(self, alive: np.ndarray, healthy: np.ndarray) -> list[int]:
-        """``alive``: the lines that sent a TPDO since the last SYNC (late ones count)."""
+    def update(self, alive: np.ndarray, healthy: np.ndarray, unanswered: np.ndarray | None = None) -> list[int]:
+        """``alive``: the lines that sent a TPDO since the last SYNC (late ones count);
+        ``unanswered``: per line, the probes of its current silence that went unanswered."""
         missing_now = healthy & ~alive
         silent = np.count_nonzero(missing_now)
         back = alive & (self.missing > 0)
@@ -151,12 +161,19 @@ class SilenceDetector:
             self.missing[:] = 0
             return []
         if silent >= 2:
-            # Several drives silent on the same SYNC: a bus problem, not one actuator.
+            # Several drives silent on the same SYNC: a bus problem, not one actuator -- unless
+            # exactly one of them was silent before and some drive answered: another drive's
+            # frame lost on a SYNC a dead one stays silent (at 1 % loss, 2 % of power losses);
+            # it counts for that line only.
             self.bus_suspect_cycles += 1
-            return []
+            before = missing_now & (self.missing > 0)
+            if silent == np.count_nonzero(healthy) or np.count_nonzero(before) != 1:
+                return []
+            missing_now = before
         self.drive_cycles += np.count_nonzero(healthy)
         self.missing = np.where(missing_now, self.missing + 1, 0)
-        return [int(i) for i in np.flatnonzero(self.missing >= self.cycles)]
+        evidence = self.missing if unanswered is None else self.missing + unanswered
+        return [int(i) for i in np.flatnonzero((self.missing >= self.min_cycles) & (evidence >= self.cycles))]
 
 
 # Rows of the per-line detector state (``update_line_detectors``), one column per line.

@@ -65,6 +65,9 @@ class DriveLink:
     nmt_state: int | None = None
     emcy: list[cia301.Emcy] = field(default_factory=list)
     bad_frames: int = 0
+    life_cycle: int = -1  # cycle of the last frame other than a TPDO (SDO answer, heartbeat, EMCY)
+    probes: list[int] = field(default_factory=list)  # cycles of the liveness probes sent since its last TPDO
+    probe_answers_due: int = 0  # probes sent and not answered yet (their answers are taken quietly)
 
 
 # 0x6007 abort connection option code: what a drive does when it loses the master (heartbeat
@@ -72,6 +75,8 @@ class DriveLink:
 # then SWITCH ON DISABLED): a geared axis is braked by its own drive, not let go (2, disable
 # voltage) and not latched in FAULT (1), so the machine can be restarted without a fault reset.
 ABORT_CONNECTION_QUICK_STOP = 3
+# The object a liveness probe reads: the error register, mandatory in every CANopen device.
+PROBE_INDEX = 0x1001
 
 
 @dataclass(frozen=True)
@@ -118,6 +123,7 @@ class CanopenMaster:
         self._window_frames: dict[tuple[int, float, float], tuple] = {}  # prepare_torque_window
         self._window_pending: dict[int, tuple[int, float]] = {}
         self._window_error: Exception | None = None
+        self._probe_frames = {nid: cia301.sdo_upload_request(nid, PROBE_INDEX, 0) for nid in config.node_ids}
 
     # -- frame dispatch --------------------------------------------------------
     def _dispatch(self, msg: can.Message) -> None:
@@ -131,11 +137,14 @@ class CanopenMaster:
                 link.last_tpdo = pdo.decode_tpdo1(msg.data)
                 link.tpdo_cycle = self.cycle
                 link.tpdos_received += 1
+                if link.probes:
+                    link.probes.clear()
             except cia301.FrameError:
                 link.bad_frames += 1
             return
         nid = self._emcy_cob.get(cob)
         if nid is not None:
+            self.links[nid].life_cycle = self.cycle
             try:
                 emcy = cia301.decode_emcy(msg)
             except cia301.FrameError:
@@ -146,12 +155,19 @@ class CanopenMaster:
                 self.on_emcy(emcy, self.cycle)
             return
         nid = self._sdo_tx_cob.get(cob)
-        if nid is not None and nid in self._window_pending:
-            self._window_answer(nid, msg)
-            return
+        if nid is not None:
+            link = self.links[nid]
+            link.life_cycle = self.cycle
+            if nid in self._window_pending:
+                self._window_answer(nid, msg)
+                return
+            if link.probe_answers_due:  # a probe's answer (or abort): the drive is powered, nothing else to take
+                link.probe_answers_due -= 1
+                return
         nid = self._hb_cob.get(cob)
         if nid is not None and len(msg.data) == 1:
             link = self.links[nid]
+            link.life_cycle = self.cycle
             link.nmt_state = msg.data[0]
             link.heartbeat_time_s = self.sim_time_s
             if msg.data[0] == 0:
@@ -397,6 +413,24 @@ class CanopenMaster:
                 if self.clock() - self.last_heard_s > wait_s:
                     raise LinkLost(f"no frame from any drive for {self.clock() - self.last_heard_s:.2f} s ({what})")
                 raise BootError(what)
+
+    # -- liveness probes -------------------------------------------------------
+    def probe(self, nid: int) -> None:
+        """Ask a drive whose TPDO is missing for its error register (SDO upload of 0x1001, which
+        every CANopen device has), at most once per cycle and never across a transfer in
+        progress: any answer, heartbeat or EMCY after it shows the drive powered."""
+        link = self.links[nid]
+        if nid in self._window_pending or (link.probes and link.probes[-1] == self.cycle):
+            return
+        link.probes.append(self.cycle)
+        link.probe_answers_due += 1
+        self.send(self._probe_frames[nid])
+
+    def unanswered_probes(self, nid: int, answer_cycles: int) -> int:
+        """Probes of ``nid`` sent at least ``answer_cycles`` cycles ago with no frame of the
+        drive but TPDOs since (a powered drive answers within ``answer_cycles``)."""
+        link = self.links[nid]
+        return sum(1 for c in link.probes if c <= self.cycle - answer_cycles and link.life_cycle <= c)
 
     def enable(self, nid: int) -> None:
         """Walk the CiA 402 state machine to OPERATION ENABLED over SDO (``supervisor.boot``)."""

@@ -181,6 +181,10 @@ class Supervisor(LineDetection, Reaction):
         fd = config.fdir
         self.silence = SilenceDetector(self.k, fd.silent_cycles, fd.silent_false_alarm_per_cycle, fd.silent_prior_cycles,
                                        fd.silent_max_cycles)
+        # A powered drive answers a liveness probe within this many SYNCs (in real time, within
+        # waits.probe_answer_s on the wall clock too).
+        self._probe_answer_cycles = fd.probe_answer_cycles if not master.config.realtime else \
+            max(fd.probe_answer_cycles, math.ceil(master.config.waits.probe_answer_s / config.period_s - 1e-9))
         self.lag = TorqueLagModel(self.k, config.drive_torque_bandwidth_hz, config.period_s, fd.tpdo_age_range_syncs)
         self.timing = TpdoTiming(fd)
         self._tpdos_received = [0] * self.k  # per line, at the last cycle (or boot)

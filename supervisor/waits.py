@@ -27,3 +27,6 @@ class WaitBounds:
     # Boot: one CiA 402 state transition (also NOT READY TO SWITCH ON, a fault reset), awaited
     # while polling 0x6041; real drives take 10-100 ms per transition.
     transition_s: float = 1.0
+    # Real time: a powered drive answers a liveness probe (an SDO upload) within this long; until
+    # then an unanswered probe is no sign of a power loss (FdirConfig.probe_answer_cycles).
+    probe_answer_s: float = 0.005

@@ -12,7 +12,9 @@ import pytest
 
 from redundant_hil.tools.campaign import CampaignError, expand, run_campaign
 from redundant_hil.tools.campaign_quality import CONFUSION_PNG, QUALITY_JSON, QUALITY_MD, classify, quality_report, toml_text
-from redundant_hil.supervisor.fdir import FdirConfig
+import numpy as np
+
+from redundant_hil.supervisor.fdir import SilenceDetector
 from redundant_hil.tools.scenario import SCENARIO_DIR, parse_scenario
 
 SWEEPS = SCENARIO_DIR / "sweeps"
@@ -24,6 +26,49 @@ def _entry(kind=None, drive="m1", at_s=1.0, observable_s=1.0, detections=(), bud
     return {"run_id": f"id{kind}{drive}{at_s}{seed}{len(dets)}", "name": f"run-{kind}-{drive}-s{seed}", "params": {"seed": seed},
             "observability": {"duration_s": 2.2, "startup_s": 0.2, "faults": faults},
             "result": {"criteria": {}, "metrics": {"mechanism": "arm2", "detections": dets}}}
+
+
+def _silence_at_one_percent() -> SilenceDetector:
+    """A detector that has learnt a 1 % loss rate on three drives (it needs 5 lost frames)."""
+    det = SilenceDetector(3, 3)
+    every, healthy = np.ones(3, bool), np.ones(3, bool)
+    for c in range(6000):
+        alive = every.copy()
+        if c % 100 in (0, 33, 66):  # each drive loses 1 TPDO in 100
+            alive[(c % 100) // 33] = False
+        det.update(alive, healthy)
+    assert det.cycles == 5
+    return det
+
+
+def test_silence_needs_five_lost_frames_at_one_percent_loss_probes_included():
+    healthy, dead = np.ones(3, bool), np.array([True, False, True])
+    det = _silence_at_one_percent()
+    assert [det.update(dead, healthy) for _ in range(4)] == [[]] * 4 and det.missing[1] == 4
+    assert det.update(dead, healthy) == [1]  # 5 silent SYNCs, no probe answered or not
+    det = _silence_at_one_percent()
+    # Probes sent on each silent SYNC, answered within one: 0, 1, then 2 left unanswered.
+    found = [det.update(dead, healthy, np.array([0, n, 0])) for n in (0, 1, 2)]
+    assert found == [[], [], [1]]  # 3 silent SYNCs + 2 unanswered probes
+    det = _silence_at_one_percent()
+    assert [det.update(dead, healthy, np.array([0, 5, 0])) for _ in range(3)] == [[], [], [1]]  # never under 3 SYNCs
+    det = _silence_at_one_percent()
+    # Answered probes (a powered drive whose TPDOs are lost) add nothing.
+    assert [det.update(dead, healthy, np.zeros(3, int)) for _ in range(4)] == [[], [], [], []]
+
+
+def test_silence_of_several_drives_counts_only_for_one_silent_before():
+    healthy = np.ones(3, bool)
+    det = SilenceDetector(3, 3)
+    only_b, b_and_c, none = np.array([True, False, True]), np.array([True, False, False]), np.zeros(3, bool)
+    # b dead; c loses one TPDO on b's second silent SYNC: b's silence still counts.
+    assert det.update(only_b, healthy) == [] and det.update(b_and_c, healthy) == [] and det.update(only_b, healthy) == [1]
+    # Every drive silent (the bus), or two silent for more than one SYNC: counts for none.
+    det = SilenceDetector(3, 3)
+    assert [det.update(none, healthy) for _ in range(5)] == [[]] * 5 and not det.missing.any()
+    det = SilenceDetector(3, 3)
+    det.update(b_and_c, healthy)
+    assert [det.update(b_and_c, healthy) for _ in range(4)] == [[]] * 4
 
 
 def test_classification_of_fault_runs():
@@ -116,11 +161,8 @@ def test_small_sweeps_hold_the_rates(tmp_path):
     rows = [r for r in report["faults"] if r["mechanism"] == "arm2"]
     assert sum(r["runs"] for r in rows) == 15
     for r in rows:
-        # Power loss under 1 % TPDO loss needs 5-6 silent SYNCs, not 3 (SilenceDetector: the
-        # count holds p^n <= 1e-9 at the loss rate seen): checked apart below.
-        if r["kind"] != "power_loss":
-            assert r["within_budget"] + r["not_observable"] == r["runs"], (r, report["worst"])
+        # Seed 3 at 0.9 s: another drive loses a TPDO on a SYNC the dead one is silent (the
+        # silence still counts for it), and the 1 % loss needs 5 lost frames: 3 silent SYNCs and
+        # 2 unanswered SDO probes.
+        assert r["within_budget"] + r["not_observable"] == r["runs"], (r, report["worst"])
         assert r["early"] == r["missed"] == 0, (r, report["worst"])
-    power = [r for r in rows if r["kind"] == "power_loss"]
-    max_ms = FdirConfig().silent_max_cycles * 1.0  # arm2: 1 ms per cycle
-    assert all(r["right_class"] == r["runs"] and r["latency_max_ms"] <= max_ms for r in power), json.dumps(power)
