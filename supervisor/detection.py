@@ -27,15 +27,13 @@ class LineDetection:
         cycle = self.master.cycle
         found: list[Detection] = []
         silence = self.silence
-        unanswered = self._unanswered_probes() if silence.missing.any() else None
+        unanswered = self._unanswered_probes() if any(silence.missing) else None
         for i in silence.update(alive, self.healthy, unanswered):
-            probes = "" if unanswered is None or not unanswered[i] else \
-                f", no answer to {int(unanswered[i])} SDO probes of 0x{PROBE_INDEX:04X}"
-            found.append(Detection(i, "silent", cycle, f"no TPDO for {int(silence.missing[i])} SYNCs{probes}"))
-        if silence.missing.any():  # the lines still silent and not isolated now: probe them
-            for i in np.flatnonzero(silence.missing).tolist():
-                if self.healthy[i] and not any(d.line == i for d in found):
-                    self.master.probe(self.nodes[i])
+            probes = f", no answer to {unanswered[i]} SDO probes of 0x{PROBE_INDEX:04X}" if unanswered and unanswered[i] else ""
+            found.append(Detection(i, "silent", cycle, f"no TPDO for {silence.missing[i]} SYNCs{probes}"))
+        for i in silence.silent_lines():  # still silent and not isolated now: probe them
+            if self.healthy[i] and not any(d.line == i for d in found):
+                self.master.probe(self.nodes[i])
         for i, why in list(self.device_faults.items()):
             if self.healthy[i]:
                 found.append(Detection(i, "drive_fault", cycle, why))
@@ -74,10 +72,10 @@ class LineDetection:
                                                                        f"say {self.frozen_motion[i]:.0f} counts off (threshold {threshold:.0f})"))
         return found
 
-    def _unanswered_probes(self) -> np.ndarray:
+    def _unanswered_probes(self) -> list[int]:
         """Per line, the liveness probes of its current silence left unanswered."""
-        out = np.zeros(self.k, int)
-        for i in np.flatnonzero(self.silence.missing).tolist():
+        out = [0] * self.k
+        for i in self.silence.silent_lines():
             out[i] = self.master.unanswered_probes(self.nodes[i], self._probe_answer_cycles)
         return out
 

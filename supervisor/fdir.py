@@ -133,7 +133,9 @@ class SilenceDetector:
 
     def __init__(self, k: int, cycles: int, false_alarm_per_cycle: float = 1e-9, prior_cycles: float = 1000.0,
                  max_cycles: int = 8):
-        self.missing = np.zeros(k, int)
+        # Plain lists: k is a handful of lines, and this runs every cycle (numpy's per-call
+        # cost on arrays this small is most of the work).
+        self.missing = [0] * k  # consecutive silent SYNCs per line
         self.min_cycles = self.cycles = cycles
         self.max_cycles = max(cycles, max_cycles)
         self.log_false_alarm = math.log(false_alarm_per_cycle)
@@ -146,19 +148,28 @@ class SilenceDetector:
         """Per-frame loss rate seen (posterior mean from the clean-bus prior)."""
         return (self.lost + 1.0) / (self.drive_cycles + self.prior_cycles)
 
-    def update(self, alive: np.ndarray, healthy: np.ndarray, unanswered: np.ndarray | None = None) -> list[int]:
+    def silent_lines(self) -> list[int]:
+        """The lines silent on the last SYNC (counted)."""
+        return [i for i, m in enumerate(self.missing) if m]
+
+    def update(self, alive: np.ndarray, healthy: np.ndarray, unanswered: list[int] | None = None) -> list[int]:
         """``alive``: the lines that sent a TPDO since the last SYNC (late ones count);
         ``unanswered``: per line, the probes of its current silence that went unanswered."""
-        missing_now = healthy & ~alive
-        silent = np.count_nonzero(missing_now)
-        back = alive & (self.missing > 0)
-        if np.count_nonzero(back):  # lost frames, the drive alive: raise the count needed
-            self.lost += int(self.missing[back].sum())
+        alive_l, healthy_l, missing = alive.tolist(), healthy.tolist(), self.missing
+        n_healthy = sum(healthy_l)
+        missing_now = [h and not a for a, h in zip(alive_l, healthy_l)]
+        silent = sum(missing_now)
+        if not silent and not any(missing):  # the common cycle: every healthy drive answered, as before
+            self.drive_cycles += n_healthy
+            return []
+        back = sum(m for m, a in zip(missing, alive_l) if a)
+        if back:  # lost frames, the drive alive: raise the count needed
+            self.lost += back
             p = min(self.loss_rate(), 0.5)
             self.cycles = min(self.max_cycles, max(self.min_cycles, math.ceil(self.log_false_alarm / math.log(p) - 1e-9)))
-        if not silent:  # the common cycle: every healthy drive answered
-            self.drive_cycles += np.count_nonzero(healthy)
-            self.missing[:] = 0
+        if not silent:
+            self.drive_cycles += n_healthy
+            self.missing = [0] * len(missing)
             return []
         if silent >= 2:
             # Several drives silent on the same SYNC: a bus problem, not one actuator -- unless
@@ -166,14 +177,14 @@ class SilenceDetector:
             # frame lost on a SYNC a dead one stays silent (at 1 % loss, 2 % of power losses);
             # it counts for that line only.
             self.bus_suspect_cycles += 1
-            before = missing_now & (self.missing > 0)
-            if silent == np.count_nonzero(healthy) or np.count_nonzero(before) != 1:
+            before = [now and m > 0 for now, m in zip(missing_now, missing)]
+            if silent == n_healthy or sum(before) != 1:
                 return []
             missing_now = before
-        self.drive_cycles += np.count_nonzero(healthy)
-        self.missing = np.where(missing_now, self.missing + 1, 0)
-        evidence = self.missing if unanswered is None else self.missing + unanswered
-        return [int(i) for i in np.flatnonzero((self.missing >= self.min_cycles) & (evidence >= self.cycles))]
+        self.drive_cycles += n_healthy
+        self.missing = missing = [m + 1 if now else 0 for now, m in zip(missing_now, missing)]
+        extra = unanswered or [0] * len(missing)
+        return [i for i, (m, u) in enumerate(zip(missing, extra)) if m >= self.min_cycles and m + u >= self.cycles]
 
 
 # Rows of the per-line detector state (``update_line_detectors``), one column per line.

@@ -62,10 +62,7 @@ class Reaction:
             return
         if remaining == self.n:
             # No antagonism left: the remaining drives must push both ways.
-            for i in np.flatnonzero(self.healthy):
-                if not self.bidirectional[i]:
-                    self.bidirectional[i] = True
-                    self._send_window(int(i))
+            self._open_both_ways([i for i, h in enumerate(self.healthy.tolist()) if h])
         spare = remaining - self.n
         note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
         self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
@@ -91,12 +88,16 @@ class Reaction:
             self._send_window(i)
         self._set_mode(self.mode, plan.cause, None, plan.event)
 
-    def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
-        self.safe_stop_since = self.t_s
-        for i in range(self.k):
-            if not self.bidirectional[i] and self.healthy[i]:
+    def _open_both_ways(self, lines: list[int]) -> None:
+        """Open the torque window of each of ``lines`` both ways."""
+        for i in lines:
+            if not self.bidirectional[i]:
                 self.bidirectional[i] = True
                 self._send_window(i)
+
+    def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
+        self.safe_stop_since = self.t_s
+        self._open_both_ways([i for i, h in enumerate(self.healthy.tolist()) if h])
         if det is None:
             self._set_mode(SAFE_STOP, cause, None, detail)
         else:

@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from redundant_hil.mechanism import LinearTransmission, Mechanism, MechanismError
-from redundant_hil.protocol import cia402, units
+from redundant_hil.protocol import cia402, pdo, units
 
 from . import patterns
 from .detection import LineDetection
@@ -172,6 +172,7 @@ class Supervisor(LineDetection, Reaction):
         self._booted = False
         self.trajectory = config.trajectory  # re-timed (patterns.SlowedDown) by a failure plan
         self.failure_plans: dict = {}  # line -> patterns.FailurePlan, made at boot
+        self._both_ways_frames: list = []  # per line, the SDO frames of its window opened both ways (boot)
         self._remainder_conditioning: dict = {}  # line -> sigma ratio of the rest, made at boot (constant A)
         self._legs = getattr(model.transmission, "leg_singularity", None)
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
@@ -255,6 +256,7 @@ class Supervisor(LineDetection, Reaction):
             # Every single failure's reaction decided now, not in the cycle (patterns.failure_plans).
             self.failure_plans = patterns.failure_plans(self)
         self._prepare_reactions()
+        self._rehearse_reactions()  # before the drives are enabled: no cycle waits for it
         windows, maxima, cpr = {}, {}, {}
         for i, nid in enumerate(self.nodes):
             line = self.model.lines[i]
@@ -270,6 +272,8 @@ class Supervisor(LineDetection, Reaction):
             m = line.max_torque_nm
             for window in ((0.0, m), (m, 0.0), (m, m)):
                 self.master.prepare_torque_window(nid, *window)
+        self._both_ways_frames = [self.master.prepare_torque_window(nid, m.max_torque_nm, m.max_torque_nm)
+                                  for nid, m in zip(self.nodes, self.model.lines)]
         self._booted = True
 
     @property
@@ -286,36 +290,32 @@ class Supervisor(LineDetection, Reaction):
         compiled or loaded from its cache now, before the drives are enabled and their
         heartbeat consumers armed: loading them in the first real cycles stalls those by
         30-60 ms each (150-265 ms in all), longer than a 50 ms consumer time."""
-        import can
+        with _ScratchCopy(self) as scratch:
+            for c in (1, scratch.tracking, scratch.tracking + 1):  # start-up; tracking; the detectors once started
+                scratch.cycle(c)
 
-        from redundant_hil.protocol import pdo
-
-        cfg = self.config
-        bus = can.Bus(interface="virtual", channel=f"hil-warm-up-{id(self)}", receive_own_messages=False)
-        try:
-            master = CanopenMaster(bus, MasterConfig(node_ids=tuple(self.nodes), period_s=cfg.period_s))
-            scratch = Supervisor(master, cfg)
-            rated = [line.rated_torque_nm for line in self.model.lines]
-            for nid, r in zip(self.nodes, rated):
-                master.links[nid].rated_torque_nm = r
-            scratch._torque_quantum_nm = np.array([units.permille_to_torque_nm(1, r) for r in rated])
-            counts = np.floor(self.model.phi(scratch.q) * self.counts_per_rad).astype(int).tolist()
-            tracking = int(round(cfg.startup_s / cfg.period_s)) + 2
-            for c in (1, tracking, tracking + 1):  # start-up; tracking; the detectors once started
-                master.cycle = c
-                for nid, count in zip(self.nodes, counts):
-                    link = master.links[nid]
-                    link.last_tpdo = pdo.Tpdo1(0x1237, 0, count)
-                    link.tpdo_cycle = c
-                    link.tpdos_received += 1
-                scratch.step()
-        finally:
-            bus.shutdown()
+    def _rehearse_reactions(self) -> None:
+        """Once per line, on a scratch copy that has this boot's plans: the line falls silent,
+        is isolated and reacted to, and two cycles follow -- so that no reaction in the run is
+        the first run of its code (Python's first pass through a code path takes 3-4x as long
+        as the next one: 35-45 instead of 10-14 us for arm2's two torque windows)."""
+        for j in range(self.k):
+            with _ScratchCopy(self, booted=True) as scratch:
+                c = scratch.tracking
+                while scratch.sv.healthy[j] and c < scratch.tracking + 2 * self.silence.max_cycles:
+                    scratch.cycle(c, silent=j)
+                    c += 1
+                for c in range(c, c + 2):
+                    scratch.cycle(c, silent=j)
 
     def _send_window(self, i: int) -> None:
         """Line i's torque window (0x60E0/0x60E1) over SDO, not waited for in the cycle
         (``CanopenMaster.queue_torque_window``); before boot, boot sends them all."""
-        if self._booted:
+        if not self._booted:
+            return
+        if self.bidirectional[i] and self._both_ways_frames:  # a reaction's window: its frames made at boot
+            self.master.queue_prepared_window(self.nodes[i], self._both_ways_frames[i])
+        else:
             self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
 
     def allocation_sense(self) -> np.ndarray:
@@ -656,3 +656,50 @@ class Supervisor(LineDetection, Reaction):
             if healthy and not bidirectional and sense * x < 0.0:
                 self.wrong_sign_setpoints += 1
                 raise SetpointViolation(f"line {i + 1}: setpoint {x} N m against its preload sense {sense:+d}")
+
+
+class _ScratchCopy:
+    """A copy of a supervisor on a bus of its own (nobody listens), fed made-up TPDOs at the
+    start pose: to run its code paths once before they count (``warm_up``,
+    ``_rehearse_reactions``). ``booted``: with the original's sign pattern, failure plans and
+    drive data, its torque windows sent (to nobody) as a booted supervisor's are."""
+
+    def __init__(self, sv: Supervisor, booted: bool = False):
+        import can
+
+        cfg = sv.config
+        self.bus = can.Bus(interface="virtual", channel=f"hil-scratch-{id(self)}", receive_own_messages=False)
+        self.master = master = CanopenMaster(self.bus, MasterConfig(node_ids=tuple(sv.nodes), period_s=cfg.period_s))
+        self.sv = scratch = Supervisor(master, cfg)
+        rated = [line.rated_torque_nm for line in sv.model.lines]
+        for nid, r in zip(sv.nodes, rated):
+            master.links[nid].rated_torque_nm = r
+        scratch._torque_quantum_nm = np.array([units.permille_to_torque_nm(1, r) for r in rated])
+        self.counts = np.floor(sv.model.phi(scratch.q) * sv.counts_per_rad).astype(int).tolist()
+        self.tracking = int(round(cfg.startup_s / cfg.period_s)) + 2
+        if booted:
+            scratch.sense = sv.sense.copy()
+            scratch.failure_plans = sv.failure_plans
+            scratch._prepare_reactions()
+            scratch._both_ways_frames = [master.prepare_torque_window(nid, m.max_torque_nm, m.max_torque_nm)
+                                         for nid, m in zip(sv.nodes, sv.model.lines)]
+            scratch._booted = True
+
+    def cycle(self, c: int, silent: int | None = None) -> None:
+        """Cycle ``c`` with every drive's TPDO at the start pose (none from line ``silent``)."""
+        master = self.master
+        master.cycle = c
+        for i, (nid, count) in enumerate(zip(self.sv.nodes, self.counts)):
+            if i == silent:
+                continue
+            link = master.links[nid]
+            link.last_tpdo = pdo.Tpdo1(0x1237, 0, count)
+            link.tpdo_cycle = c
+            link.tpdos_received += 1
+        self.sv.step()
+
+    def __enter__(self) -> "_ScratchCopy":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bus.shutdown()

@@ -48,13 +48,13 @@ def test_silence_needs_five_lost_frames_at_one_percent_loss_probes_included():
     assert det.update(dead, healthy) == [1]  # 5 silent SYNCs, no probe answered or not
     det = _silence_at_one_percent()
     # Probes sent on each silent SYNC, answered within one: 0, 1, then 2 left unanswered.
-    found = [det.update(dead, healthy, np.array([0, n, 0])) for n in (0, 1, 2)]
+    found = [det.update(dead, healthy, [0, n, 0]) for n in (0, 1, 2)]
     assert found == [[], [], [1]]  # 3 silent SYNCs + 2 unanswered probes
     det = _silence_at_one_percent()
-    assert [det.update(dead, healthy, np.array([0, 5, 0])) for _ in range(3)] == [[], [], [1]]  # never under 3 SYNCs
+    assert [det.update(dead, healthy, [0, 5, 0]) for _ in range(3)] == [[], [], [1]]  # never under 3 SYNCs
     det = _silence_at_one_percent()
     # Answered probes (a powered drive whose TPDOs are lost) add nothing.
-    assert [det.update(dead, healthy, np.zeros(3, int)) for _ in range(4)] == [[], [], [], []]
+    assert [det.update(dead, healthy, [0, 0, 0]) for _ in range(4)] == [[], [], [], []]
 
 
 def test_silence_of_several_drives_counts_only_for_one_silent_before():
@@ -65,7 +65,7 @@ def test_silence_of_several_drives_counts_only_for_one_silent_before():
     assert det.update(only_b, healthy) == [] and det.update(b_and_c, healthy) == [] and det.update(only_b, healthy) == [1]
     # Every drive silent (the bus), or two silent for more than one SYNC: counts for none.
     det = SilenceDetector(3, 3)
-    assert [det.update(none, healthy) for _ in range(5)] == [[]] * 5 and not det.missing.any()
+    assert [det.update(none, healthy) for _ in range(5)] == [[]] * 5 and not any(det.missing)
     det = SilenceDetector(3, 3)
     det.update(b_and_c, healthy)
     assert [det.update(b_and_c, healthy) for _ in range(4)] == [[]] * 4
