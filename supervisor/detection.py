@@ -27,7 +27,7 @@ class LineDetection:
         cycle = self.master.cycle
         found: list[Detection] = []
         silence = self.silence
-        unanswered = self._unanswered_probes() if any(silence.missing) else None
+        unanswered = self._unanswered_probes() if any(silence.missing) or silence.held else None
         for i in silence.update(alive, self.healthy, unanswered):
             probes = f", no answer to {unanswered[i]} SDO probes of 0x{PROBE_INDEX:04X}" if unanswered and unanswered[i] else ""
             found.append(Detection(i, "silent", cycle, f"no TPDO for {silence.missing[i]} SYNCs{probes}"))

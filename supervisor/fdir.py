@@ -136,6 +136,7 @@ class SilenceDetector:
         # Plain lists: k is a handful of lines, and this runs every cycle (numpy's per-call
         # cost on arrays this small is most of the work).
         self.missing = [0] * k  # consecutive silent SYNCs per line
+        self.held: list[bool] | None = None  # the lines silent on the last SYNC, if it was held (several silent)
         self.min_cycles = self.cycles = cycles
         self.max_cycles = max(cycles, max_cycles)
         self.log_false_alarm = math.log(false_alarm_per_cycle)
@@ -149,8 +150,9 @@ class SilenceDetector:
         return (self.lost + 1.0) / (self.drive_cycles + self.prior_cycles)
 
     def silent_lines(self) -> list[int]:
-        """The lines silent on the last SYNC (counted)."""
-        return [i for i, m in enumerate(self.missing) if m]
+        """The lines silent on the last SYNC (counted, or held)."""
+        held = self.held
+        return [i for i, m in enumerate(self.missing) if m or (held is not None and held[i])]
 
     def update(self, alive: np.ndarray, healthy: np.ndarray, unanswered: list[int] | None = None) -> list[int]:
         """``alive``: the lines that sent a TPDO since the last SYNC (late ones count);
@@ -161,6 +163,7 @@ class SilenceDetector:
         silent = sum(missing_now)
         if not silent and not any(missing):  # the common cycle: every healthy drive answered, as before
             self.drive_cycles += n_healthy
+            self.held = None
             return []
         back = sum(m for m, a in zip(missing, alive_l) if a)
         if back:  # lost frames, the drive alive: raise the count needed
@@ -170,19 +173,26 @@ class SilenceDetector:
         if not silent:
             self.drive_cycles += n_healthy
             self.missing = [0] * len(missing)
+            self.held = None
             return []
+        held, self.held = self.held, None
         if silent >= 2:
-            # Several drives silent on the same SYNC: a bus problem, not one actuator -- unless
-            # exactly one of them was silent before and some drive answered: another drive's
-            # frame lost on a SYNC a dead one stays silent (at 1 % loss, 2 % of power losses);
-            # it counts for that line only.
+            # Several drives silent on the same SYNC: a bus problem, not one actuator. But a dead
+            # drive's silence and another's lost TPDO meet on one SYNC in about 2 % of power
+            # losses at 1 % loss: when some drive answered, the SYNC counts for the one line
+            # silent before it, if exactly one was; else it is held, and counts for the one line
+            # still silent, alone, on the next SYNC.
             self.bus_suspect_cycles += 1
             before = [now and m > 0 for now, m in zip(missing_now, missing)]
-            if silent == n_healthy or sum(before) != 1:
+            if silent == n_healthy:
+                return []
+            if sum(before) != 1:
+                self.held = missing_now
                 return []
             missing_now = before
         self.drive_cycles += n_healthy
-        self.missing = missing = [m + 1 if now else 0 for now, m in zip(missing_now, missing)]
+        self.missing = missing = [m + 1 + (held is not None and held[i]) if now else 0
+                                  for i, (now, m) in enumerate(zip(missing_now, missing))]
         extra = unanswered or [0] * len(missing)
         return [i for i, (m, u) in enumerate(zip(missing, extra)) if m >= self.min_cycles and m + u >= self.cycles]
 

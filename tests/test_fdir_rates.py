@@ -63,6 +63,10 @@ def test_silence_of_several_drives_counts_only_for_one_silent_before():
     only_b, b_and_c, none = np.array([True, False, True]), np.array([True, False, False]), np.zeros(3, bool)
     # b dead; c loses one TPDO on b's second silent SYNC: b's silence still counts.
     assert det.update(only_b, healthy) == [] and det.update(b_and_c, healthy) == [] and det.update(only_b, healthy) == [1]
+    # b dead and c losing one TPDO on b's first silent SYNC: held, then counted for b.
+    det = SilenceDetector(3, 3)
+    assert det.update(b_and_c, healthy) == [] and det.silent_lines() == [1, 2]
+    assert det.update(only_b, healthy) == [] and det.update(only_b, healthy) == [1]
     # Every drive silent (the bus), or two silent for more than one SYNC: counts for none.
     det = SilenceDetector(3, 3)
     assert [det.update(none, healthy) for _ in range(5)] == [[]] * 5 and not any(det.missing)

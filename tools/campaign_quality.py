@@ -18,10 +18,13 @@ detector. :func:`quality_report` then classes every run:
 Observability criteria (from the run, against the detector's own threshold at the time):
 
 * ``power_loss``, ``internal``: from the onset (the drive falls silent / reports it);
-* ``torque_stuck``: from the first cycle on which the command has been off the stuck
-  torque (what the drive reports after the onset) by more than the stuck threshold
-  (``torque_stuck_quanta`` quanta of 0x6077) for ``torque_stuck_cycles`` cycles in a row:
-  a torque stuck where the allocator keeps asking for it cannot show;
+* ``torque_stuck``: from the first cycle on which the torque a healthy drive would report
+  (the supervisor's lag model of the command, at the TPDO age taken and one SYNC either
+  side) has been off the stuck torque (what the drive reports after the onset) by more than
+  the detector's threshold (``torque_stuck_quanta`` quanta of 0x6077 plus
+  ``torque_stuck_step_fraction`` of the last command step) for ``torque_stuck_cycles``
+  cycles in a row: a torque stuck where the allocator keeps asking for it, or where a
+  healthy drive's own lag would not have left it yet, cannot show;
 * ``encoder_frozen``: from the first cycle on which the line's true motor angle has left
   the frozen reading by more than the detector's threshold
   (``Supervisor.frozen_threshold_counts``): a frozen encoder on a still line cannot show;
@@ -72,6 +75,10 @@ class ObservabilityProbe:
         self._ref: list[float | None] = [None] * len(self.faults)  # stuck torque / frozen angle (counts)
         self._quantum = [units.permille_to_torque_nm(1, line.rated_torque_nm) for line in sc.mechanism.lines]
         self._cpr = [line.encoder_counts_per_rev / (2 * math.pi) for line in sc.mechanism.lines]
+        # As the supervisor's detectors saw them in the step just made: the lines healthy and
+        # the command in effect before it (the step ends by isolating lines, commanding anew).
+        self._healthy_before = np.ones(len(names), bool)
+        self._applied_before = np.zeros(len(names))
 
     def event(self, kind: str, t_s: float, **fields) -> None:  # recorder interface
         pass
@@ -82,14 +89,21 @@ class ObservabilityProbe:
             if self.observable_s[n] is not None or t_s < f.at_s:
                 continue
             j = self.line[n]
-            if not self.sv.healthy[j]:
+            if not self._healthy_before[j]:
                 continue  # isolated (rightly or not) before it showed: nothing more to learn
             if f.kind == "torque_stuck":
                 if t_s < f.at_s + 1.5 * self.sc.period_s:
                     continue  # the first TPDO after the onset was sampled before it
                 if self._ref[n] is None:
                     self._ref[n] = float(self.sv.torque_actual[j])
-                over = abs(float(self.sv.xi_cmd[j]) - self._ref[n]) > fd.torque_stuck_quanta * self._quantum[j]
+                # As the detector compares (fdir.update_line_detectors): the torque a healthy
+                # drive would report (the lag model, at the TPDO age taken and one SYNC either
+                # side) against the stuck report, beyond quanta plus a share of the last step.
+                lag, age = self.sv.lag, self.sv.timing.age_syncs
+                expected = lag.by_age[max(age - 1, 0):age + 2, j]
+                threshold = (fd.torque_stuck_quanta * self._quantum[j]
+                             + fd.torque_stuck_step_fraction * abs(float(self._applied_before[j] - lag.by_age[1, j])))
+                over = float(np.min(np.abs(expected - self._ref[n]))) > threshold
                 need = fd.torque_stuck_cycles
             elif f.kind == "encoder_frozen":
                 angle = float(self.rig.state.phi[j]) * self._cpr[j]
@@ -105,6 +119,8 @@ class ObservabilityProbe:
             self._run[n] = self._run[n] + 1 if over else 0
             if self._run[n] >= need:
                 self.observable_s[n] = t_s - (need - 1) * self.sc.period_s
+        self._healthy_before = self.sv.healthy.copy()
+        self._applied_before = self.sv.lag.applied.copy()
 
     def summary(self) -> dict:
         return {"period_s": self.sc.period_s, "duration_s": self.sc.duration_s, "startup_s": self.sv.config.startup_s,
@@ -203,6 +219,7 @@ def quality_report(entries: list[dict]) -> dict:
 
 def _group_row(key: tuple, rows: list[dict]) -> dict:
     lat = [r["latency_from_observable_s"] for r in rows if r["outcome"] in ("right", "late")]
+    from_onset = [r["latency_s"] for r in rows if r["outcome"] in ("right", "late")]
     count = lambda *outcomes: sum(1 for r in rows if r["outcome"] in outcomes)  # noqa: E731
     return {
         "mechanism": key[0], "kind": key[1], "drive": key[2], "runs": len(rows),
@@ -212,6 +229,7 @@ def _group_row(key: tuple, rows: list[dict]) -> dict:
         "not_observable": count("not_observable"),
         "latency_p50_ms": _ms(_percentile(lat, 50)), "latency_p99_ms": _ms(_percentile(lat, 99)),
         "latency_max_ms": _ms(max(lat) if lat else None), "budget_ms": _ms(max(r["budget_s"] for r in rows)),
+        "from_onset_p50_ms": _ms(_percentile(from_onset, 50)), "from_onset_max_ms": _ms(max(from_onset) if from_onset else None),
     }  # fmt: skip
 
 
@@ -248,7 +266,8 @@ def _table(header: list[str], rows: list[list]) -> list[str]:
 
 
 FAULT_COLUMNS = ["mechanism", "kind", "drive", "runs", "detected", "right_actuator", "right_class", "within_budget", "late",
-                 "early", "missed", "not_observable", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "budget_ms"]
+                 "early", "missed", "not_observable", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "budget_ms",
+                 "from_onset_p50_ms", "from_onset_max_ms"]
 
 
 def quality_markdown(report: dict, replay_dir: str | None = None) -> str:
@@ -261,7 +280,7 @@ def quality_markdown(report: dict, replay_dir: str | None = None) -> str:
                         g["other_failures"]] for m, g in report["fault_free"].items()])
         out.append("")
     if report["faults"]:
-        out += ["Fault runs per class and actuator (latency counted from when the fault became observable):", ""]
+        out += ["Fault runs per class and actuator (latency counted from when the fault became observable; from_onset: from the injection):", ""]
         out += _table(FAULT_COLUMNS, [[row[c] for c in FAULT_COLUMNS] for row in report["faults"]])
         out += ["", "Per class:", ""]
         out += _table(FAULT_COLUMNS, [[row[c] for c in FAULT_COLUMNS] for row in report["by_class"].values()])
