@@ -365,6 +365,12 @@ class CanopenMaster:
         self._window_frames[(nid, negative_nm, positive_nm)] = frames
         return frames
 
+    def window_confirmed(self, nid: int) -> bool:
+        """Every write of the last window queued for ``nid`` answered (or none queued): the
+        drive holds that window now. Before, it holds the old one or one that accepts both
+        the old and the new setpoint sign (the opening limit goes first)."""
+        return nid not in self._window_pending and nid not in self._window_writes
+
     def torque_windows_pending(self) -> bool:
         """True while a queued torque window is not confirmed by its drive."""
         return bool(self._window_pending or self._window_writes)

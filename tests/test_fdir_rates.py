@@ -169,4 +169,4 @@ def test_small_sweeps_hold_the_rates(tmp_path):
         # silence still counts for it), and the 1 % loss needs 5 lost frames: 3 silent SYNCs and
         # 2 unanswered SDO probes.
         assert r["within_budget"] + r["not_observable"] == r["runs"], (r, report["worst"])
-        assert r["early"] == r["missed"] == 0, (r, report["worst"])
+        assert r["early"] == r["missed"] == r["then_false"] == 0, (r, report["worst"])

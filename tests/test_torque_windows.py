@@ -83,3 +83,25 @@ def test_no_answer_to_a_queued_window_is_raised_once_its_bound_has_passed():
             master.send_sync()
     finally:
         bus.shutdown()
+
+
+def test_setpoints_keep_the_sign_a_drive_accepted_until_its_new_window_is_confirmed(booted):
+    """A reaction opens the remaining lines both ways: until each drive has answered both
+    writes, the allocation keeps the sign its window accepted (a setpoint it would clamp is
+    a torque the supervisor does not know it applies: a healthy line then looks stuck)."""
+    rig, master, sv = booted
+    before = sv.allocation_sense().copy()
+    i = next(j for j, s in enumerate(before) if s != 0)
+    sv.bidirectional[i] = True
+    sv._send_window(i)
+    assert sv.allocation_sense()[i] == before[i]  # requested both ways, drive not confirmed
+    for n in range(1, 4):
+        cycle(master)
+        sv._follow_windows()
+        if master.window_confirmed(sv.nodes[i]):
+            break
+        assert sv.allocation_sense()[i] == before[i]
+    assert n == 2 and sv.allocation_sense()[i] == 0  # both writes answered: both signs allowed
+    m = sv.model.lines[i].max_torque_nm
+    full = units.torque_limit_nm_to_permille(m, master.links[sv.nodes[i]].rated_torque_nm)
+    assert window_permille(rig, i) == (full, full)

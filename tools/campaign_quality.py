@@ -12,6 +12,8 @@ detector. :func:`quality_report` then classes every run:
     the class's budget (``LATENCY_BUDGET_CYCLES`` x period, or the scenario's
     ``max_detection_latency_s``), counted from when the fault became observable;
   - ``late``, ``wrong_class``, ``wrong_actuator``;
+  - ``then_false``: right and within budget, but a healthy line isolated after it (a false
+    alarm of the degraded machine; ``within_budget`` counts it, the isolation rate does not);
   - no isolation: ``not_observable`` when the fault never became observable by the
     criterion below, else ``missed``.
 
@@ -49,7 +51,7 @@ from redundant_hil.protocol import units
 from .evaluation import ACTUATOR_FAULTS, LATENCY_BUDGET_CYCLES
 from .scenario import DETECTOR_OF
 
-OUTCOMES = ("right", "late", "wrong_class", "wrong_actuator", "early", "missed", "not_observable")
+OUTCOMES = ("right", "late", "then_false", "wrong_class", "wrong_actuator", "early", "missed", "not_observable")
 QUALITY_JSON, QUALITY_MD, CONFUSION_PNG, REPLAY_DIR = "quality.json", "quality.md", "confusion.png", "replay"
 WORST_RUNS = 20
 
@@ -168,8 +170,11 @@ def classify(entry: dict) -> dict:
         out["outcome"] = "wrong_class"
     elif out["latency_from_observable_s"] > f["budget_s"] + 1e-9:
         out["outcome"] = "late"
+    elif any(d["line"] != f["target"] for d in after[1:]):
+        out["outcome"] = "then_false"  # right, then a healthy line isolated (a false alarm of the reaction)
     else:
         out["outcome"] = "right"
+    out["isolated_after"] = [d["line"] for d in after[1:]]
     return out
 
 
@@ -223,9 +228,10 @@ def _group_row(key: tuple, rows: list[dict]) -> dict:
     count = lambda *outcomes: sum(1 for r in rows if r["outcome"] in outcomes)  # noqa: E731
     return {
         "mechanism": key[0], "kind": key[1], "drive": key[2], "runs": len(rows),
-        "detected": count("right", "late", "wrong_class", "wrong_actuator"),
-        "right_actuator": count("right", "late", "wrong_class"), "right_class": count("right", "late"),
-        "within_budget": count("right"), "late": count("late"), "early": count("early"), "missed": count("missed"),
+        "detected": count("right", "late", "then_false", "wrong_class", "wrong_actuator"),
+        "right_actuator": count("right", "late", "then_false", "wrong_class"), "right_class": count("right", "late", "then_false"),
+        "within_budget": count("right", "then_false"), "late": count("late"), "then_false": count("then_false"),
+        "early": count("early"), "missed": count("missed"),
         "not_observable": count("not_observable"),
         "latency_p50_ms": _ms(_percentile(lat, 50)), "latency_p99_ms": _ms(_percentile(lat, 99)),
         "latency_max_ms": _ms(max(lat) if lat else None), "budget_ms": _ms(max(r["budget_s"] for r in rows)),
@@ -266,7 +272,7 @@ def _table(header: list[str], rows: list[list]) -> list[str]:
 
 
 FAULT_COLUMNS = ["mechanism", "kind", "drive", "runs", "detected", "right_actuator", "right_class", "within_budget", "late",
-                 "early", "missed", "not_observable", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "budget_ms",
+                 "then_false", "early", "missed", "not_observable", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "budget_ms",
                  "from_onset_p50_ms", "from_onset_max_ms"]
 
 
