@@ -54,13 +54,14 @@ class LineDetection:
         else:
             predicted_counts = self._no_prediction
         self._detector_limits[LIM_FROZEN_ARMED] = 1.0 if self._started else 0.0
-        alarms = update_line_detectors(live, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
+        judged = live & ~self._window_hold if self._window_changing else live
+        alarms = update_line_detectors(judged, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
                                        predicted_counts, self.counts, self._line_state, self._detector_limits,
                                        self.timing.state, self.timing.score, self.timing.monitored)
         self.timing.end_cycle(gap, n_live > 0, self.t_s)
         if alarms:
             age = self.timing.age_syncs
-            for i in np.flatnonzero(live).tolist():
+            for i in np.flatnonzero(judged).tolist():
                 if self.stuck_count[i] >= fd.torque_stuck_cycles:
                     err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
                     found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m "

@@ -122,6 +122,7 @@ class CanopenMaster:
         self._window_writes: dict[int, deque] = {}
         self._window_frames: dict[tuple[int, float, float], tuple] = {}  # prepare_torque_window
         self._window_pending: dict[int, tuple[int, float]] = {}
+        self._window_permille: dict[int, dict[int, int]] = {}  # per node, each limit as last written (0x60E0, 0x60E1)
         self._window_error: Exception | None = None
         self._probe_frames = {nid: cia301.sdo_upload_request(nid, PROBE_INDEX, 0) for nid in config.node_ids}
 
@@ -334,8 +335,10 @@ class CanopenMaster:
 
     def set_torque_window(self, nid: int, negative_nm: float, positive_nm: float) -> None:
         rated = self.links[nid].rated_torque_nm
-        self.sdo_write(nid, 0x60E0, 0, "<H", units.torque_limit_nm_to_permille(positive_nm, rated))
-        self.sdo_write(nid, 0x60E1, 0, "<H", units.torque_limit_nm_to_permille(negative_nm, rated))
+        for index, value in ((0x60E0, units.torque_limit_nm_to_permille(positive_nm, rated)),
+                             (0x60E1, units.torque_limit_nm_to_permille(negative_nm, rated))):
+            self.sdo_write(nid, index, 0, "<H", value)
+            self._window_permille.setdefault(nid, {})[index] = value
 
     # -- torque windows in the cycle ---------------------------------------------
     def queue_torque_window(self, nid: int, negative_nm: float, positive_nm: float) -> None:
@@ -349,8 +352,16 @@ class CanopenMaster:
         self.queue_prepared_window(nid, frames)
 
     def queue_prepared_window(self, nid: int, frames: tuple) -> None:
-        """``queue_torque_window`` with the frames ``prepare_torque_window`` made."""
-        self._window_writes[nid] = deque(frames)
+        """``queue_torque_window`` with the frames ``prepare_torque_window`` made; a limit
+        already at its value (as last written) is not written again."""
+        held = self._window_permille.setdefault(nid, {})
+        writes = [(index, request) for index, value, request in frames if held.get(index) != value]
+        for index, value, _ in frames:
+            held[index] = value
+        if not writes:
+            self._window_writes.pop(nid, None)
+            return
+        self._window_writes[nid] = deque(writes)
         if nid not in self._window_pending:
             self._send_window_write(nid)
 
@@ -361,7 +372,7 @@ class CanopenMaster:
         rated = self.links[nid].rated_torque_nm
         writes = sorted([(0x60E0, units.torque_limit_nm_to_permille(positive_nm, rated)),
                          (0x60E1, units.torque_limit_nm_to_permille(negative_nm, rated))], key=lambda w: -w[1])
-        frames = tuple((index, cia301.sdo_download_request(nid, index, 0, struct.pack("<H", value))) for index, value in writes)
+        frames = tuple((index, value, cia301.sdo_download_request(nid, index, 0, struct.pack("<H", value))) for index, value in writes)
         self._window_frames[(nid, negative_nm, positive_nm)] = frames
         return frames
 

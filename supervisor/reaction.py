@@ -34,7 +34,6 @@ class Reaction:
             plan = self.failure_plans.get(j)
             senses = self.sense if plan is None or plan.senses is None else plan.senses
             self.allocator.prepare(np.where(self.bidirectional, 0, senses), healthy)
-            self.allocator.prepare(np.where(self.bidirectional, 0, self.sense), healthy)  # until the new windows hold
             self.allocator.prepare(np.where(healthy, 0, self.sense), healthy)  # non-redundant
             self.allocator.prepare(np.zeros(self.k, int), healthy)  # SAFE_STOP
 

@@ -168,8 +168,8 @@ class Supervisor(LineDetection, Reaction):
         self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s, config.ki_per_s3, config.period_s)
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
-        self._drive_sense = self.sense.copy()  # the setpoint sign each drive's window is known to accept (0: both)
-        self._window_changing: dict[int, int] = {}  # line -> the sign accepted before its new window, until confirmed
+        self._window_changing: dict[int, int] = {}  # line -> cycles its torque is not judged once its new window is confirmed
+        self._window_hold = np.zeros(self.k, bool)  # lines in _window_changing
         self._pattern_search_s = -math.inf  # last sign-pattern search (rate limit while saturated)
         self._booted = False
         self.trajectory = config.trajectory  # re-timed (patterns.SlowedDown) by a failure plan
@@ -276,7 +276,6 @@ class Supervisor(LineDetection, Reaction):
                 self.master.prepare_torque_window(nid, *window)
         self._both_ways_frames = [self.master.prepare_torque_window(nid, m.max_torque_nm, m.max_torque_nm)
                                   for nid, m in zip(self.nodes, self.model.lines)]
-        self._drive_sense = self.allocation_sense()  # the windows the boot wrote and read back
         self._booted = True
 
     @property
@@ -316,26 +315,29 @@ class Supervisor(LineDetection, Reaction):
         (``CanopenMaster.queue_torque_window``); before boot, boot sends them all."""
         if not self._booted:
             return
-        # Until the drive confirms the new window, setpoints keep the sign it accepted before.
-        self._window_changing.setdefault(i, int(self._drive_sense[i]))
+        # The write that opens goes first, ahead of this cycle's RPDO: the drive accepts the new
+        # sign from this cycle on. A drive slower to take an SDO than its RPDO clamps it meanwhile:
+        # its reported torque is not judged until the window is confirmed and its torque loop
+        # has followed (WINDOW_HOLD_CYCLES).
+        self._window_changing[i] = WINDOW_HOLD_CYCLES
+        self._window_hold[i] = True
         if self.bidirectional[i] and self._both_ways_frames:  # a reaction's window: its frames made at boot
             self.master.queue_prepared_window(self.nodes[i], self._both_ways_frames[i])
         else:
             self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
 
     def allocation_sense(self) -> np.ndarray:
-        """The sign each line's setpoint must keep: its preload sense, 0 where bidirectional --
-        but the sign its drive accepted before, while its new window is not confirmed."""
-        sense = np.where(self.bidirectional, 0, self.sense)
-        for i, before in self._window_changing.items():
-            sense[i] = before
-        return sense
+        """The sign each line's setpoint must keep: its preload sense, 0 where bidirectional."""
+        return np.where(self.bidirectional, 0, self.sense)
 
     def _follow_windows(self) -> None:
-        """Take the windows the drives have confirmed since the last cycle."""
-        for i in [i for i in self._window_changing if self.master.window_confirmed(self.nodes[i])]:
-            del self._window_changing[i]
-            self._drive_sense[i] = 0 if self.bidirectional[i] else self.sense[i]
+        """Count down the stuck-torque hold of lines whose new window the drive has confirmed."""
+        for i in list(self._window_changing):
+            if self.master.window_confirmed(self.nodes[i]):
+                self._window_changing[i] -= 1
+                if self._window_changing[i] <= 0:
+                    del self._window_changing[i]
+                    self._window_hold[i] = False
 
     def _window_nm(self, i: int) -> tuple[float, float]:
         """(negative limit, positive limit) magnitudes for line i's 0x60E1 / 0x60E0."""
@@ -634,7 +636,7 @@ class Supervisor(LineDetection, Reaction):
         sense = self.allocation_sense()
         res = self.allocator.solve(tau, a, healthy=self.healthy, xi_prev=None, sense=sense, preload_nm=preload_nm)
         if (res.status == STATUS_SATURATED and self.mode == DEGRADED and np.count_nonzero(self.healthy) > self.n
-                and self.t_s - self._pattern_search_s >= 0.1 and not self._window_changing):
+                and self.t_s - self._pattern_search_s >= 0.1):
             # Still redundant, but this pattern cannot produce the demand: look again at the
             # planned motion from here (kept when it is only this cycle's feedback; switched,
             # or a controlled stop, when the plan itself needs it).
@@ -657,22 +659,27 @@ class Supervisor(LineDetection, Reaction):
         self.tau = tau
         if not self.healthy.any():
             return np.zeros(self.k)
-        res = self.allocator.solve(tau, a, healthy=self.healthy, sense=self.allocation_sense())
+        res = self.allocator.solve(tau, a, healthy=self.healthy, sense=np.zeros(self.k, int))
         self.last_allocation = res
         self.bounds = res.box_nm
         return np.asarray(res.xi, float)
 
     def _verify(self, xi: np.ndarray) -> None:
         """Every setpoint inside its window and limits, and exactly zero on failed lines."""
-        lines = zip(xi.tolist(), self.healthy.tolist(), self.allocation_sense().tolist())
-        for i, (x, healthy, sense) in enumerate(lines):
+        lines = zip(xi.tolist(), self.healthy.tolist(), self.bidirectional.tolist(), self.sense.tolist())
+        for i, (x, healthy, bidirectional, sense) in enumerate(lines):
             if not abs(x) <= self._max_torque_checked[i]:  # also NaN
                 raise SetpointViolation(f"line {i + 1}: setpoint {x!r} N m outside +-{self.max_torque[i]} N m")
             if not healthy and x != 0.0:
                 raise SetpointViolation(f"line {i + 1} failed but its setpoint is {x} N m")
-            if healthy and sense * x < 0.0:
+            if healthy and not bidirectional and sense * x < 0.0:
                 self.wrong_sign_setpoints += 1
                 raise SetpointViolation(f"line {i + 1}: setpoint {x} N m against its preload sense {sense:+d}")
+
+
+# Cycles a line's reported torque is not judged after its drive confirmed a new torque window:
+# the TPDO-age window (one SYNC either side) and the stuck debounce (2 cycles).
+WINDOW_HOLD_CYCLES = 3
 
 
 class _ScratchCopy:
@@ -696,7 +703,6 @@ class _ScratchCopy:
         self.tracking = int(round(cfg.startup_s / cfg.period_s)) + 2
         if booted:
             scratch.sense = sv.sense.copy()
-            scratch._drive_sense = scratch.allocation_sense()
             scratch.failure_plans = sv.failure_plans
             scratch._prepare_reactions()
             scratch._both_ways_frames = [master.prepare_torque_window(nid, m.max_torque_nm, m.max_torque_nm)

@@ -85,23 +85,28 @@ def test_no_answer_to_a_queued_window_is_raised_once_its_bound_has_passed():
         bus.shutdown()
 
 
-def test_setpoints_keep_the_sign_a_drive_accepted_until_its_new_window_is_confirmed(booted):
-    """A reaction opens the remaining lines both ways: until each drive has answered both
-    writes, the allocation keeps the sign its window accepted (a setpoint it would clamp is
-    a torque the supervisor does not know it applies: a healthy line then looks stuck)."""
+def test_a_window_opened_both_ways_writes_only_its_closed_limit_and_holds_the_stuck_check(booted):
+    """A reaction opens a line both ways: only the limit that was closed is written (ahead of
+    the cycle's RPDO, so the drive accepts either sign from that cycle on), and the line's
+    reported torque is not judged until the drive has confirmed it and WINDOW_HOLD_CYCLES more
+    (a drive slower with the SDO than with its RPDO clamps the setpoint meanwhile)."""
+    from redundant_hil.supervisor.supervisor import WINDOW_HOLD_CYCLES
+
     rig, master, sv = booted
-    before = sv.allocation_sense().copy()
-    i = next(j for j, s in enumerate(before) if s != 0)
+    i = next(j for j, s in enumerate(sv.sense) if s > 0)  # pushes +: window (0, max)
+    nid, m = sv.nodes[i], sv.model.lines[i].max_torque_nm
+    full = units.torque_limit_nm_to_permille(m, master.links[nid].rated_torque_nm)
+    sent = []
+    send = master.send
+    master.send = lambda msg: (sent.append(msg), send(msg))[1]
     sv.bidirectional[i] = True
     sv._send_window(i)
-    assert sv.allocation_sense()[i] == before[i]  # requested both ways, drive not confirmed
-    for n in range(1, 4):
-        cycle(master)
+    assert [bytes(msg.data[1:3]) for msg in sent] == [(0x60E1).to_bytes(2, "little")]  # one write: the negative limit
+    assert sv.allocation_sense()[i] == 0 and sv._window_hold[i]
+    cycle(master)
+    assert window_permille(rig, i) == (full, full) and master.window_confirmed(nid)
+    for _ in range(WINDOW_HOLD_CYCLES - 1):
         sv._follow_windows()
-        if master.window_confirmed(sv.nodes[i]):
-            break
-        assert sv.allocation_sense()[i] == before[i]
-    assert n == 2 and sv.allocation_sense()[i] == 0  # both writes answered: both signs allowed
-    m = sv.model.lines[i].max_torque_nm
-    full = units.torque_limit_nm_to_permille(m, master.links[sv.nodes[i]].rated_torque_nm)
-    assert window_permille(rig, i) == (full, full)
+        assert sv._window_hold[i]
+    sv._follow_windows()
+    assert not sv._window_hold[i]
