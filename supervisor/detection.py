@@ -54,7 +54,10 @@ class LineDetection:
         else:
             predicted_counts = self._no_prediction
         self._detector_limits[LIM_FROZEN_ARMED] = 1.0 if self._started else 0.0
-        judged = live & ~self._window_hold if self._window_changing else live
+        judged = live
+        if self._window_changing:  # lines whose new torque window the drive may not hold yet
+            judged = live.copy()
+            judged[list(self._window_changing)] = False
         alarms = update_line_detectors(judged, self.torque_actual, expected, self.lag.applied, self._torque_quantum_nm,
                                        predicted_counts, self.counts, self._line_state, self._detector_limits,
                                        self.timing.state, self.timing.score, self.timing.monitored)

@@ -349,11 +349,7 @@ class CanopenMaster:
         new one, never neither. A newer window replaces the writes not sent yet. An abort, or
         no answer within ``waits.sdo_s``, is raised by the next ``send_sync``."""
         frames = self._window_frames.get((nid, negative_nm, positive_nm)) or self.prepare_torque_window(nid, negative_nm, positive_nm)
-        self.queue_prepared_window(nid, frames)
-
-    def queue_prepared_window(self, nid: int, frames: tuple) -> None:
-        """``queue_torque_window`` with the frames ``prepare_torque_window`` made; a limit
-        already at its value (as last written) is not written again."""
+        # A limit already at its value (as last written) is not written again.
         held = self._window_permille.setdefault(nid, {})
         writes = [(index, request) for index, value, request in frames if held.get(index) != value]
         for index, value, _ in frames:

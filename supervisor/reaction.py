@@ -62,7 +62,7 @@ class Reaction:
             return
         if remaining == self.n:
             # No antagonism left: the remaining drives must push both ways.
-            self._open_both_ways([i for i, h in enumerate(self.healthy.tolist()) if h])
+            self._open_healthy_both_ways()
         spare = remaining - self.n
         note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
         self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
@@ -88,16 +88,16 @@ class Reaction:
             self._send_window(i)
         self._set_mode(self.mode, plan.cause, None, plan.event)
 
-    def _open_both_ways(self, lines: list[int]) -> None:
-        """Open the torque window of each of ``lines`` both ways."""
-        for i in lines:
-            if not self.bidirectional[i]:
+    def _open_healthy_both_ways(self) -> None:
+        """Open the torque window of every healthy line both ways."""
+        for i, healthy in enumerate(self.healthy.tolist()):
+            if healthy and not self.bidirectional[i]:
                 self.bidirectional[i] = True
                 self._send_window(i)
 
     def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
         self.safe_stop_since = self.t_s
-        self._open_both_ways([i for i, h in enumerate(self.healthy.tolist()) if h])
+        self._open_healthy_both_ways()
         if det is None:
             self._set_mode(SAFE_STOP, cause, None, detail)
         else:

@@ -169,12 +169,10 @@ class Supervisor(LineDetection, Reaction):
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._window_changing: dict[int, int] = {}  # line -> cycles its torque is not judged once its new window is confirmed
-        self._window_hold = np.zeros(self.k, bool)  # lines in _window_changing
         self._pattern_search_s = -math.inf  # last sign-pattern search (rate limit while saturated)
         self._booted = False
         self.trajectory = config.trajectory  # re-timed (patterns.SlowedDown) by a failure plan
         self.failure_plans: dict = {}  # line -> patterns.FailurePlan, made at boot
-        self._both_ways_frames: list = []  # per line, the SDO frames of its window opened both ways (boot)
         self._remainder_conditioning: dict = {}  # line -> sigma ratio of the rest, made at boot (constant A)
         self._legs = getattr(model.transmission, "leg_singularity", None)
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
@@ -274,8 +272,6 @@ class Supervisor(LineDetection, Reaction):
             m = line.max_torque_nm
             for window in ((0.0, m), (m, 0.0), (m, m)):
                 self.master.prepare_torque_window(nid, *window)
-        self._both_ways_frames = [self.master.prepare_torque_window(nid, m.max_torque_nm, m.max_torque_nm)
-                                  for nid, m in zip(self.nodes, self.model.lines)]
         self._booted = True
 
     @property
@@ -320,11 +316,7 @@ class Supervisor(LineDetection, Reaction):
         # its reported torque is not judged until the window is confirmed and its torque loop
         # has followed (WINDOW_HOLD_CYCLES).
         self._window_changing[i] = WINDOW_HOLD_CYCLES
-        self._window_hold[i] = True
-        if self.bidirectional[i] and self._both_ways_frames:  # a reaction's window: its frames made at boot
-            self.master.queue_prepared_window(self.nodes[i], self._both_ways_frames[i])
-        else:
-            self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
+        self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
 
     def allocation_sense(self) -> np.ndarray:
         """The sign each line's setpoint must keep: its preload sense, 0 where bidirectional."""
@@ -337,7 +329,6 @@ class Supervisor(LineDetection, Reaction):
                 self._window_changing[i] -= 1
                 if self._window_changing[i] <= 0:
                     del self._window_changing[i]
-                    self._window_hold[i] = False
 
     def _window_nm(self, i: int) -> tuple[float, float]:
         """(negative limit, positive limit) magnitudes for line i's 0x60E1 / 0x60E0."""
@@ -705,8 +696,6 @@ class _ScratchCopy:
             scratch.sense = sv.sense.copy()
             scratch.failure_plans = sv.failure_plans
             scratch._prepare_reactions()
-            scratch._both_ways_frames = [master.prepare_torque_window(nid, m.max_torque_nm, m.max_torque_nm)
-                                         for nid, m in zip(sv.nodes, sv.model.lines)]
             scratch._booted = True
 
     def cycle(self, c: int, silent: int | None = None) -> None:

@@ -102,11 +102,11 @@ def test_a_window_opened_both_ways_writes_only_its_closed_limit_and_holds_the_st
     sv.bidirectional[i] = True
     sv._send_window(i)
     assert [bytes(msg.data[1:3]) for msg in sent] == [(0x60E1).to_bytes(2, "little")]  # one write: the negative limit
-    assert sv.allocation_sense()[i] == 0 and sv._window_hold[i]
+    assert sv.allocation_sense()[i] == 0 and i in sv._window_changing
     cycle(master)
     assert window_permille(rig, i) == (full, full) and master.window_confirmed(nid)
     for _ in range(WINDOW_HOLD_CYCLES - 1):
         sv._follow_windows()
-        assert sv._window_hold[i]
+        assert i in sv._window_changing
     sv._follow_windows()
-    assert not sv._window_hold[i]
+    assert i not in sv._window_changing
