@@ -27,7 +27,7 @@ class LineDetection:
         cycle = self.master.cycle
         found: list[Detection] = []
         silence = self.silence
-        unanswered = self._unanswered_probes() if any(silence.missing) or silence.held else None
+        unanswered = self._unanswered_probes() if any(silence.missing) else None
         for i in silence.update(alive, self.healthy, unanswered):
             probes = f", no answer to {unanswered[i]} SDO probes of 0x{PROBE_INDEX:04X}" if unanswered and unanswered[i] else ""
             found.append(Detection(i, "silent", cycle, f"no TPDO for {silence.missing[i]} SYNCs{probes}"))
@@ -39,7 +39,7 @@ class LineDetection:
                 found.append(Detection(i, "drive_fault", cycle, why))
         fd = self.config.fdir
         expected = self.lag.sync()
-        # In a measurement gap (several drives silent, or late frames caught up) the
+        # In a measurement gap (every drive silent, or late frames caught up) the
         # samples' timing is unknown: the comparison detectors hold their counts.
         live = self.healthy & fresh & (not gap)
         if gap:
@@ -107,11 +107,15 @@ class LineDetection:
         """The joint residual |r| a torque loss must exceed now (FdirConfig, torque loss):
         the floor (joint torque per unit drive torque x drive size), the share of the
         commanded wrench, and what a model error of ``model_error_bound`` can leave."""
+        return max(self._torque_loss_floor_nm(a), self.loss_bounds.model_error_nm)
+
+    def _torque_loss_floor_nm(self, a: np.ndarray) -> float:
+        """The floor and the commanded share of ``torque_loss_threshold_nm`` (no model error)."""
         fd = self.config.fdir
         a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
-        floor = fd.torque_residual_floor * a_norm * self._mean_max_torque_nm
         commanded = a @ self.xi_cmd
-        return max(floor, fd.torque_residual_threshold * math.sqrt(commanded @ commanded), self.loss_bounds.model_error_nm)
+        return max(fd.torque_residual_floor * a_norm * self._mean_max_torque_nm,
+                   fd.torque_residual_threshold * math.sqrt(commanded @ commanded))
 
     def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
         fd = self.config.fdir
@@ -124,8 +128,12 @@ class LineDetection:
             self.residual_count = 0
             return []
         a = self._a
-        scale = self.torque_loss_threshold_nm(a)
-        if math.sqrt(r @ r) < scale:
+        # The debounce counts the cycles r has fitted one line's loss since it cleared the
+        # floor; the model-error bound must be cleared when it ends. A loss builds r along
+        # its column through the observer's 10 ms filter, and where the bound is high (the
+        # 3-RRR's fast poses) waiting out the debounce above it overran the budget.
+        r_norm = math.sqrt(r @ r)
+        if r_norm < self._torque_loss_floor_nm(a):
             self.residual_count = 0
             return []
         live = np.flatnonzero(self.healthy).tolist()
@@ -145,7 +153,7 @@ class LineDetection:
             return []
         self.residual_count = self.residual_count + 1 if j == self.residual_line else 1
         self.residual_line = j
-        if self.residual_count >= fd.torque_cycles:
+        if self.residual_count >= fd.torque_cycles and r_norm >= self.loss_bounds.model_error_nm:
             unloaded = self._mesh_unloaded(j)
             if unloaded is False:
                 # The residual looks like line j's torque, but its mesh is still loaded as

@@ -4,8 +4,8 @@ Detectors (each debounced, each names the actuator it isolates):
 
 * ``silent``        TPDO missing on ``silent_cycles`` consecutive SYNCs (power loss), more
                     on a bus seen to lose frames (see ``SilenceDetector``).
-                    If two or more drives miss the same SYNC the bus is suspected,
-                    not a drive: no isolation (a single-failure assumption), counted.
+                    If every drive misses the same SYNC the bus is suspected, not a
+                    drive: it counts for none; each silent drive is probed (SDO 0x1001).
 * ``drive_fault``   EMCY with a device error code (classes 0x2..0x7), or the
                     statusword fault bit, or a heartbeat/NMT state that is not
                     operational.
@@ -136,7 +136,6 @@ class SilenceDetector:
         # Plain lists: k is a handful of lines, and this runs every cycle (numpy's per-call
         # cost on arrays this small is most of the work).
         self.missing = [0] * k  # consecutive silent SYNCs per line
-        self.held: list[bool] | None = None  # the lines silent on the last SYNC, if it was held (several silent)
         self.min_cycles = self.cycles = cycles
         self.max_cycles = max(cycles, max_cycles)
         self.log_false_alarm = math.log(false_alarm_per_cycle)
@@ -150,9 +149,8 @@ class SilenceDetector:
         return (self.lost + 1.0) / (self.drive_cycles + self.prior_cycles)
 
     def silent_lines(self) -> list[int]:
-        """The lines silent on the last SYNC (counted, or held)."""
-        held = self.held
-        return [i for i, m in enumerate(self.missing) if m or (held is not None and held[i])]
+        """The lines silent on the last SYNC counted."""
+        return [i for i, m in enumerate(self.missing) if m]
 
     def update(self, alive: np.ndarray, healthy: np.ndarray, unanswered: list[int] | None = None) -> list[int]:
         """``alive``: the lines that sent a TPDO since the last SYNC (late ones count);
@@ -163,7 +161,6 @@ class SilenceDetector:
         silent = sum(missing_now)
         if not silent and not any(missing):  # the common cycle: every healthy drive answered, as before
             self.drive_cycles += n_healthy
-            self.held = None
             return []
         back = sum(m for m, a in zip(missing, alive_l) if a)
         if back:  # lost frames, the drive alive: raise the count needed
@@ -173,26 +170,18 @@ class SilenceDetector:
         if not silent:
             self.drive_cycles += n_healthy
             self.missing = [0] * len(missing)
-            self.held = None
             return []
-        held, self.held = self.held, None
         if silent >= 2:
-            # Several drives silent on the same SYNC: a bus problem, not one actuator. But a dead
-            # drive's silence and another's lost TPDO meet on one SYNC in about 2 % of power
-            # losses at 1 % loss: when some drive answered, the SYNC counts for the one line
-            # silent before it, if exactly one was; else it is held, and counts for the one line
-            # still silent, alone, on the next SYNC.
+            # Several drives silent on the same SYNC. Every drive silent: the bus, not an
+            # actuator -- it counts for none. Some drive answered: it counts for each silent
+            # line (a dead drive's silence and another's lost TPDO meet on one SYNC in about
+            # 2 % of power losses at 1 % loss); a powered drive among them answers its probe,
+            # so its count stays below ``cycles`` on a lossy bus.
             self.bus_suspect_cycles += 1
-            before = [now and m > 0 for now, m in zip(missing_now, missing)]
             if silent == n_healthy:
                 return []
-            if sum(before) != 1:
-                self.held = missing_now
-                return []
-            missing_now = before
         self.drive_cycles += n_healthy
-        self.missing = missing = [m + 1 + (held is not None and held[i]) if now else 0
-                                  for i, (now, m) in enumerate(zip(missing_now, missing))]
+        self.missing = missing = [m + 1 if now else 0 for now, m in zip(missing_now, missing)]
         extra = unanswered or [0] * len(missing)
         return [i for i, (m, u) in enumerate(zip(missing, extra)) if m >= self.min_cycles and m + u >= self.cycles]
 
@@ -222,7 +211,7 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
     TPDO age: a TPDO is taken for the SYNC in whose window it arrived, but a latency that
     all drives share (a USB adapter, a loaded host, a rig that runs behind) makes each one
     some SYNCs older than that, with no other sign on the bus. That age only changes
-    across a measurement gap (TPDOs missing from several drives while it grows, bunched
+    across a measurement gap (a SYNC with no TPDO from any drive while it grows, bunched
     while it shrinks); the caller then sets ``age`` to acquiring (``AGE_TAKEN`` = -1, the
     rest and ``age_score`` 0). While acquiring, each age d adds the lines' squared misfit
     |torque - expected_by_age_nm[d]| / threshold (capped at ``MISFIT_CAP``) to
@@ -239,7 +228,8 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
     Encoder frozen: e = ``predicted_counts`` - counts is the other lines' prediction error
     (NaN: no prediction); its bias b and variance s^2 are learnt per line over an
     exponential window of ``limits[9]`` cycles once armed (from s = ``limits[4]``; each
-    sample clipped to the threshold, none taken while the line is over it); before, while
+    sample clipped to the threshold, none taken while the line is over it or its counts
+    have stood still for ``limits[3]`` cycles); before, while
     the start-up closes the gaps and ramps the preload, b follows e over ~20 cycles. The threshold is
     T = max(``limits[4]``, ``limits[7]`` s). A frozen encoder holds its counts while the
     prediction moves with the shaft, so |e - b| grows with the motion since it froze:
@@ -324,7 +314,9 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
                 # Start-up: the gaps close and the preload ramps, the bias moves by hundreds of
                 # counts; it is followed closely and the deviation stays at its prior.
                 state[PREDICTION_BIAS, i] += 0.05 * dev
-            elif not over:
+            elif not over and state[FROZEN_CYCLES, i] < limits[LIM_FROZEN_CYCLES]:
+                # Not from a run of still counts as long as the test's: a frozen encoder's
+                # deviation ramps up slowly, and learnt it would lift the threshold with it.
                 d = min(max(dev, -threshold), threshold)
                 beta = 1.0 / limits[LIM_FROZEN_NOISE_CYCLES]
                 state[PREDICTION_BIAS, i] += beta * d

@@ -465,9 +465,11 @@ class Supervisor(LineDetection, Reaction):
             self._follow_windows()
         self._check_link(alive)
         self._delta = self._deflection_estimate()  # once per cycle, from this cycle's torques
-        # A measurement gap: several drives silent at once, or frames that arrive late in a
-        # bunch (bus delay) -- the timing of these samples cannot be trusted.
-        gap = late or np.count_nonzero(self.healthy & ~fresh) >= 2
+        # A measurement gap: every drive silent at once, or frames that arrive late in a bunch
+        # -- the TPDOs' age may have changed (it grows across a SYNC with none, shrinks across
+        # bunched ones). Frames lost at random leave the others' age as it was.
+        silent = np.count_nonzero(self.healthy & ~fresh)
+        gap = late or (silent >= 2 and silent == np.count_nonzero(self.healthy))
         age_before = self.timing.age_syncs
         found = self._detect(fresh, alive, gap)  # a gap restarts the TPDO-age acquisition
         self._stop_on_untrusted_timing()

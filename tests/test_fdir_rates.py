@@ -57,22 +57,23 @@ def test_silence_needs_five_lost_frames_at_one_percent_loss_probes_included():
     assert [det.update(dead, healthy, [0, 0, 0]) for _ in range(4)] == [[], [], [], []]
 
 
-def test_silence_of_several_drives_counts_only_for_one_silent_before():
+def test_silence_of_several_drives_counts_for_each_unless_every_drive_is_silent():
     healthy = np.ones(3, bool)
-    det = SilenceDetector(3, 3)
     only_b, b_and_c, none = np.array([True, False, True]), np.array([True, False, False]), np.zeros(3, bool)
-    # b dead; c loses one TPDO on b's second silent SYNC: b's silence still counts.
-    assert det.update(only_b, healthy) == [] and det.update(b_and_c, healthy) == [] and det.update(only_b, healthy) == [1]
-    # b dead and c losing one TPDO on b's first silent SYNC: held, then counted for b.
+    # b dead; c loses TPDOs on b's first two silent SYNCs: b's silence still counts each time.
     det = SilenceDetector(3, 3)
-    assert det.update(b_and_c, healthy) == [] and det.silent_lines() == [1, 2]
-    assert det.update(only_b, healthy) == [] and det.update(only_b, healthy) == [1]
-    # Every drive silent (the bus), or two silent for more than one SYNC: counts for none.
+    assert det.update(b_and_c, healthy) == [] and det.update(b_and_c, healthy) == [] and det.silent_lines() == [1, 2]
+    assert det.update(only_b, healthy, [0, 2, 0]) == [1] and det.lost == 2  # c's two lost frames are learnt
+    # Every drive silent (the bus): counts for none, and a count already running holds.
     det = SilenceDetector(3, 3)
-    assert [det.update(none, healthy) for _ in range(5)] == [[]] * 5 and not any(det.missing)
-    det = SilenceDetector(3, 3)
-    det.update(b_and_c, healthy)
-    assert [det.update(b_and_c, healthy) for _ in range(4)] == [[]] * 4
+    assert det.update(only_b, healthy) == [] and [det.update(none, healthy) for _ in range(5)] == [[]] * 5
+    assert det.missing == [0, 1, 0]
+    # On a bus seen to lose 1 %, two silent drives that answer their probes are never isolated.
+    det = _silence_at_one_percent()
+    assert [det.update(b_and_c, healthy, [0, 0, 0]) for _ in range(4)] == [[]] * 4
+    det = _silence_at_one_percent()
+    found = [det.update(b_and_c, healthy, [0, n, 0]) for n in (0, 1, 2)]
+    assert found == [[], [], [1]]  # b's probes unanswered, c's answered
 
 
 def test_classification_of_fault_runs():
