@@ -26,6 +26,7 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -115,8 +116,9 @@ class FdirConfig:
     min_remainder_conditioning: float = 0.02
 
 
-@dataclass(frozen=True)
-class Detection:
+class Detection(NamedTuple):
+    """One isolation: the line, the detector (kind), the master cycle, why (for the operator).
+    A named tuple: made in the isolation cycle, where a frozen dataclass costs several us."""
     line: int
     kind: str
     cycle: int

@@ -3,6 +3,8 @@ isolated, the plan made at boot applied (senses, torque windows, re-timing) or a
 chosen, the mode events, the controlled stop."""
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from . import patterns
@@ -24,6 +26,12 @@ class Reaction:
         # The remainder's conditioning after each single failure: a constant where A is (and
         # the first call loads its kernel now, not at the failure, where A depends on q).
         a = self.model.structure_matrix(self.q)
+        if not self._pose_dependent:
+            # The joint estimate's pseudo-inverse for every set of lines that spans the joints
+            # (lines silent or isolated), so the first cycle without one does not make it.
+            for bits in itertools.product((False, True), repeat=self.k):
+                if sum(bits) >= self.n:
+                    self._estimate_q(np.array(bits))
         self._remainder_conditioning = {}
         for j in range(self.k):
             healthy = np.ones(self.k, bool)

@@ -24,7 +24,7 @@ import numpy as np
 from redundant_hil.mechanism import LinearTransmission, Mechanism, MechanismError
 from redundant_hil.protocol import cia402, pdo, units
 
-from . import patterns
+from . import line_kernels, patterns
 from .detection import LineDetection
 from .modes import DEGRADED, REDUNDANT, SAFE_STOP, ModeEvent  # noqa: F401 (named here for the package's users)
 from .reaction import Reaction
@@ -395,8 +395,7 @@ class Supervisor(LineDetection, Reaction):
             return self.sense * (self.half_gap + np.abs(xi) / self.stiffness)
         # A bidirectional line crosses its gap when its torque reverses; blend the flank
         # smoothly (over +-10 mN m) so the joint estimate does not jump by b / ratio.
-        push = np.where(self.bidirectional, np.tanh(xi / 0.01), self.sense)
-        return push * self.half_gap + np.where(self.bidirectional, xi, np.abs(xi) * self.sense) / self.stiffness
+        return line_kernels.blended_deflection(xi, self.sense, self.bidirectional, self.half_gap, self.stiffness, 0.01)
 
     def _estimate_q(self, use: np.ndarray, q_guess: np.ndarray | None = None, steps: int | None = None) -> np.ndarray | None:
         """Joint estimate from the motor encoders of the lines in ``use``: least squares
@@ -504,10 +503,13 @@ class Supervisor(LineDetection, Reaction):
         require_finite("model (A, M, bias) at the estimate", (a.sum(), m.sum(), bias.sum()))
         self._a, self._m, self._bias = a, m, bias
         planned = self._no_load if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
-        r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, bias)
-        for det in self._detect_torque_loss(r):
-            if self.mode != SAFE_STOP:
-                self._fail(det)
+        if self.mode == REDUNDANT:
+            r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, bias)
+            for det in self._detect_torque_loss(r):
+                if self.mode != SAFE_STOP:
+                    self._fail(det)
+        else:  # the residual serves the torque-loss detector alone, which needs redundancy
+            self.loss_bounds.update(m, self.tracker.accel, bias, self.xi_cmd)
 
         controlwords = [CW_ENABLE if h else CW_QUICK_STOP for h in self.healthy.tolist()]
         if self.mode == SAFE_STOP:
@@ -598,7 +600,7 @@ class Supervisor(LineDetection, Reaction):
         every rotor, failed ones too (a stopped drive's rotor is dragged along by its
         flank): at small demanded torques it is the main disturbance left (m3's Coulomb
         friction through 24 is 0.024 N m at the elbow)."""
-        return a @ self._motor_friction_nm(a.T @ qd_ref)
+        return line_kernels.friction_feedforward(a, qd_ref, self.viscous, self.coulomb, FRICTION_SMOOTHING_RAD_S)
 
     def _non_redundant(self) -> bool:
         return self.mode == DEGRADED and np.count_nonzero(self.healthy) == self.n

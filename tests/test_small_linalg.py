@@ -142,3 +142,23 @@ def test_small_dense_loops_agree_with_lapack(n):
     # repeated eigenvalues (the rotors' J^-1 block of the plant's mode matrix): still exact
     lo, hi = eig_range(np.diag(np.full(n, 2.5)) + 0.0)
     assert lo == hi == 2.5
+
+
+def test_degraded_line_kernels_match_their_numpy_formulas():
+    from redundant_hil.supervisor import line_kernels
+    rng = np.random.default_rng(7)
+    for k, n in ((3, 2), (4, 3), (6, 3)):
+        xi = rng.normal(0, 0.05, k)
+        sense = rng.choice([-1, 1], k)
+        both = rng.random(k) < 0.5
+        half_gap, stiffness = rng.uniform(1e-4, 1e-2, k), rng.uniform(50, 500, k)
+        push = np.where(both, np.tanh(xi / 0.01), sense)
+        expected = push * half_gap + np.where(both, xi, np.abs(xi) * sense) / stiffness
+        a, qd = rng.normal(0, 5, (n, k)), rng.normal(0, 1, n)
+        viscous, coulomb = rng.uniform(0, 1e-3, k), rng.uniform(0, 1e-2, k)
+        phid = a.T @ qd
+        friction = a @ (viscous * phid + coulomb * np.tanh(phid / 0.05))
+        for f, g in ((line_kernels.blended_deflection, line_kernels.friction_feedforward),
+                     (line_kernels.blended_deflection.py_func, line_kernels.friction_feedforward.py_func)):
+            np.testing.assert_allclose(f(xi, sense, both, half_gap, stiffness, 0.01), expected, rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(g(a, qd, viscous, coulomb, 0.05), friction, rtol=1e-12, atol=1e-15)
