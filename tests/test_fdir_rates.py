@@ -155,6 +155,18 @@ def test_small_sweeps_hold_the_rates(tmp_path):
         _sweep(tmp_path, "arm2_faults", "../arm2_noise_model_error.toml",
                'fault_time_s = [0.9]\ndrive = ["m1", "m2", "m3"]\n'
                'fault_kind = ["power_loss", "internal", "torque_loss", "torque_stuck", "encoder_frozen"]\nseed = [3]', 1.2),
+        # Cases the rules were changed for (docs/fdir_rates.md): b1's loss where the model-error
+        # bound is high; m1 frozen while its shaft creeps off the reading; a power loss with
+        # another drive's TPDOs lost on the SYNCs after it; a loss right after two TPDOs lost
+        # on one SYNC (a measurement gap before).
+        _sweep(tmp_path, "rrr3_b1_loss", "rrr3_circle_disturbed.toml",
+               'fault_time_s = [1.2]\ndrive = ["b1"]\nfault_kind = ["torque_loss"]\nseed = [1]', 1.3),
+        _sweep(tmp_path, "wrist3_m1_frozen", "wrist3_disturbed.toml",
+               'fault_time_s = [0.7]\ndrive = ["m1"]\nfault_kind = ["encoder_frozen"]\nseed = [3]', 1.0),
+        _sweep(tmp_path, "wrist3_at_1s1", "wrist3_disturbed.toml",
+               'fault_time_s = [1.1]\ndrive = ["m1"]\nfault_kind = ["power_loss"]\nseed = [6]', 1.2),
+        _sweep(tmp_path, "wrist3_m2_loss", "wrist3_disturbed.toml",
+               'fault_time_s = [1.1]\ndrive = ["m2"]\nfault_kind = ["torque_loss"]\nseed = [9]', 1.2),
     ]
     variants = [v for s in sweeps for v in expand(s)]
     result = run_campaign(variants, tmp_path / "out", workers=2, progress=False)
@@ -163,6 +175,9 @@ def test_small_sweeps_hold_the_rates(tmp_path):
     assert (tmp_path / "out" / QUALITY_MD).exists() and (tmp_path / "out" / CONFUSION_PNG).stat().st_size > 0
     for mech in ("arm2", "rrr3", "wrist3"):
         assert report["fault_free"][mech]["false_isolations"] == 0, report["worst"]
+    for r in report["faults"]:
+        if r["mechanism"] != "arm2":
+            assert r["within_budget"] == r["runs"] == 1, (r, report["worst"])
     rows = [r for r in report["faults"] if r["mechanism"] == "arm2"]
     assert sum(r["runs"] for r in rows) == 15
     for r in rows:

@@ -137,3 +137,35 @@ def test_a_bus_that_keeps_dropping_frames_stops_the_machine_on_no_drive(tmp_path
     stop = result.events[-1]
     assert stop["mode"] == "SAFE_STOP" and stop["cause"] == "TPDO timing" and stop["actuator"] is None
     assert 1.25 <= stop["t_s"] <= 1.3  # 0.25 s after the first burst
+
+
+def test_a_frozen_encoder_whose_shaft_creeps_away_is_found_the_threshold_does_not_follow():
+    """Line 0's counts freeze while the other lines' prediction of it creeps off by 3 counts
+    a cycle: each sample is under the threshold, and learnt they would lift it with the
+    ramp. The noise is not learnt from a still run as long as the test's: the alarm comes
+    once the creep passes max(30, 8 s) -- s as learnt before the freeze."""
+    k = 3
+    rng = np.random.default_rng(3)
+    limits = np.array([3.0, 0.05, 2.0, 6.0, 30.0, 4.0, 50.0, 8.0, 3.0, 500.0, 1.0])
+    state = np.zeros((fdir.LINE_STATE_ROWS, k))
+    age = np.zeros(3, np.int64)
+    counts = np.zeros(k)
+    expected = np.zeros((6, k))
+
+    def cycle(c, frozen):
+        if not frozen:
+            counts[0] = c
+        counts[1:] = c
+        predicted = counts + rng.normal(0.0, 5.0, k)
+        if frozen:
+            predicted[0] = counts[0] + 3.0 * (c - frozen) + rng.normal(0.0, 5.0)
+        return fdir.update_line_detectors(np.ones(k, bool), np.zeros(k), expected, np.zeros(k), np.full(k, 0.001),
+                                          predicted, counts.astype(float), state, limits, age, np.zeros(5), True)
+
+    for c in range(600):  # moving, the noise (s ~ 5 counts) learnt
+        assert cycle(c, 0) == 0
+    threshold = fdir.frozen_threshold_counts(state, limits)[0]
+    assert 30.0 < threshold < 240.0  # learning down from the 30-count prior
+    alarm = next(c for c in range(600, 1200) if cycle(c, 600) and state[fdir.FROZEN_OVER_CYCLES, 0] >= 3)
+    assert alarm - 600 <= threshold / 3.0 + 8  # once the creep passes it, and 3 cycles over
+    assert fdir.frozen_threshold_counts(state, limits)[0] == pytest.approx(threshold, rel=0.05)
