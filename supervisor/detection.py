@@ -107,10 +107,11 @@ class LineDetection:
         """The joint residual |r| a torque loss must exceed now (FdirConfig, torque loss):
         the floor (joint torque per unit drive torque x drive size), the share of the
         commanded wrench, and what a model error of ``model_error_bound`` can leave."""
-        return max(self._torque_loss_floor_nm(a), self.loss_bounds.model_error_nm)
+        return max(self.torque_loss_floor_nm(a), self.loss_bounds.model_error_nm)
 
-    def _torque_loss_floor_nm(self, a: np.ndarray) -> float:
-        """The floor and the commanded share of ``torque_loss_threshold_nm`` (no model error)."""
+    def torque_loss_floor_nm(self, a: np.ndarray) -> float:
+        """The floor and the commanded share of ``torque_loss_threshold_nm`` (no model error):
+        what the residual must exceed on each cycle the debounce counts."""
         fd = self.config.fdir
         a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
         commanded = a @ self.xi_cmd
@@ -133,7 +134,7 @@ class LineDetection:
         # its column through the observer's 10 ms filter, and where the bound is high (the
         # 3-RRR's fast poses) waiting out the debounce above it overran the budget.
         r_norm = math.sqrt(r @ r)
-        if r_norm < self._torque_loss_floor_nm(a):
+        if r_norm < self.torque_loss_floor_nm(a):
             self.residual_count = 0
             return []
         live = np.flatnonzero(self.healthy).tolist()

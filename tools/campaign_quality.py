@@ -30,9 +30,12 @@ Observability criteria (from the run, against the detector's own threshold at th
 * ``encoder_frozen``: from the first cycle on which the line's true motor angle has left
   the frozen reading by more than the detector's threshold
   (``Supervisor.frozen_threshold_counts``): a frozen encoder on a still line cannot show;
-* ``torque_loss``: from the first cycle on which the lost torque seen at the joints,
-  |xi_j| |A_j|, has exceeded the torque-loss threshold
-  (``Supervisor.torque_loss_threshold_nm``) for ``torque_cycles`` cycles in a row.
+* ``torque_loss``: as the detector counts, from the first cycle on which the lost torque
+  seen at the joints, |xi_j| |A_j|, has exceeded the floor and the commanded share
+  (``Supervisor.torque_loss_floor_nm``) for ``torque_cycles`` cycles in a row, the last of
+  them over the whole threshold, the model-error bound included
+  (``Supervisor.torque_loss_threshold_nm``); dated from the first of those last
+  ``torque_cycles``.
 
 Outputs (:func:`write_quality`): ``quality.json``, ``quality.md`` (tables), ``confusion.png``
 (injected class x detected class) and, for the worst runs, ``replay/NAME.toml`` to run
@@ -113,13 +116,13 @@ class ObservabilityProbe:
                     self._ref[n] = angle
                 over = abs(angle - self._ref[n]) > float(self.sv.frozen_threshold_counts()[j])
                 need = 1
-            else:  # torque_loss
+            else:  # torque_loss, as the detector counts: over the floor, the last over the bound
                 a = self.sv._a
                 lost = abs(float(self.sv.xi_cmd[j])) * float(np.linalg.norm(a[:, j]))
-                over = lost > self.sv.torque_loss_threshold_nm(a)
+                over = lost > self.sv.torque_loss_floor_nm(a)
                 need = fd.torque_cycles
             self._run[n] = self._run[n] + 1 if over else 0
-            if self._run[n] >= need:
+            if self._run[n] >= need and (f.kind != "torque_loss" or lost > self.sv.torque_loss_threshold_nm(a)):
                 self.observable_s[n] = t_s - (need - 1) * self.sc.period_s
         self._healthy_before = self.sv.healthy.copy()
         self._applied_before = self.sv.lag.applied.copy()
