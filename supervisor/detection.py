@@ -125,45 +125,55 @@ class LineDetection:
         # gap, during which the mesh carries nothing -- indistinguishable from a loss.
         if not self._started or self.mode != REDUNDANT:
             return []
-        if not self.timing.monitored:  # a stall's transient is not a loss
-            self.residual_count = 0
+        found = self._torque_loss_candidate(r) if self.timing.monitored else None  # a stall's transient is not a loss
+        if found is None:
+            self.residual_count = self.residual_over_bound = 0
             return []
-        a = self._a
+        j, alpha, misfit, r_norm = found
+        bound = self.loss_bounds.model_error_nm
+        same = j == self.residual_line
+        self.residual_count = self.residual_count + 1 if same else 1
+        self.residual_over_bound = (self.residual_over_bound + 1 if same else 1) if r_norm >= bound else 0
+        self.residual_line = j
         # The debounce counts the cycles r has fitted one line's loss since it cleared the
-        # floor; the model-error bound must be cleared when it ends. A loss builds r along
-        # its column through the observer's 10 ms filter, and where the bound is high (the
-        # 3-RRR's fast poses) waiting out the debounce above it overran the budget.
+        # floor, and ends with r over the model-error bound: a loss builds r along its column
+        # through the observer's 10 ms filter, and where the bound is high (the 3-RRR's fast
+        # poses) waiting out the debounce over it overran the budget. That takes the parity
+        # check's word that the mesh has unloaded; where it cannot tell, r must stay over the
+        # bound for the whole debounce (the 3-RRR circle's start fits b2 for many cycles below it).
+        if self.residual_count < fd.torque_cycles or r_norm < bound:
+            return []
+        unloaded = self._mesh_unloaded(j)
+        if unloaded is False:
+            # The residual looks like line j's torque, but its mesh is still loaded as
+            # commanded: an unmodelled load on the machine, not a lost drive. Wait.
+            self.unexplained_residual_cycles += 1
+            return []
+        if unloaded is None and self.residual_over_bound < fd.torque_cycles:
+            return []
+        how = "" if unloaded is None else "; its mesh has unloaded"
+        return [Detection(j, "torque_loss", self.master.cycle, f"joint residual {np.round(r, 3).tolist()} N m fits line {j + 1} (torque error {alpha:.4f} N m, misfit {misfit:.2f}){how}")]
+
+    def _torque_loss_candidate(self, r: np.ndarray) -> tuple[int, float, float, float] | None:
+        """The line whose loss the residual r fits this cycle, (line, torque error, misfit,
+        |r|), or None: r under the floor, an encoder standing still that explains it
+        better, no column fitting with the sign of a loss, or only part of the torque."""
+        fd = self.config.fdir
+        a = self._a
         r_norm = math.sqrt(r @ r)
         if r_norm < self.torque_loss_floor_nm(a):
-            self.residual_count = 0
-            return []
-        live = np.flatnonzero(self.healthy).tolist()
+            return None
         if np.any((self.frozen_count >= 2) & (self.frozen_over >= 1)):
             # An encoder that stands still while the others move explains the residual
             # better than a torque loss: let the encoder detector decide.
-            self.residual_count = 0
-            return []
-        best = isolate_by_column(r, a, live, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance)
+            return None
+        best = isolate_by_column(r, a, np.flatnonzero(self.healthy).tolist(), self.xi_cmd, self.allocation_sense(), fd.fit_tolerance)
         if best is None:
-            self.residual_count = 0
-            return []
+            return None
         j, alpha, misfit = best
         if abs(alpha) < fd.loss_fraction * abs(self.loss_bounds.xi_seen[j]):
-            # Only part of line j's torque missing: a model error or a transient, not a loss.
-            self.residual_count = 0
-            return []
-        self.residual_count = self.residual_count + 1 if j == self.residual_line else 1
-        self.residual_line = j
-        if self.residual_count >= fd.torque_cycles and r_norm >= self.loss_bounds.model_error_nm:
-            unloaded = self._mesh_unloaded(j)
-            if unloaded is False:
-                # The residual looks like line j's torque, but its mesh is still loaded as
-                # commanded: an unmodelled load on the machine, not a lost drive. Wait.
-                self.unexplained_residual_cycles += 1
-                return []
-            how = "" if unloaded is None else "; its mesh has unloaded"
-            return [Detection(j, "torque_loss", self.master.cycle, f"joint residual {np.round(r, 3).tolist()} N m fits line {j + 1} (torque error {alpha:.4f} N m, misfit {misfit:.2f}){how}")]
-        return []
+            return None  # only part of line j's torque missing: a model error or a transient, not a loss
+        return j, alpha, misfit, r_norm
 
     def _mesh_unloaded(self, j: int) -> bool | None:
         """Parity check of a torque-loss candidate: from the *other* lines (redundancy),

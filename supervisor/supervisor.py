@@ -205,7 +205,8 @@ class Supervisor(LineDetection, Reaction):
                                           fd.frozen_sigmas, fd.frozen_confirm_cycles, fd.frozen_noise_cycles, 0.0], float)
         assert self._detector_limits.size == DETECTOR_LIMITS
         self._no_prediction = np.full(self.k, np.nan)
-        self.residual_count = 0
+        self.residual_count = 0  # torque-loss debounce: cycles the residual has fitted residual_line's loss
+        self.residual_over_bound = 0  # ... of them, the last ones in a row over the model-error bound
         self.residual_line = -1
         self.loss_bounds = TorqueLossBounds(self.k, fd, config.period_s, self._pose_dependent)
         self.unexplained_residual_cycles = 0  # residuals that no lost line explains (unmodelled loads)
