@@ -10,7 +10,7 @@ import numpy as np
 from . import small_linalg
 from .fdir import LIM_FROZEN_ARMED, Detection, frozen_threshold_counts, isolate_by_column, update_line_detectors
 from .master import PROBE_INDEX
-from .modes import REDUNDANT, SAFE_STOP
+from .modes import REDUNDANT, SAFE_STOP, LazyText
 
 
 def _sigma_max(a: np.ndarray) -> float:
@@ -29,10 +29,14 @@ class LineDetection:
         silence = self.silence
         unanswered = self._unanswered_probes() if any(silence.missing) else None
         for i in silence.update(alive, self.healthy, unanswered):
-            probes = f", no answer to {unanswered[i]} SDO probes of 0x{PROBE_INDEX:04X}" if unanswered and unanswered[i] else ""
-            found.append(Detection(i, "silent", cycle, f"no TPDO for {silence.missing[i]} SYNCs{probes}"))
+            if unanswered and unanswered[i]:
+                why = LazyText("no TPDO for {} SYNCs, no answer to {} SDO probes of 0x{:04X}", silence.missing[i], unanswered[i], PROBE_INDEX)
+            else:
+                why = LazyText("no TPDO for {} SYNCs", silence.missing[i])
+            found.append(Detection(i, "silent", cycle, why))
+        isolated = [d.line for d in found]
         for i in silence.silent_lines():  # still silent and not isolated now: probe them
-            if self.healthy[i] and not any(d.line == i for d in found):
+            if self.healthy[i] and i not in isolated:
                 self.master.probe(self.nodes[i])
         for i, why in list(self.device_faults.items()):
             if self.healthy[i]:
@@ -67,13 +71,13 @@ class LineDetection:
             for i in np.flatnonzero(judged).tolist():
                 if self.stuck_count[i] >= fd.torque_stuck_cycles:
                     err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
-                    found.append(Detection(i, "torque_stuck", cycle, f"torque actual off the command by {err:.4f} N m "
-                                                                     f"(TPDOs {age} SYNCs old)"))
+                    found.append(Detection(i, "torque_stuck", cycle, LazyText("torque actual off the command by {:.4f} N m "
+                                                                              "(TPDOs {} SYNCs old)", err, age)))
                 threshold = self.frozen_threshold_counts()[i]
                 if (self.frozen_count[i] >= fd.frozen_cycles and self.frozen_over[i] >= fd.frozen_confirm_cycles
                         and not math.isnan(predicted_counts[i])):
-                    found.append(Detection(i, "encoder_frozen", cycle, f"still for {int(self.frozen_count[i])} cycles, the other lines "
-                                                                       f"say {self.frozen_motion[i]:.0f} counts off (threshold {threshold:.0f})"))
+                    found.append(Detection(i, "encoder_frozen", cycle, LazyText("still for {} cycles, the other lines say {:.0f} counts off "
+                                                                                "(threshold {:.0f})", int(self.frozen_count[i]), float(self.frozen_motion[i]), float(threshold))))
         return found
 
     def _unanswered_probes(self) -> list[int]:
@@ -152,7 +156,8 @@ class LineDetection:
         if unloaded is None and self.residual_over_bound < fd.torque_cycles:
             return []
         how = "" if unloaded is None else "; its mesh has unloaded"
-        return [Detection(j, "torque_loss", self.master.cycle, f"joint residual {np.round(r, 3).tolist()} N m fits line {j + 1} (torque error {alpha:.4f} N m, misfit {misfit:.2f}){how}")]
+        return [Detection(j, "torque_loss", self.master.cycle, LazyText("joint residual {} N m fits line {} (torque error {:.4f} N m, misfit {:.2f}){}",
+                                                                       tuple(np.round(r, 3).tolist()), j + 1, alpha, misfit, how))]
 
     def _torque_loss_candidate(self, r: np.ndarray) -> tuple[int, float, float, float] | None:
         """The line whose loss the residual r fits this cycle, (line, torque error, misfit,

@@ -31,6 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .jit import compiled_lazily
+from .modes import LazyText
 
 
 @dataclass(frozen=True)
@@ -117,12 +118,17 @@ class FdirConfig:
 
 
 class Detection(NamedTuple):
-    """One isolation: the line, the detector (kind), the master cycle, why (for the operator).
-    A named tuple: made in the isolation cycle, where a frozen dataclass costs several us."""
+    """One isolation: the line, the detector (kind), the master cycle, why (for the operator,
+    read as ``detail``). A named tuple: made in the isolation cycle, where a frozen dataclass
+    costs several us; its text is formatted when read (``modes.LazyText``)."""
     line: int
     kind: str
     cycle: int
-    detail: str
+    reason: str | LazyText
+
+    @property
+    def detail(self) -> str:
+        return str(self.reason)
 
 
 class SilenceDetector:

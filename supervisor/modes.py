@@ -7,6 +7,26 @@ from dataclasses import dataclass
 REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
 
 
+class LazyText:
+    """Text for the operator, formatted when first read (``str``), not where it is made:
+    a failure's cycle makes its detections' and events' texts, and formatting them there
+    (numbers, hex) cost 10-15 us of code that runs once per run. ``args`` are values taken
+    then (numbers, strings, tuples, other ``LazyText``), never arrays that change later."""
+
+    __slots__ = ("_template", "_args", "_text")
+
+    def __init__(self, template: str, *args):
+        self._template, self._args, self._text = template, args, None
+
+    def __str__(self) -> str:
+        if self._text is None:
+            self._text = self._template.format(*self._args)
+        return self._text
+
+    def __repr__(self) -> str:
+        return repr(str(self))
+
+
 @dataclass
 class ModeEvent:
     t_s: float
@@ -14,4 +34,12 @@ class ModeEvent:
     cause: str
     actuator: int | None  # line index (0-based), None for none
     node_id: int | None
-    detail: str = ""
+    reason: str | LazyText = ""  # read as ``detail``
+
+    @property
+    def detail(self) -> str:
+        return str(self.reason)
+
+    def as_dict(self) -> dict:
+        return {"t_s": self.t_s, "mode": self.mode, "cause": self.cause, "actuator": self.actuator,
+                "node_id": self.node_id, "detail": self.detail}

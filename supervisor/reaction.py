@@ -9,7 +9,7 @@ import numpy as np
 
 from . import patterns
 from .fdir import Detection
-from .modes import DEGRADED, SAFE_STOP, ModeEvent
+from .modes import DEGRADED, SAFE_STOP, LazyText, ModeEvent
 
 # Failures after which the drive's reported torque is the torque it applies while it stops.
 TORQUE_REPORTED_FAULTS = ("torque_stuck", "drive_fault")
@@ -45,7 +45,7 @@ class Reaction:
             self.allocator.prepare(np.where(healthy, 0, self.sense), healthy)  # non-redundant
             self.allocator.prepare(np.zeros(self.k, int), healthy)  # SAFE_STOP
 
-    def _set_mode(self, mode: str, cause: str, line: int | None, detail: str = "") -> None:
+    def _set_mode(self, mode: str, cause: str, line: int | None, detail: str | LazyText = "") -> None:
         self.mode = mode
         ev = ModeEvent(self.t_s, mode, cause, line, None if line is None else self.nodes[line], detail)
         self.events.append(ev)
@@ -66,14 +66,14 @@ class Reaction:
         if remaining < self.n or conditioning < self.config.fdir.min_remainder_conditioning:
             # Too few lines, or a remainder close to rank loss: one joint direction is
             # (almost) out of reach; stop under control.
-            self._enter_safe_stop(Detection(det.line, det.kind, det.cycle, f"{det.detail}; remaining lines: sigma_min/sigma_max = {conditioning:.3f}"))
+            self._enter_safe_stop(Detection(det.line, det.kind, det.cycle, LazyText("{}; remaining lines: sigma_min/sigma_max = {:.3f}", det.reason, conditioning)))
             return
         if remaining == self.n:
             # No antagonism left: the remaining drives must push both ways.
             self._open_healthy_both_ways()
         spare = remaining - self.n
-        note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
-        self._set_mode(DEGRADED, det.kind, det.line, f"{det.detail}; {note}")
+        note = LazyText("still redundant: {} spare line(s), preload kept", spare) if spare > 0 else "non-redundant: remaining drives bidirectional"
+        self._set_mode(DEGRADED, det.kind, det.line, LazyText("{}; {}", det.reason, note))
         if spare > 0:
             plan = self.failure_plans.get(det.line) if np.count_nonzero(~self.healthy) == 1 else None
             if plan is None:
@@ -109,7 +109,7 @@ class Reaction:
         if det is None:
             self._set_mode(SAFE_STOP, cause, None, detail)
         else:
-            self._set_mode(SAFE_STOP, det.kind, det.line, det.detail)
+            self._set_mode(SAFE_STOP, det.kind, det.line, det.reason)
 
     def request_safe_stop(self, cause: str = "operator") -> None:
         """Controlled stop on request (Ctrl-C, end of a campaign run, ...)."""

@@ -2,7 +2,6 @@
 summaries, and the pass/fail of every criterion (``evaluate``) into a ``RunResult``."""
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -100,7 +99,7 @@ def supervisor_summary(sv: Supervisor, events: int | None = None) -> dict:
     many of its mode events belong to the run (the way out's brake comes after)."""
     return {
         "startup_s": sv.config.startup_s,
-        "events": [dataclasses.asdict(e) for e in sv.events[:events]],
+        "events": [e.as_dict() for e in sv.events[:events]],
         "detections": [{"line": int(d.line), "kind": d.kind, "cycle": int(d.cycle), "detail": d.detail} for d in sv.detections],
         "wrong_sign_setpoints": int(sv.wrong_sign_setpoints),
         "bus_suspect_cycles": int(sv.silence.bus_suspect_cycles),
