@@ -351,14 +351,16 @@ class CanopenMaster:
         frames = self._window_frames.get((nid, negative_nm, positive_nm)) or self.prepare_torque_window(nid, negative_nm, positive_nm)
         # A limit already at its value (as last written) is not written again.
         held = self._window_permille.setdefault(nid, {})
-        writes = [(index, request) for index, value, request in frames if held.get(index) != value]
-        for index, value, _ in frames:
+        writes: deque = deque()
+        for index, value, request in frames:
+            if held.get(index) != value:
+                writes.append((index, request))
             held[index] = value
         if not writes:
             self._window_writes.pop(nid, None)
             return
-        self._window_writes[nid] = deque(writes)
-        if nid not in self._window_pending:
+        self._window_writes[nid] = writes
+        if nid not in self._window_pending:  # else sent on the answer to the write in progress
             self._send_window_write(nid)
 
     def prepare_torque_window(self, nid: int, negative_nm: float, positive_nm: float) -> tuple:

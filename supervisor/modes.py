@@ -2,7 +2,7 @@
 SAFE_STOP (a controlled stop), and the event of a change."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 REDUNDANT, DEGRADED, SAFE_STOP = "REDUNDANT", "DEGRADED", "SAFE_STOP"
 
@@ -27,14 +27,16 @@ class LazyText:
         return repr(str(self))
 
 
-@dataclass
-class ModeEvent:
+class ModeEvent(NamedTuple):
+    """A change of mode (or of how the mode is kept): when, the new mode, its cause, the
+    line and node concerned (None: none), why (read as ``detail``). A named tuple, as
+    ``fdir.Detection``: made in the isolation cycle."""
     t_s: float
     mode: str
     cause: str
     actuator: int | None  # line index (0-based), None for none
     node_id: int | None
-    reason: str | LazyText = ""  # read as ``detail``
+    reason: str | LazyText = ""
 
     @property
     def detail(self) -> str:

@@ -98,10 +98,11 @@ class Reaction:
 
     def _open_healthy_both_ways(self) -> None:
         """Open the torque window of every healthy line both ways."""
-        for i, healthy in enumerate(self.healthy.tolist()):
-            if healthy and not self.bidirectional[i]:
+        for i, (healthy, both_ways) in enumerate(zip(self.healthy.tolist(), self.bidirectional.tolist())):
+            if healthy and not both_ways:
                 self.bidirectional[i] = True
-                self._send_window(i)
+                m = self.model.lines[i].max_torque_nm
+                self._send_window(i, (m, m))
 
     def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
         self.safe_stop_since = self.t_s

@@ -307,9 +307,10 @@ class Supervisor(LineDetection, Reaction):
                 for c in range(c, c + 2):
                     scratch.cycle(c, silent=j)
 
-    def _send_window(self, i: int) -> None:
-        """Line i's torque window (0x60E0/0x60E1) over SDO, not waited for in the cycle
-        (``CanopenMaster.queue_torque_window``); before boot, boot sends them all."""
+    def _send_window(self, i: int, window_nm: tuple[float, float] | None = None) -> None:
+        """Line i's torque window (0x60E0/0x60E1; default ``_window_nm(i)``) over SDO, not
+        waited for in the cycle (``CanopenMaster.queue_torque_window``); before boot, boot
+        sends them all."""
         if not self._booted:
             return
         # The write that opens goes first, ahead of this cycle's RPDO: the drive accepts the new
@@ -317,7 +318,7 @@ class Supervisor(LineDetection, Reaction):
         # its reported torque is not judged until the window is confirmed and its torque loop
         # has followed (WINDOW_HOLD_CYCLES).
         self._window_changing[i] = WINDOW_HOLD_CYCLES
-        self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
+        self.master.queue_torque_window(self.nodes[i], *(window_nm or self._window_nm(i)))
 
     def allocation_sense(self) -> np.ndarray:
         """The sign each line's setpoint must keep: its preload sense, 0 where bidirectional."""
@@ -535,7 +536,11 @@ class Supervisor(LineDetection, Reaction):
                 if self._non_redundant():
                     # Open meshes: track on the low-passed deviation at the softer bandwidth,
                     # with the model's motor friction fed forward (no preload hides it now).
-                    self.tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, gain_scale=cfg.non_redundant_gain_scale)
+                    # The model's own terms at the estimate, as the cycle has them: the low-pass
+                    # keeps the rotor mode the open meshes excite out of the feedback (its
+                    # derivative term); M and the bias barely change over that mode's amplitude.
+                    self.tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref,
+                                                   gain_scale=cfg.non_redundant_gain_scale, m=m, bias=bias)
                     self.tau = self.tau + self._motor_friction_feedforward(a, qd_ref) + planned
                 else:
                     # Softer only through bidirectional meshes (backlash in the loop); a degraded
