@@ -157,7 +157,7 @@ class LineDetection:
             return []
         how = "" if unloaded is None else "; its mesh has unloaded"
         return [Detection(j, "torque_loss", self.master.cycle, LazyText("joint residual {} N m fits line {} (torque error {:.4f} N m, misfit {:.2f}){}",
-                                                                       tuple(np.round(r, 3).tolist()), j + 1, alpha, misfit, how))]
+                                                                       np.round(r, 3).tolist(), j + 1, alpha, misfit, how))]
 
     def _torque_loss_candidate(self, r: np.ndarray) -> tuple[int, float, float, float] | None:
         """The line whose loss the residual r fits this cycle, (line, torque error, misfit,

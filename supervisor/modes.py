@@ -11,7 +11,7 @@ class LazyText:
     """Text for the operator, formatted when first read (``str``), not where it is made:
     a failure's cycle makes its detections' and events' texts, and formatting them there
     (numbers, hex) cost 10-15 us of code that runs once per run. ``args`` are values taken
-    then (numbers, strings, tuples, other ``LazyText``), never arrays that change later."""
+    then (numbers, strings, fresh lists, other ``LazyText``), never arrays that change later."""
 
     __slots__ = ("_template", "_args", "_text")
 
