@@ -536,11 +536,10 @@ class Supervisor(LineDetection, Reaction):
                 if self._non_redundant():
                     # Open meshes: track on the low-passed deviation at the softer bandwidth,
                     # with the model's motor friction fed forward (no preload hides it now).
-                    # The model's own terms at the estimate, as the cycle has them: the low-pass
-                    # keeps the rotor mode the open meshes excite out of the feedback (its
-                    # derivative term); M and the bias barely change over that mode's amplitude.
-                    self.tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref,
-                                                   gain_scale=cfg.non_redundant_gain_scale, m=m, bias=bias)
+                    # The model at the low-passed state too: taken at the estimate (which the
+                    # rotor mode shakes) the tracking error after a failure grew by up to 1.6x
+                    # (arm2 without m3, whose remainder is ill-conditioned).
+                    self.tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, gain_scale=cfg.non_redundant_gain_scale)
                     self.tau = self.tau + self._motor_friction_feedforward(a, qd_ref) + planned
                 else:
                     # Softer only through bidirectional meshes (backlash in the loop); a degraded
