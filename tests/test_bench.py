@@ -96,6 +96,10 @@ def test_lockstep_runs_are_sane(report):
         run = lock[name]["kernel"]  # period = real-time factor x wall time per cycle
         assert floor["ceiling_real_time_factor"] == pytest.approx(run["real_time_factor"] * run["wall_us_per_cycle"] / floor["total_us"], rel=0.02)
         assert floor["logic_us"] == pytest.approx(lock[name]["kernel"]["wall_us_per_cycle"] - floor["total_us"], abs=0.2)
+        assert floor["achieved_fraction_of_ceiling"] == pytest.approx(run["real_time_factor"] / floor["ceiling_real_time_factor"], rel=0.02)
+        assert floor["logic_share_of_cycle"] == pytest.approx(floor["logic_us"] / run["wall_us_per_cycle"], abs=0.002)
+        # the speed is the cycles': the boot's planning (the 3-RRR's failure plans) is apart
+        assert run["timed_cycles"] >= 100 and run["whole_run_wall_s"] > run["timed_cycles"] * run["wall_us_per_cycle"] * 1e-6
     # the replay carries the run's own traffic: SYNC + 3 RPDOs + 3 TPDOs per cycle, plus heartbeats
     assert 7.0 < lock["demo"]["floor_per_cycle"]["frames_per_cycle"] < 7.6
 

@@ -205,20 +205,24 @@ def _fastest(runs: list[dict]) -> dict:
 
 
 def _lockstep_once(sc) -> dict:
-    # CPU time of the cycle loop (from the first progress call, at cycle 0, after the
-    # build and boot): less noisy than wall time on a shared machine.
-    cpu0_s: list[float] = []
-    res = run_scenario(sc, progress=lambda fraction: cpu0_s.append(time.process_time()) if not cpu0_s else None)
-    cpu_s = time.process_time() - cpu0_s[0]
+    """One lockstep run of ``sc``. Its speed is that of the cycles, timed between the first
+    and the last progress call (cycle 0, after the build and the boot, and the last
+    hundredth cycle): the boot's planning (2-3 s on the 3-RRR, failure plans and rehearsals)
+    is a cost once per run, not a rate; the whole run's wall time is reported beside it."""
+    marks: list[tuple[float, float, float]] = []  # (wall s, CPU s, fraction of the run) per progress call
+    res = run_scenario(sc, progress=lambda fraction: marks.append((time.perf_counter(), time.process_time(), fraction)))
     m, c = res.metrics, res.criteria
     cycles = int(round(sc.duration_s / sc.period_s))
+    (wall0, cpu0, _), (wall1, cpu1, last) = marks[0], marks[-1]
+    timed = int(round(last * cycles))  # cycles between the two calls
+    simulated_s = timed * sc.period_s
     return {
         "duration_s": sc.duration_s,
-        "wall_s": m["wall_s"],
-        "real_time_factor": _r(sc.duration_s / m["wall_s"], 3) if m["wall_s"] else None,
-        "cpu_s": _r(cpu_s),
-        "simulated_s_per_cpu_s": _r(sc.duration_s / cpu_s, 3) if cpu_s > 0 else None,
-        "wall_us_per_cycle": _r(m["wall_s"] / cycles * 1e6, 1),
+        "timed_cycles": timed,
+        "real_time_factor": _r(simulated_s / (wall1 - wall0), 3) if timed else None,
+        "simulated_s_per_cpu_s": _r(simulated_s / (cpu1 - cpu0), 3) if timed and cpu1 > cpu0 else None,
+        "wall_us_per_cycle": _r((wall1 - wall0) / timed * 1e6, 1) if timed else None,
+        "whole_run_wall_s": m["wall_s"],  # boot and cycles
         "supervisor_compute_p50_us": m.get("compute_p50_us"),
         "passed": res.passed,
         "wrong_sign_setpoints": c["wrong_sign_setpoints"]["value"],
@@ -359,7 +363,10 @@ def bench_lockstep(quick: bool) -> dict:
             out[name]["target_met"] = rtf is not None and rtf >= target
             floor = out[name]["floor_per_cycle"] = lockstep_floor(sc)
             # what the rest of the cycle (the Python logic) costs now, and may cost at the target
-            floor["logic_us"] = _r(out[name]["kernel"]["wall_us_per_cycle"] - floor["total_us"], 1)
+            wall_us = out[name]["kernel"]["wall_us_per_cycle"]
+            floor["logic_us"] = _r(wall_us - floor["total_us"], 1)
+            floor["logic_share_of_cycle"] = _r((wall_us - floor["total_us"]) / wall_us, 3)
+            floor["achieved_fraction_of_ceiling"] = _r(rtf / floor["ceiling_real_time_factor"], 3)
             floor["logic_budget_at_target_us"] = _r(sc.period_s * 1e6 / target - floor["total_us"], 1)
     return out
 

@@ -32,7 +32,7 @@ def summary_text(report: dict) -> str:
     for name, r in s["plant"].items():
         lines.append(f"  {name:<8}                  {r['reference_us_per_substep']:8.2f}  {r['kernel_us_per_substep']:7.3f}  "
                      f"{r['speedup']:7.0f}x   {r['max_rel_diff_kernel_vs_reference']:.1e}")
-    lines.append("2 lockstep (simulated s per wall s)")
+    lines.append("2 lockstep (simulated s per wall s of the cycles; the boot apart)")
     for name, r in s["lockstep"].items():
         if "not_measured" in r:
             lines.append(f"  {name:<14} {r['not_measured']}")
@@ -52,7 +52,8 @@ def summary_text(report: dict) -> str:
             f = r["floor_per_cycle"]
             lines.append(f"  {'':<14} floor per cycle: frames {f['frames_us']} ({f['frames_per_cycle']} per cycle) + allocation "
                          f"{f['allocation_us']} + plant {f['plant_us']} = {f['total_us']} us, ceiling {f['ceiling_real_time_factor']}x; "
-                         f"the rest (Python logic) {f['logic_us']} us now, {f['logic_budget_at_target_us']} us at the target")
+                         f"the rest (Python logic) {f['logic_us']} us now ({100 * f['logic_share_of_cycle']:.0f} % of the cycle), "
+                         f"{f['logic_budget_at_target_us']} us at the target; achieved {100 * f['achieved_fraction_of_ceiling']:.0f} % of the ceiling")
     rt = s["realtime_cross_process"]
     lines.append(f"3 real time across processes ({rt['scenario']}, {rt['seconds']:g} s at {1 / rt['period_s']:g} Hz): "
                  f"{rt['achieved_rate_hz']} Hz achieved, cycle p50 / p99 / max {rt['cycle_time_us']['p50_us']} / "
