@@ -243,3 +243,36 @@ def test_non_redundant_filter_must_be_resolved_by_the_period():
     mech = mechanism.load("arm2")
     with pytest.raises(ValueError, match="non_redundant_filter_hz"):
         Supervisor(None, SupervisorConfig(mech, (1, 2, 3), Hold((0.0, 1.0)), (400.0, 400.0), (40.0, 40.0), non_redundant_filter_hz=300.0))
+
+
+def test_detection_and_mode_event_texts_are_made_when_read_from_the_isolations_values():
+    import re
+
+    from redundant_hil.supervisor.modes import LazyText
+    from redundant_hil.supervisor.operation import Operation
+    from redundant_hil.tools.scenario import SCENARIO_DIR, build
+
+    text = LazyText("{}; {:.3f} at 0x{:04X}", LazyText("line {}", 2), 0.12345, 0x1001)
+    assert str(text) == "line 2; 0.123 at 0x1001" == str(text) and repr(text) == repr("line 2; 0.123 at 0x1001")
+
+    sc = load_scenario(SCENARIO_DIR / "arm2_power_loss_m1.toml")
+    rig, master, sv, buses = build(sc)
+
+    def cycle() -> None:
+        master.send_sync()
+        master.collect()
+        sv.step()
+
+    try:
+        Operation(sv, cycle).run(int(round(sc.duration_s / sc.period_s)))
+    finally:
+        for b in buses:
+            b.shutdown()
+    det = sv.detections[0]
+    assert (det.line, det.kind) == (0, "silent")
+    found = re.fullmatch(r"no TPDO for (\d+) SYNCs(, no answer to (\d+) SDO probes of 0x1001)?", det.detail)
+    assert found and int(found.group(1)) >= sv.silence.min_cycles, det.detail
+    event = next(e for e in sv.events if e.mode == "DEGRADED")
+    assert (event.cause, event.actuator, event.node_id) == ("silent", 0, sv.nodes[0])
+    assert event.detail == f"{det.detail}; non-redundant: remaining drives bidirectional"
+    assert json.loads(json.dumps(event.as_dict()))["detail"] == event.detail  # plain data for the logs
