@@ -308,12 +308,12 @@ class Mechanism:
         """Rigid-limit inertia M(q) + A J_m A^T (rotor inertias seen at the joints);
         ``a``: A(q) when the caller has it already."""
         if isinstance(self.transmission, LinearTransmission):
-            return self.mass_matrix(q) + self._constant_rotor_inertia_kgm2
+            return self.mass_matrix(q) + self.constant_rotor_inertia_kgm2
         a = self.structure_matrix(q) if a is None else a
         return self.mass_matrix(q) + (a * self.rotor_inertias_kgm2) @ a.T
 
     @cached_property
-    def _constant_rotor_inertia_kgm2(self) -> np.ndarray:
+    def constant_rotor_inertia_kgm2(self) -> np.ndarray:
         """A J_m A^T of a linear transmission (pose independent), built once."""
         a = self.structure_matrix()
         return (a * self.rotor_inertias_kgm2) @ a.T
@@ -333,7 +333,7 @@ class Mechanism:
         qd = np.asarray(qd, dtype=float)
         m, bias = self.mass_matrix(q), self.bias_nm(q, qd)
         if isinstance(self.transmission, LinearTransmission):
-            return self.transmission.structure_matrix(q), m + self._constant_rotor_inertia_kgm2, bias
+            return self.transmission.structure_matrix(q), m + self.constant_rotor_inertia_kgm2, bias
         compiled = getattr(self.transmission, "rotor_terms", None)
         if compiled is not None:
             a, m_r, c_r = compiled(q, qd, self.rotor_inertias_kgm2, step)

@@ -316,14 +316,7 @@ class _FastStep:
         line[kernel.ROW_COULOMB] = plant._coulomb
         line[kernel.ROW_COULOMB_VEL] = plant._coulomb_vel
         self.line = line
-        body = mech.body
-        if isinstance(body, Planar2R):
-            self.body_kind = kernel.BODY_PLANAR_2R
-            self.body_params = np.array([float(getattr(body, name)) for name in kernel.PLANAR_2R_PARAMS])
-        else:  # DiagonalInertia (also the parallel platform): M is a constant diagonal
-            self.body_kind = kernel.BODY_DIAGONAL
-            # a fresh array: np.diag's read-only view would be a second numba specialization
-            self.body_params = np.array(np.diag(body.mass_matrix(np.zeros(plant.n))), dtype=np.float64)
+        self.body_kind, self.body_params = compiled.pack_body(mech.body, plant.n)
         self._out_of_reach = kernel.OUT_OF_REACH
         self._zero_n = np.zeros(plant.n)
         # substeps_for of a pose-dependent A with a constant diagonal body, compiled

@@ -32,10 +32,8 @@ from numba import njit
 from redundant_hil.mechanism.compiled import OK, OUT_OF_REACH, transmission_kernel
 from redundant_hil.mechanism.small_dense import symmetric_eigenvalue_range, weighted_gram  # compiled in (mechanism.compiled registers them)
 
-# Body kinds (``body_kind``).
-BODY_DIAGONAL = 0  # body_params = the n joint inertias (kg m^2, or kg for platform translations)
-BODY_PLANAR_2R = 1  # body_params = PLANAR_2R_PARAMS below
-PLANAR_2R_PARAMS = ("alpha_kgm2", "beta_kgm2", "delta_kgm2", "gravity_mps2", "m1_lc1_kgm", "m2_lc2_kgm", "m2_kg", "a1_m")
+# Body kinds and their parameters: one definition in mechanism.compiled (the supervisor's model too).
+from redundant_hil.mechanism.compiled import BODY_DIAGONAL, BODY_PLANAR_2R  # noqa: E402
 
 # Rows of the (LINE_ROWS, k) line-parameter matrix.
 (ROW_HALF_GAP, ROW_STIFFNESS, ROW_DAMPING, ROW_INV_ROTOR, ROW_VISCOUS, ROW_COULOMB, ROW_COULOMB_VEL) = range(7)

@@ -13,7 +13,7 @@ import numpy as np
 
 from redundant_hil.mechanism import parallel_paths
 
-from .jit import compiled_lazily
+from .jit import compiled_lazily, kernel_helper
 
 
 class Trajectory(Protocol):
@@ -154,8 +154,8 @@ class Piecewise:
         return current.sample(t_s)
 
 
-@compiled_lazily
-def computed_torque(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref):
+@kernel_helper
+def computed_torque_terms(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref):
     """(M accel + bias, accel) with accel = qdd_ref + kp (q_ref - q) + kd (qd_ref - qd).
     M accel as a loop: numba's ``@`` calls BLAS, several times dearer at n <= 3."""
     accel = qdd_ref + kp * (q_ref - q) + kd * (qd_ref - qd)
@@ -166,6 +166,9 @@ def computed_torque(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref):
             s += m[i, j] * accel[j]
         tau[i] = s + bias[i]
     return tau, accel
+
+
+computed_torque = compiled_lazily(computed_torque_terms)
 
 
 class JointTracker:
@@ -184,12 +187,12 @@ class JointTracker:
         self.integral_limit = integral_limit_rad_s
         self.integral = np.zeros_like(self.kp)  # int (q_ref - q) dt, rad s
         self.accel = np.zeros_like(self.kp)
-        self._scaled: dict[float, tuple] = {}  # gain scale -> scaled gains (_gains)
+        self._scaled: dict[float, tuple] = {}  # gain scale -> scaled gains (gains)
 
     def torque(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float = 1.0, m=None, bias=None) -> np.ndarray:
         """``gain_scale`` s scales the loop to kp s^2, kd s, ki s^3 (same shape, s x bandwidth).
         ``m`` / ``bias``: the model's inertia and bias at (q, qd), when the caller has them."""
-        kp, kd, ki = self._gains(gain_scale)
+        kp, kd, ki = self.gains(gain_scale)
         if m is None or bias is None:  # the model at (q, qd), where the caller has not evaluated it
             _, model_m, model_bias = self.model.reflected_model(q, qd)
             m = model_m if m is None else m
@@ -206,9 +209,13 @@ class JointTracker:
     def prepare(self, *gain_scales: float) -> None:
         """Build the gains of these scales now (a reaction's, at boot), not in its cycle."""
         for scale in gain_scales:
-            self._gains(scale)
+            self.gains(scale)
 
-    def _gains(self, gain_scale: float):
+    @property
+    def has_integral(self) -> bool:
+        return bool(self.ki.any())
+
+    def gains(self, gain_scale: float):
         """(s^2 kp, s kd, s^3 ki or None when there is no integral action), built once per scale."""
         gains = self._scaled.get(gain_scale)
         if gains is None:

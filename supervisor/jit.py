@@ -12,6 +12,16 @@ from __future__ import annotations
 
 import functools
 
+_KERNEL_HELPERS: list = []  # plain functions the compiled ones call (``kernel_helper``)
+
+
+def kernel_helper(func):
+    """A plain function that functions compiled by ``compiled_lazily`` may call (numba
+    compiles it into them); from Python it runs as written. Registered with numba when the
+    first kernel compiles."""
+    _KERNEL_HELPERS.append(func)
+    return func
+
 
 def compiled_lazily(func):
     impl = None
@@ -32,7 +42,11 @@ def _compile(func):
         from numba import njit
     except ImportError:  # pragma: no cover - numba is a dependency; a bare bench may lack it
         return func
+    from numba.extending import register_jitable
+
     from redundant_hil.mechanism import small_dense
 
     small_dense.register_with_numba()  # the loops these functions may call (mechanism.small_dense)
+    while _KERNEL_HELPERS:
+        register_jitable(_KERNEL_HELPERS.pop())
     return njit(cache=True)(func)

@@ -1,14 +1,27 @@
 """Per-line arithmetic of the degraded cycle in one compiled call each (``jit``): after a
-failure the supervisor blends bidirectional flanks into its deflection estimate and feeds
-the motor friction forward, a dozen numpy operations on 2..6 elements, ~1 us of call
-overhead apiece -- most of what made a degraded cycle longer than a redundant one."""
+failure the supervisor blends bidirectional flanks into its deflection estimate and, with n
+lines left, tracks with the model at the low-passed state and the motor friction fed
+forward: a few dozen numpy operations on 2..6 elements, ~1 us of call overhead apiece --
+most of what made a degraded cycle longer than a redundant one. The numpy code they
+replace stays the reference (``$HIL_SUPERVISOR_KERNEL=reference``; tests compare)."""
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
-from .jit import compiled_lazily
+from redundant_hil.mechanism.body_terms import body_mass_bias
+
+from .control import computed_torque_terms
+from .jit import compiled_lazily, kernel_helper
+
+KERNEL_ENV = "HIL_SUPERVISOR_KERNEL"  # "reference": the numpy code these kernels replace
+kernel_helper(body_mass_bias)
+
+
+def kernels_selected() -> bool:
+    return os.environ.get(KERNEL_ENV, "").strip().lower() != "reference"
 
 
 @compiled_lazily
@@ -27,8 +40,8 @@ def blended_deflection(xi_nm, sense, bidirectional, half_gap_rad, stiffness_nm_p
     return out
 
 
-@compiled_lazily
-def friction_feedforward(a, qd_ref, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
+@kernel_helper
+def friction_terms(a, qd_ref, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
     """Joint torque the model's motor friction takes at the joint velocity ``qd_ref``:
     A f(A^T qd), f(w) = viscous w + coulomb tanh(w / smoothing) per motor."""
     n, k = a.shape
@@ -41,3 +54,22 @@ def friction_feedforward(a, qd_ref, viscous_nms_per_rad, coulomb_nm, smoothing_r
         for i in range(n):
             tau[i] += a[i, j] * f
     return tau
+
+
+friction_feedforward = compiled_lazily(friction_terms)
+
+
+@compiled_lazily
+def non_redundant_torque(body_kind, body_params, rotor_inertia_kgm2, kp, kd, q, qd, q_ref, qd_ref, qdd_ref,
+                         a, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
+    """The non-redundant law of a machine with a constant A in one call: computed torque
+    with the model at (q, qd) -- M(q) + A J_m A^T and the bias, as Mechanism.reflected_model
+    -- plus the motor friction fed forward at qd_ref (``friction_terms``). Returns (tau,
+    accel), the operations of JointTracker.torque and Supervisor._motor_friction_feedforward
+    in their order."""
+    n = q.shape[0]
+    m = np.empty((n, n))
+    bias = np.empty(n)
+    body_mass_bias(body_kind, body_params, q, qd, m, bias)
+    tau, accel = computed_torque_terms(m + rotor_inertia_kgm2, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref)
+    return tau + friction_terms(a, qd_ref, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s), accel

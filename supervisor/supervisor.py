@@ -21,7 +21,8 @@ from typing import Callable
 
 import numpy as np
 
-from redundant_hil.mechanism import LinearTransmission, Mechanism, MechanismError
+from redundant_hil.mechanism import DiagonalInertia, LinearTransmission, Mechanism, MechanismError, Planar2R
+from redundant_hil.mechanism.body_terms import pack_body
 from redundant_hil.protocol import cia402, pdo, units
 
 from . import line_kernels, patterns
@@ -166,6 +167,12 @@ class Supervisor(LineDetection, Reaction):
             period_s=config.period_s,
         )  # fmt: skip
         self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s, config.ki_per_s3, config.period_s)
+        # The non-redundant law in one compiled call (line_kernels.non_redundant_torque) where
+        # it covers the machine: a constant A, a body it knows, no integral action.
+        self._non_redundant_body = None
+        if (line_kernels.kernels_selected() and isinstance(model.transmission, LinearTransmission)
+                and isinstance(model.body, (Planar2R, DiagonalInertia)) and not self.tracker.has_integral):
+            self._non_redundant_body = (*pack_body(model.body, model.n), model.constant_rotor_inertia_kgm2)
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._window_changing: dict[int, int] = {}  # line -> cycles its torque is not judged once its new window is confirmed
@@ -539,8 +546,7 @@ class Supervisor(LineDetection, Reaction):
                     # The model at the low-passed state too: taken at the estimate (which the
                     # rotor mode shakes) the tracking error after a failure grew by up to 1.6x
                     # (arm2 without m3, whose remainder is ill-conditioned).
-                    self.tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, gain_scale=cfg.non_redundant_gain_scale)
-                    self.tau = self.tau + self._motor_friction_feedforward(a, qd_ref) + planned
+                    self.tau = self._non_redundant_torque(a, q_ref, qd_ref, qdd_ref) + planned
                 else:
                     # Softer only through bidirectional meshes (backlash in the loop); a degraded
                     # machine that is still redundant keeps every mesh closed and its full gains.
@@ -606,6 +612,19 @@ class Supervisor(LineDetection, Reaction):
         flank): at small demanded torques it is the main disturbance left (m3's Coulomb
         friction through 24 is 0.024 N m at the elbow)."""
         return line_kernels.friction_feedforward(a, qd_ref, self.viscous, self.coulomb, FRICTION_SMOOTHING_RAD_S)
+
+    def _non_redundant_torque(self, a: np.ndarray, q_ref: np.ndarray, qd_ref: np.ndarray, qdd_ref: np.ndarray) -> np.ndarray:
+        """The non-redundant law: computed torque on the low-passed state at the softer gains,
+        plus the motor friction fed forward; one compiled call where it covers the machine."""
+        scale = self.config.non_redundant_gain_scale
+        if self._non_redundant_body is None:
+            tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, gain_scale=scale)
+            return tau + self._motor_friction_feedforward(a, qd_ref)
+        kind, params, rotor = self._non_redundant_body
+        kp, kd, _ = self.tracker.gains(scale)
+        tau, self.tracker.accel = line_kernels.non_redundant_torque(kind, params, rotor, kp, kd, self.q_filtered, self.qd_filtered, q_ref, qd_ref,
+                                                                    qdd_ref, a, self.viscous, self.coulomb, FRICTION_SMOOTHING_RAD_S)
+        return tau
 
     def _non_redundant(self) -> bool:
         return self.mode == DEGRADED and np.count_nonzero(self.healthy) == self.n

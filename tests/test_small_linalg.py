@@ -162,3 +162,36 @@ def test_degraded_line_kernels_match_their_numpy_formulas():
                      (line_kernels.blended_deflection.py_func, line_kernels.friction_feedforward.py_func)):
             np.testing.assert_allclose(f(xi, sense, both, half_gap, stiffness, 0.01), expected, rtol=1e-12, atol=1e-15)
             np.testing.assert_allclose(g(a, qd, viscous, coulomb, 0.05), friction, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("name", ["arm2_power_loss_m1", "wrist3_baseline"])
+def test_non_redundant_law_kernel_equals_the_tracker_and_feed_forward_it_replaces(name, monkeypatch):
+    """The non-redundant law in one call (line_kernels.non_redundant_torque) against the
+    numpy path ($HIL_SUPERVISOR_KERNEL=reference: JointTracker.torque on the low-passed state
+    + the friction feed-forward), bit for bit, torque and commanded acceleration."""
+    from redundant_hil.tools.scenario import SCENARIO_DIR, build, load_scenario
+
+    def supervisor(sc):
+        rig, master, sv, buses = build(sc)
+        for b in buses:
+            b.shutdown()
+        return sv
+
+    sc = load_scenario(SCENARIO_DIR / f"{name}.toml")
+    kernel = supervisor(sc)
+    monkeypatch.setenv("HIL_SUPERVISOR_KERNEL", "reference")
+    reference = supervisor(sc)
+    monkeypatch.delenv("HIL_SUPERVISOR_KERNEL")
+    assert kernel._non_redundant_body is not None and reference._non_redundant_body is None
+    rng = np.random.default_rng(3)
+    a = kernel.model.structure_matrix(kernel.q)
+    for _ in range(500):
+        n = kernel.n
+        q_f, qd_f = rng.normal(0, 1.5, n), rng.normal(0, 3, n)
+        q_ref, qd_ref, qdd_ref = rng.normal(0, 1.5, n), rng.normal(0, 2, n), rng.normal(0, 20, n)
+        out = []
+        for sv in (kernel, reference):
+            sv.q_filtered, sv.qd_filtered = q_f, qd_f
+            out.append((sv._non_redundant_torque(a, q_ref, qd_ref, qdd_ref), sv.tracker.accel.copy()))
+        (tau_k, acc_k), (tau_r, acc_r) = out
+        assert np.array_equal(tau_k, tau_r) and np.array_equal(acc_k, acc_r), (tau_k - tau_r, acc_k - acc_r)
