@@ -57,8 +57,7 @@ class Reaction:
             return
         self.detections.append(det)
         self.healthy[det.line] = False
-        self._applied_by_failed[det.line] = det.kind in TORQUE_REPORTED_FAULTS
-        self.observer.reset()
+        self._applied_by_failed[det.line] = det.kind in TORQUE_REPORTED_FAULTS  # (the momentum residual stops with REDUNDANT)
         remaining = int(np.count_nonzero(self.healthy))
         conditioning = self._remainder_conditioning.get(det.line) if remaining == self.k - 1 else None
         if conditioning is None:
@@ -101,8 +100,7 @@ class Reaction:
         for i, (healthy, both_ways) in enumerate(zip(self.healthy.tolist(), self.bidirectional.tolist())):
             if healthy and not both_ways:
                 self.bidirectional[i] = True
-                m = self.model.lines[i].max_torque_nm
-                self._send_window(i, (m, m))
+                self._send_window(i, self._both_ways_nm[i])
 
     def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
         self.safe_stop_since = self.t_s

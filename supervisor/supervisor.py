@@ -176,6 +176,7 @@ class Supervisor(LineDetection, Reaction):
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._window_changing: dict[int, int] = {}  # line -> cycles its torque is not judged once its new window is confirmed
+        self._both_ways_nm = [(line.max_torque_nm, line.max_torque_nm) for line in model.lines]  # each line's window opened both ways
         self._pattern_search_s = -math.inf  # last sign-pattern search (rate limit while saturated)
         self._booted = False
         self.trajectory = config.trajectory  # re-timed (patterns.SlowedDown) by a failure plan
