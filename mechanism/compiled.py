@@ -30,9 +30,6 @@ P_BASE_X, P_BASE_Y, P_GAMMA, P_REF, P_ELBOW = 0, 3, 6, 9, 12  # + i
 P_LINK1, P_LINK2, P_PLATFORM_R, P_STROKE_LO, P_STROKE_HI = 15, 16, 17, 18, 19
 N_TRANS_PARAMS = 20
 
-# Body kinds and their parameters (one definition for the plant kernel and the supervisor's).
-from .body_terms import BODY_DIAGONAL, BODY_PLANAR_2R, PLANAR_2R_PARAMS, pack_body  # noqa: E402,F401
-
 # Return status (callers raise the reference's MechanismError).
 OK = 0
 OUT_OF_REACH = 1  # a 3-RRR pose with |cos q2| > 1, or a 3-RPR leg outside its stroke
@@ -242,4 +239,3 @@ def gauss_newton_kernel(trans_kind, a_const, tp, ratio6, actuated, q, target, us
         for i in range(n):
             out[i] += rhs[i]
     return OK
-

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from redundant_hil.mechanism import DiagonalInertia, LinearTransmission, Mechanism, MechanismError, Planar2R
+from redundant_hil.mechanism.body_terms import pack_body
 
 # "reference" forces the numpy path everywhere; anything else (or unset) = automatic.
 KERNEL_ENV = "HIL_PLANT_KERNEL"
@@ -316,7 +317,7 @@ class _FastStep:
         line[kernel.ROW_COULOMB] = plant._coulomb
         line[kernel.ROW_COULOMB_VEL] = plant._coulomb_vel
         self.line = line
-        self.body_kind, self.body_params = compiled.pack_body(mech.body, plant.n)
+        self.body_kind, self.body_params = pack_body(mech.body, plant.n)
         self._out_of_reach = kernel.OUT_OF_REACH
         self._zero_n = np.zeros(plant.n)
         # substeps_for of a pose-dependent A with a constant diagonal body, compiled

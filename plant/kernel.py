@@ -29,11 +29,10 @@ from numba import njit
 
 # Transmission kinds, trans_params layout and the A(q)/h(q) kernel: one implementation in
 # mechanism.compiled, shared with the supervisor's model.
+from redundant_hil.mechanism.body_terms import BODY_DIAGONAL, BODY_PLANAR_2R  # one definition with the supervisor's kernels
 from redundant_hil.mechanism.compiled import OK, OUT_OF_REACH, transmission_kernel
 from redundant_hil.mechanism.small_dense import symmetric_eigenvalue_range, weighted_gram  # compiled in (mechanism.compiled registers them)
 
-# Body kinds and their parameters: one definition in mechanism.compiled (the supervisor's model too).
-from redundant_hil.mechanism.compiled import BODY_DIAGONAL, BODY_PLANAR_2R  # noqa: E402
 
 # Rows of the (LINE_ROWS, k) line-parameter matrix.
 (ROW_HALF_GAP, ROW_STIFFNESS, ROW_DAMPING, ROW_INV_ROTOR, ROW_VISCOUS, ROW_COULOMB, ROW_COULOMB_VEL) = range(7)

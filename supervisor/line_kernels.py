@@ -2,8 +2,9 @@
 failure the supervisor blends bidirectional flanks into its deflection estimate and, with n
 lines left, tracks with the model at the low-passed state and the motor friction fed
 forward: a few dozen numpy operations on 2..6 elements, ~1 us of call overhead apiece --
-most of what made a degraded cycle longer than a redundant one. The numpy code they
-replace stays the reference (``$HIL_SUPERVISOR_KERNEL=reference``; tests compare)."""
+most of what made a degraded cycle longer than a redundant one. Tests hold each to its
+numpy formula; ``$HIL_SUPERVISOR_KERNEL=reference`` runs the non-redundant law's numpy
+path (JointTracker.torque + the feed-forward) instead of ``non_redundant_torque``."""
 from __future__ import annotations
 
 import math
@@ -16,7 +17,7 @@ from redundant_hil.mechanism.body_terms import body_mass_bias
 from .control import computed_torque_terms
 from .jit import compiled_lazily, kernel_helper
 
-KERNEL_ENV = "HIL_SUPERVISOR_KERNEL"  # "reference": the numpy code these kernels replace
+KERNEL_ENV = "HIL_SUPERVISOR_KERNEL"  # "reference": the numpy path of the non-redundant law
 kernel_helper(body_mass_bias)
 
 

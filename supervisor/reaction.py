@@ -100,7 +100,7 @@ class Reaction:
         for i, (healthy, both_ways) in enumerate(zip(self.healthy.tolist(), self.bidirectional.tolist())):
             if healthy and not both_ways:
                 self.bidirectional[i] = True
-                self._send_window(i, self._both_ways_nm[i])
+                self._send_window(i)
 
     def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
         self.safe_stop_since = self.t_s

@@ -176,7 +176,6 @@ class Supervisor(LineDetection, Reaction):
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._window_changing: dict[int, int] = {}  # line -> cycles its torque is not judged once its new window is confirmed
-        self._both_ways_nm = [(line.max_torque_nm, line.max_torque_nm) for line in model.lines]  # each line's window opened both ways
         self._pattern_search_s = -math.inf  # last sign-pattern search (rate limit while saturated)
         self._booted = False
         self.trajectory = config.trajectory  # re-timed (patterns.SlowedDown) by a failure plan
@@ -315,10 +314,9 @@ class Supervisor(LineDetection, Reaction):
                 for c in range(c, c + 2):
                     scratch.cycle(c, silent=j)
 
-    def _send_window(self, i: int, window_nm: tuple[float, float] | None = None) -> None:
-        """Line i's torque window (0x60E0/0x60E1; default ``_window_nm(i)``) over SDO, not
-        waited for in the cycle (``CanopenMaster.queue_torque_window``); before boot, boot
-        sends them all."""
+    def _send_window(self, i: int) -> None:
+        """Line i's torque window (0x60E0/0x60E1) over SDO, not waited for in the cycle
+        (``CanopenMaster.queue_torque_window``); before boot, boot sends them all."""
         if not self._booted:
             return
         # The write that opens goes first, ahead of this cycle's RPDO: the drive accepts the new
@@ -326,7 +324,7 @@ class Supervisor(LineDetection, Reaction):
         # its reported torque is not judged until the window is confirmed and its torque loop
         # has followed (WINDOW_HOLD_CYCLES).
         self._window_changing[i] = WINDOW_HOLD_CYCLES
-        self.master.queue_torque_window(self.nodes[i], *(window_nm or self._window_nm(i)))
+        self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
 
     def allocation_sense(self) -> np.ndarray:
         """The sign each line's setpoint must keep: its preload sense, 0 where bidirectional."""
