@@ -1,10 +1,12 @@
-"""Per-line arithmetic of the degraded cycle in one compiled call each (``jit``): after a
-failure the supervisor blends bidirectional flanks into its deflection estimate and, with n
-lines left, tracks with the model at the low-passed state and the motor friction fed
-forward: a few dozen numpy operations on 2..6 elements, ~1 us of call overhead apiece --
-most of what made a degraded cycle longer than a redundant one. Tests hold each to its
-numpy formula; ``$HIL_SUPERVISOR_KERNEL=reference`` runs the non-redundant law's numpy
-path (JointTracker.torque + the feed-forward) instead of ``non_redundant_torque``."""
+"""Per-line arithmetic of the cycle in one compiled call each (``jit``): after a failure the
+supervisor blends bidirectional flanks into its deflection estimate and, with n lines left,
+tracks with the model at the low-passed state and the motor friction fed forward: a few
+dozen numpy operations on 2..6 elements, ~1 us of call overhead apiece -- most of what made
+a degraded cycle longer than a redundant one. The redundant law runs through the same
+kernel (no friction fed forward), so the failure's first call of it is not a cold one.
+Tests hold each to its numpy formula; ``$HIL_SUPERVISOR_KERNEL=reference`` runs the
+tracking laws' numpy path (JointTracker.torque + the feed-forward) instead of
+``tracking_torque``."""
 from __future__ import annotations
 
 import math
@@ -17,7 +19,7 @@ from redundant_hil.mechanism.body_terms import body_mass_bias
 from .control import computed_torque_terms
 from .jit import compiled_lazily, kernel_helper
 
-KERNEL_ENV = "HIL_SUPERVISOR_KERNEL"  # "reference": the numpy path of the non-redundant law
+KERNEL_ENV = "HIL_SUPERVISOR_KERNEL"  # "reference": the numpy path of the tracking laws
 kernel_helper(body_mass_bias)
 
 
@@ -61,13 +63,13 @@ friction_feedforward = compiled_lazily(friction_terms)
 
 
 @compiled_lazily
-def non_redundant_torque(body_kind, body_params, rotor_inertia_kgm2, kp, kd, q, qd, q_ref, qd_ref, qdd_ref,
-                         a, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
-    """The non-redundant law of a machine with a constant A in one call: computed torque
-    with the model at (q, qd) -- M(q) + A J_m A^T and the bias, as Mechanism.reflected_model
-    -- plus the motor friction fed forward at qd_ref (``friction_terms``). Returns (tau,
-    accel), the operations of JointTracker.torque and Supervisor._motor_friction_feedforward
-    in their order."""
+def tracking_torque(body_kind, body_params, rotor_inertia_kgm2, kp, kd, q, qd, q_ref, qd_ref, qdd_ref,
+                    a, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
+    """A tracking law of a machine with a constant A in one call: computed torque with the
+    model at (q, qd) -- M(q) + A J_m A^T and the bias, as Mechanism.reflected_model -- plus
+    the motor friction fed forward at qd_ref (``friction_terms``; zero coefficients for the
+    redundant law). Returns (tau, accel), the operations of JointTracker.torque and
+    Supervisor._motor_friction_feedforward in their order."""
     n = q.shape[0]
     m = np.empty((n, n))
     bias = np.empty(n)

@@ -167,12 +167,14 @@ class Supervisor(LineDetection, Reaction):
             period_s=config.period_s,
         )  # fmt: skip
         self.tracker = JointTracker(model, config.kp_per_s2, config.kd_per_s, config.ki_per_s3, config.period_s)
-        # The non-redundant law in one compiled call (line_kernels.non_redundant_torque) where
-        # it covers the machine: a constant A, a body it knows, no integral action.
-        self._non_redundant_body = None
+        # Both tracking laws in one compiled call (line_kernels.tracking_torque) where it covers
+        # the machine: a constant A, a body it knows, no integral action. One kernel for both
+        # keeps the non-redundant law's code warm for the failure that first needs it.
+        self._law_body = None
         if (line_kernels.kernels_selected() and isinstance(model.transmission, LinearTransmission)
                 and isinstance(model.body, (Planar2R, DiagonalInertia)) and not self.tracker.has_integral):
-            self._non_redundant_body = (*pack_body(model.body, model.n), model.constant_rotor_inertia_kgm2)
+            self._law_body = (*pack_body(model.body, model.n), model.constant_rotor_inertia_kgm2)
+        self._no_friction = np.zeros(self.k)  # the redundant law feeds no friction forward (the preload hides it)
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._window_changing: dict[int, int] = {}  # line -> cycles its torque is not judged once its new window is confirmed
@@ -511,13 +513,11 @@ class Supervisor(LineDetection, Reaction):
         require_finite("model (A, M, bias) at the estimate", (a.sum(), m.sum(), bias.sum()))
         self._a, self._m, self._bias = a, m, bias
         planned = self._no_load if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
-        if self.mode == REDUNDANT:
+        if self.mode == REDUNDANT:  # the residual and its bounds serve the torque-loss detector alone, which needs redundancy
             r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, bias)
             for det in self._detect_torque_loss(r):
                 if self.mode != SAFE_STOP:
                     self._fail(det)
-        else:  # the residual serves the torque-loss detector alone, which needs redundancy
-            self.loss_bounds.update(m, self.tracker.accel, bias, self.xi_cmd)
 
         controlwords = [CW_ENABLE if h else CW_QUICK_STOP for h in self.healthy.tolist()]
         if self.mode == SAFE_STOP:
@@ -560,7 +560,10 @@ class Supervisor(LineDetection, Reaction):
                         # the 6 s arc; measured 6.5 instead of 1.6 mrad there).
                         q_act = self.q + COMMAND_DELAY_PERIODS * cfg.period_s * qd_ref
                         a, m, bias = self.model.reflected_model(q_act, qd_ref)
-                    self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=m, bias=bias) + planned
+                    if self._law_body is None:
+                        self.tau = self.tracker.torque(self.q, self.qd, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=m, bias=bias) + planned
+                    else:  # the same operations, the model at the estimate made again in the kernel
+                        self.tau = self._compiled_law(self.q, self.qd, q_ref, qd_ref, qdd_ref, scale, a, self._no_friction, self._no_friction) + planned
                     if self._pose_dependent:
                         # Keep the mesh torque xi - rotor share on the preload side, not only xi.
                         rotor = self._rotor_share_nm(q_act, qd_ref, self.tracker.accel)
@@ -616,13 +619,18 @@ class Supervisor(LineDetection, Reaction):
         """The non-redundant law: computed torque on the low-passed state at the softer gains,
         plus the motor friction fed forward; one compiled call where it covers the machine."""
         scale = self.config.non_redundant_gain_scale
-        if self._non_redundant_body is None:
+        if self._law_body is None:
             tau = self.tracker.torque(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, gain_scale=scale)
             return tau + self._motor_friction_feedforward(a, qd_ref)
-        kind, params, rotor = self._non_redundant_body
-        kp, kd, _ = self.tracker.gains(scale)
-        tau, self.tracker.accel = line_kernels.non_redundant_torque(kind, params, rotor, kp, kd, self.q_filtered, self.qd_filtered, q_ref, qd_ref,
-                                                                    qdd_ref, a, self.viscous, self.coulomb, FRICTION_SMOOTHING_RAD_S)
+        return self._compiled_law(self.q_filtered, self.qd_filtered, q_ref, qd_ref, qdd_ref, scale, a, self.viscous, self.coulomb)
+
+    def _compiled_law(self, q, qd, q_ref, qd_ref, qdd_ref, gain_scale: float, a, viscous, coulomb) -> np.ndarray:
+        """Computed torque with the model at (q, qd), at ``gain_scale``, plus the friction of
+        ``viscous`` / ``coulomb`` fed forward: one call of ``line_kernels.tracking_torque``."""
+        kind, params, rotor = self._law_body
+        kp, kd, _ = self.tracker.gains(gain_scale)
+        tau, self.tracker.accel = line_kernels.tracking_torque(kind, params, rotor, kp, kd, q, qd, q_ref, qd_ref, qdd_ref, a,
+                                                               viscous, coulomb, FRICTION_SMOOTHING_RAD_S)
         return tau
 
     def _non_redundant(self) -> bool:

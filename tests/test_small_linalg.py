@@ -165,10 +165,12 @@ def test_degraded_line_kernels_match_their_numpy_formulas():
 
 
 @pytest.mark.parametrize("name", ["arm2_power_loss_m1", "wrist3_baseline"])
-def test_non_redundant_law_kernel_equals_the_tracker_and_feed_forward_it_replaces(name, monkeypatch):
-    """The non-redundant law in one call (line_kernels.non_redundant_torque) against the
-    numpy path ($HIL_SUPERVISOR_KERNEL=reference: JointTracker.torque on the low-passed state
-    + the friction feed-forward), bit for bit, torque and commanded acceleration."""
+def test_tracking_law_kernel_equals_the_tracker_and_feed_forward_it_replaces(name, monkeypatch):
+    """Both tracking laws in one call (line_kernels.tracking_torque) against the numpy path
+    ($HIL_SUPERVISOR_KERNEL=reference), bit for bit, torque and commanded acceleration: the
+    non-redundant law (JointTracker.torque on the low-passed state + the friction
+    feed-forward) and the redundant one (JointTracker.torque with the model at the estimate,
+    as the cycle evaluates it), at full and degraded gains."""
     from redundant_hil.tools.scenario import SCENARIO_DIR, build, load_scenario
 
     def supervisor(sc):
@@ -182,10 +184,10 @@ def test_non_redundant_law_kernel_equals_the_tracker_and_feed_forward_it_replace
     monkeypatch.setenv("HIL_SUPERVISOR_KERNEL", "reference")
     reference = supervisor(sc)
     monkeypatch.delenv("HIL_SUPERVISOR_KERNEL")
-    assert kernel._non_redundant_body is not None and reference._non_redundant_body is None
+    assert kernel._law_body is not None and reference._law_body is None
     rng = np.random.default_rng(3)
     a = kernel.model.structure_matrix(kernel.q)
-    for _ in range(500):
+    for trial in range(500):
         n = kernel.n
         q_f, qd_f = rng.normal(0, 1.5, n), rng.normal(0, 3, n)
         q_ref, qd_ref, qdd_ref = rng.normal(0, 1.5, n), rng.normal(0, 2, n), rng.normal(0, 20, n)
@@ -195,3 +197,8 @@ def test_non_redundant_law_kernel_equals_the_tracker_and_feed_forward_it_replace
             out.append((sv._non_redundant_torque(a, q_ref, qd_ref, qdd_ref), sv.tracker.accel.copy()))
         (tau_k, acc_k), (tau_r, acc_r) = out
         assert np.array_equal(tau_k, tau_r) and np.array_equal(acc_k, acc_r), (tau_k - tau_r, acc_k - acc_r)
+        scale = 1.0 if trial % 2 else kernel.config.degraded_gain_scale
+        _, m, bias = reference.model.reflected_model(q_f, qd_f)
+        tau_r = reference.tracker.torque(q_f, qd_f, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=m, bias=bias)
+        tau_k = kernel._compiled_law(q_f, qd_f, q_ref, qd_ref, qdd_ref, scale, a, kernel._no_friction, kernel._no_friction)
+        assert np.array_equal(tau_k, tau_r) and np.array_equal(kernel.tracker.accel, reference.tracker.accel), tau_k - tau_r

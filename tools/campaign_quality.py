@@ -35,7 +35,8 @@ Observability criteria (from the run, against the detector's own threshold at th
   (``Supervisor.torque_loss_floor_nm``) for ``torque_cycles`` cycles in a row, the last of
   them over the whole threshold, the model-error bound included
   (``Supervisor.torque_loss_threshold_nm``); dated from the first of those last
-  ``torque_cycles``.
+  ``torque_cycles``; only while the supervisor is REDUNDANT (the detector needs redundancy:
+  a torque loss after another line's isolation cannot show).
 
 Outputs (:func:`write_quality`): ``quality.json``, ``quality.md`` (tables), ``confusion.png``
 (injected class x detected class) and, for the worst runs, ``replay/NAME.toml`` to run
@@ -50,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from redundant_hil.protocol import units
+from redundant_hil.supervisor.modes import REDUNDANT
 
 from .evaluation import ACTUATOR_FAULTS, LATENCY_BUDGET_CYCLES
 from .scenario import DETECTOR_OF
@@ -119,7 +121,7 @@ class ObservabilityProbe:
             else:  # torque_loss, as the detector counts: over the floor, the last over the bound
                 a = self.sv._a
                 lost = abs(float(self.sv.xi_cmd[j])) * float(np.linalg.norm(a[:, j]))
-                over = lost > self.sv.torque_loss_floor_nm(a)
+                over = mode == REDUNDANT and lost > self.sv.torque_loss_floor_nm(a)  # the detector needs redundancy
                 need = fd.torque_cycles
             self._run[n] = self._run[n] + 1 if over else 0
             if self._run[n] >= need and (f.kind != "torque_loss" or lost > self.sv.torque_loss_threshold_nm(a)):
