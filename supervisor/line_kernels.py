@@ -63,6 +63,17 @@ friction_feedforward = compiled_lazily(friction_terms)
 
 
 @compiled_lazily
+def reflected_inertia_bias(body_kind, body_params, rotor_inertia_kgm2, q, qd):
+    """Mechanism.reflected_model of a machine with a constant A, but A, in one call: (M(q) +
+    A J_m A^T, bias(q, qd)), the same operations in their order."""
+    n = q.shape[0]
+    m = np.empty((n, n))
+    bias = np.empty(n)
+    body_mass_bias(body_kind, body_params, q, qd, m, bias)
+    return m + rotor_inertia_kgm2, bias
+
+
+@compiled_lazily
 def tracking_torque(body_kind, body_params, rotor_inertia_kgm2, kp, kd, q, qd, q_ref, qd_ref, qdd_ref,
                     a, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
     """A tracking law of a machine with a constant A in one call: computed torque with the

@@ -175,6 +175,7 @@ class Supervisor(LineDetection, Reaction):
                 and isinstance(model.body, (Planar2R, DiagonalInertia)) and not self.tracker.has_integral):
             self._law_body = (*pack_body(model.body, model.n), model.constant_rotor_inertia_kgm2)
         self._no_friction = np.zeros(self.k)  # the redundant law feeds no friction forward (the preload hides it)
+        self._a_constant = model.structure_matrix() if self._law_body is not None else None
         self.healthy = np.ones(self.k, bool)
         self.bidirectional = self.sense == 0  # torque window open both ways (set over SDO)
         self._window_changing: dict[int, int] = {}  # line -> cycles its torque is not judged once its new window is confirmed
@@ -509,7 +510,11 @@ class Supervisor(LineDetection, Reaction):
         require_finite("joint estimate q", self.q)
         require_finite("joint speed estimate qd", self.qd)
         # The model at this cycle's estimate, once: structure matrix, inertia, bias.
-        a, m, bias = self.model.reflected_model(self.q, self.qd)
+        if self._law_body is None:
+            a, m, bias = self.model.reflected_model(self.q, self.qd)
+        else:  # the same, in one compiled call
+            a = self._a_constant
+            m, bias = line_kernels.reflected_inertia_bias(*self._law_body, self.q, self.qd)
         require_finite("model (A, M, bias) at the estimate", (a.sum(), m.sum(), bias.sum()))
         self._a, self._m, self._bias = a, m, bias
         planned = self._no_load if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from redundant_hil.mechanism import small_dense
-from redundant_hil.supervisor import small_linalg
+from redundant_hil.supervisor import line_kernels, small_linalg
 
 
 @pytest.mark.parametrize("n,k", [(2, 3), (3, 4), (3, 6)])
@@ -145,7 +145,6 @@ def test_small_dense_loops_agree_with_lapack(n):
 
 
 def test_degraded_line_kernels_match_their_numpy_formulas():
-    from redundant_hil.supervisor import line_kernels
     rng = np.random.default_rng(7)
     for k, n in ((3, 2), (4, 3), (6, 3)):
         xi = rng.normal(0, 0.05, k)
@@ -170,7 +169,8 @@ def test_tracking_law_kernel_equals_the_tracker_and_feed_forward_it_replaces(nam
     ($HIL_SUPERVISOR_KERNEL=reference), bit for bit, torque and commanded acceleration: the
     non-redundant law (JointTracker.torque on the low-passed state + the friction
     feed-forward) and the redundant one (JointTracker.torque with the model at the estimate,
-    as the cycle evaluates it), at full and degraded gains."""
+    as the cycle evaluates it), at full and degraded gains; and the model at the estimate
+    (line_kernels.reflected_inertia_bias against Mechanism.reflected_model)."""
     from redundant_hil.tools.scenario import SCENARIO_DIR, build, load_scenario
 
     def supervisor(sc):
@@ -202,3 +202,5 @@ def test_tracking_law_kernel_equals_the_tracker_and_feed_forward_it_replaces(nam
         tau_r = reference.tracker.torque(q_f, qd_f, q_ref, qd_ref, qdd_ref, gain_scale=scale, m=m, bias=bias)
         tau_k = kernel._compiled_law(q_f, qd_f, q_ref, qd_ref, qdd_ref, scale, a, kernel._no_friction, kernel._no_friction)
         assert np.array_equal(tau_k, tau_r) and np.array_equal(kernel.tracker.accel, reference.tracker.accel), tau_k - tau_r
+        m_k, bias_k = line_kernels.reflected_inertia_bias(*kernel._law_body, q_f, qd_f)
+        assert np.array_equal(m_k, m) and np.array_equal(bias_k, bias), (m_k - m, bias_k - bias)
