@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import bisect
 import itertools
+import logging
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -247,13 +248,15 @@ def fastest_profile(c: PathCoefficients, senses, lines, limits: TimingLimits, ma
                     box: np.ndarray | None = None) -> np.ndarray | None:
     """Path speeds s' at the grid points (0 at both ends) of the fastest admissible timing
     for one sign pattern, or None when the pattern admits none."""
-    import toppra
     import toppra.algorithm
 
+    # toppra notes at WARNING each retry it makes on a grid point just infeasible (the speed
+    # cut by 0.1 %, then solved): its own business. A timing it cannot find comes back as
+    # None, which the caller reports with the cause.
+    logging.getLogger("toppra").setLevel(logging.ERROR)
     poly = admissible_polygons(c, senses, lines, limits, max_torque, box)
     if poly is None:
         return None
-    toppra.setup_logging("WARNING")
     algo = toppra.algorithm.TOPPRA([_PolygonConstraint(*poly, c.x_max)], _toppra_path("circle"), gridpoints=c.s,
                                    solver_wrapper="seidel")
     sd = algo.compute_parameterization(0.0, 0.0)[1]

@@ -186,3 +186,17 @@ def test_classify_thresholds_and_meter_windows():
     assert summary["mean_load"] == pytest.approx(11 * 135 / (125_000 * 0.02), rel=1e-5)
     assert summary["status"] == "ok" and summary["peak_status"] == "error"  # 59 % on average, a 108 % burst
     assert summary["load_by_kind"] == {"tpdo1": summary["mean_load"]}
+
+
+def test_bus_load_of_a_scenario_that_loses_its_bus_is_measured_up_to_the_loss():
+    """arm2_bus_lost loses every frame at 1.2 s and its supervisor ends the run 5 SYNCs
+    later (LinkLost), by design: the bench reports the load up to there, not an error."""
+    import dataclasses
+
+    from redundant_hil.tools.bench import measure_bus_load
+    from redundant_hil.tools.scenario import SCENARIO_DIR, load_scenario
+
+    sc = dataclasses.replace(load_scenario(SCENARIO_DIR / "arm2_bus_lost.toml"), duration_s=1.4)
+    r = measure_bus_load(sc)
+    assert "error" not in r and r["ended"].startswith("link lost in cycle 1205 ")
+    assert r["duration_s"] == pytest.approx(1.205) and 0.0 < r["mean_load"] < 1.0

@@ -56,3 +56,18 @@ def test_slowed_down_clock_is_smooth_and_consistent():
         assert abs((q[2] - 2 * q[1] + q[0]) / h**2 - sl.sample(t)[2][0]) < 1e-3
     assert abs(sl.clock(sl.time_at(1.3))[0] - 1.3) < 1e-9
     assert sl.clock(2.0)[1] == pytest.approx(0.4)
+
+
+def test_the_planner_leaves_toppras_logging_as_it_found_it(rrr3_arc):
+    """Boot plans call toppra dozens of times: no call adds a console handler (each would
+    print every later note once more), and toppra's notes of the retries it makes on a
+    grid point just infeasible do not reach the user's console (errors still would)."""
+    import logging
+
+    model, limits, _ = rrr3_arc
+    logger = logging.getLogger("toppra")
+    before = list(logger.handlers)
+    for _ in range(2):
+        time_optimal(model, "arc", limits, senses=(-1,) * 6)
+    assert logger.handlers == before
+    assert logger.getEffectiveLevel() == logging.ERROR

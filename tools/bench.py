@@ -400,23 +400,33 @@ def measure_bus_load(sc, window_s: float = 0.01) -> dict:
     """Run ``sc`` in lockstep with a passive node on its virtual bus and measure the load.
 
     Frames of the boot (NMT, SDO configuration) happen before simulated time starts
-    and are counted apart; every other frame is stamped with the rig's time."""
+    and are counted apart; every other frame is stamped with the rig's time. A scenario
+    that loses its bus by design (the supervisor's ``LinkLost``) is measured up to then."""
+    from redundant_hil.supervisor.stops import LinkLost
+
     meter = busload.BusLoadMeter(bitrate_bps=int(sc.bus["bitrate"]), window_s=window_s)
     cycles = int(round(sc.duration_s / sc.period_s))
+    ended, ran = None, 0
     with _sniffed_lockstep(sc) as (rig, master, sv, sniffer, boot_frames):
         def meter_frames() -> None:
             for msg in _drain(sniffer):
                 meter.add(msg, rig.t_s)
 
         rig.on_cycle = meter_frames
-        for _ in range(cycles):
-            master.send_sync()
-            master.collect()
-            sv.step()
+        try:
+            for _ in range(cycles):
+                ran += 1
+                master.send_sync()
+                master.collect()
+                sv.step()
+        except LinkLost as exc:
+            ended = f"link lost in cycle {ran} ({ran * sc.period_s:.3f} s): {exc}"
         meter_frames()
-    out = meter.summary(sc.duration_s)
+    out = meter.summary(sc.duration_s if ended is None else ran * sc.period_s)
     out["boot_frames"] = boot_frames
-    out["frames_per_cycle"] = _r(meter.frames / cycles, 2)
+    out["frames_per_cycle"] = _r(meter.frames / ran, 2)
+    if ended is not None:
+        out["ended"] = ended
     return out
 
 

@@ -80,7 +80,8 @@ def summary_text(report: dict) -> str:
             lines.append(f"  {name:<30} error: {r['error']}")
         else:
             lines.append(f"  {name:<30} {100 * r['mean_load']:5.1f} %  {100 * r['peak_load']:6.1f} %  {r['frames_per_cycle']:8.2f}     "
-                         f"{r['status']}{'' if r['peak_status'] == 'ok' else ' (peak: ' + r['peak_status'] + ')'}")
+                         f"{r['status']}{'' if r['peak_status'] == 'ok' else ' (peak: ' + r['peak_status'] + ')'}"
+                         f"{'; until ' + r['ended'] if 'ended' in r else ''}")
     c = s["campaign_throughput"]
     lines.append(f"5 campaign ({c['runs']} runs): {c['runs_per_s_1_worker']} runs/s with 1 worker, {c['runs_per_s_2_workers']} with 2: "
                  f"{c['ratio']}x (target 1.7x: {'met' if c['target_met'] else 'NOT met'})")
