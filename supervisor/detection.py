@@ -172,7 +172,7 @@ class LineDetection:
             # An encoder that stands still while the others move explains the residual
             # better than a torque loss: let the encoder detector decide.
             return None
-        best = isolate_by_column(r, a, np.flatnonzero(self.healthy).tolist(), self.xi_cmd, self.allocation_sense(), fd.fit_tolerance)
+        best = isolate_by_column(r, a, self.healthy, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance)
         if best is None:
             return None
         j, alpha, misfit = best

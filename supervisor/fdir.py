@@ -474,22 +474,48 @@ def momentum_observer_step(m, m_prev, qd, tau, bias, r, integral, p0, gain, peri
     return gain * (p - p0 - integral)
 
 
-def isolate_by_column(r: np.ndarray, a: np.ndarray, candidates: list[int], xi: np.ndarray, sense: np.ndarray, tol: float):
-    """Which line's column explains the residual r as missing torque?
+def isolate_by_column(r: np.ndarray, a: np.ndarray, healthy: np.ndarray, xi: np.ndarray, sense: np.ndarray, tol: float):
+    """Which healthy line's column explains the residual r as missing torque?
 
     Returns (line, alpha, misfit) for the best candidate, or None. alpha is the
     torque error of that line (r = alpha A_j); a loss has sign(alpha) = -sign(xi_j)."""
-    best = None
-    rn = float(np.linalg.norm(r))
+    j, alpha, misfit = column_fit(r, a, healthy, xi, sense, tol)
+    return None if j < 0 else (j, alpha, misfit)
+
+
+@compiled_lazily
+def column_fit(r, a, healthy, xi, sense, tol):
+    """``isolate_by_column`` in one call, (-1, 0, 0) for none: per healthy line j, alpha =
+    A_j.r / A_j.A_j and misfit = |r - alpha A_j| / |r|, plus 1 when alpha adds torque in the
+    drive's own direction (sense, or the sign of its command where bidirectional); the
+    least misfit, first on a tie, if within ``tol``. Dot products as loops, in numpy's order."""
+    n, k = a.shape
+    rr = 0.0
+    for i in range(n):
+        rr += r[i] * r[i]
+    rn = math.sqrt(rr)
+    best_j, best_alpha, best_misfit = -1, 0.0, 0.0
     if rn == 0.0:
-        return None
-    for j in candidates:
-        col = a[:, j]
-        alpha = float(col @ r) / float(col @ col)
-        misfit = float(np.linalg.norm(r - alpha * col)) / rn
-        push = sense[j] if sense[j] != 0 else math.copysign(1.0, xi[j]) if xi[j] != 0 else 0.0
+        return best_j, best_alpha, best_misfit
+    for j in range(k):
+        if not healthy[j]:
+            continue
+        cr = 0.0
+        cc = 0.0
+        for i in range(n):
+            cr += a[i, j] * r[i]
+            cc += a[i, j] * a[i, j]
+        alpha = cr / cc
+        ee = 0.0
+        for i in range(n):
+            e = r[i] - alpha * a[i, j]
+            ee += e * e
+        misfit = math.sqrt(ee) / rn
+        push = float(sense[j]) if sense[j] != 0 else math.copysign(1.0, xi[j]) if xi[j] != 0 else 0.0
         if push * alpha >= 0:  # adds torque in the drive's own direction: not a loss
             misfit += 1.0
-        if best is None or misfit < best[2]:
-            best = (j, alpha, misfit)
-    return best if best[2] <= tol else None
+        if best_j < 0 or misfit < best_misfit:
+            best_j, best_alpha, best_misfit = j, alpha, misfit
+    if best_j >= 0 and best_misfit <= tol:
+        return best_j, best_alpha, best_misfit
+    return -1, 0.0, 0.0

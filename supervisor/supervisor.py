@@ -33,7 +33,7 @@ from .patterns import PlannedMotion
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
 from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES,
-                   Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming)
+                   Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming, column_fit)
 from .jit import compiled_lazily
 from .master import CanopenMaster, MasterConfig
 from .stops import LinkLost, require_finite
@@ -302,6 +302,9 @@ class Supervisor(LineDetection, Reaction):
         with _ScratchCopy(self) as scratch:
             for c in (1, scratch.tracking, scratch.tracking + 1):  # start-up; tracking; the detectors once started
                 scratch.cycle(c)
+        # The torque-loss candidate's column fit runs only once a residual clears its floor.
+        column_fit(np.ones(self.n), self.model.structure_matrix(self.q), self.healthy, self.xi_cmd, self.allocation_sense(),
+                   self.config.fdir.fit_tolerance)
 
     def _rehearse_reactions(self) -> None:
         """Once per line, on a scratch copy that has this boot's plans: the line falls silent,

@@ -1,4 +1,6 @@
 """The compiled small algebra (supervisor.small_linalg, mechanism.small_dense) agrees with numpy."""
+import math
+
 import numpy as np
 import pytest
 
@@ -204,3 +206,47 @@ def test_tracking_law_kernel_equals_the_tracker_and_feed_forward_it_replaces(nam
         assert np.array_equal(tau_k, tau_r) and np.array_equal(kernel.tracker.accel, reference.tracker.accel), tau_k - tau_r
         m_k, bias_k = line_kernels.reflected_inertia_bias(*kernel._law_body, q_f, qd_f)
         assert np.array_equal(m_k, m) and np.array_equal(bias_k, bias), (m_k - m, bias_k - bias)
+
+
+def _column_fit_numpy(r, a, candidates, xi, sense, tol):
+    """The column fit written with numpy operations (the torque-loss isolation's formula)."""
+    best = None
+    rn = float(np.linalg.norm(r))
+    if rn == 0.0:
+        return None
+    for j in candidates:
+        col = a[:, j]
+        alpha = float(col @ r) / float(col @ col)
+        misfit = float(np.linalg.norm(r - alpha * col)) / rn
+        push = sense[j] if sense[j] != 0 else math.copysign(1.0, xi[j]) if xi[j] != 0 else 0.0
+        if push * alpha >= 0:
+            misfit += 1.0
+        if best is None or misfit < best[2]:
+            best = (j, alpha, misfit)
+    return None if best is None or best[2] > tol else best
+
+
+def test_torque_loss_column_fit_compiled_equals_its_numpy_formula():
+    """fdir.isolate_by_column (one compiled call, column_fit) against the numpy formula, bit
+    for bit: random residuals on arm2-, wrist3- and rrr3-sized A (columns strided views),
+    senses with bidirectional lines, commands of either sign or zero, failed lines, r = 0."""
+    from redundant_hil.supervisor.fdir import column_fit, isolate_by_column
+
+    rng = np.random.default_rng(11)
+    found = 0
+    for trial in range(3000):
+        n, k = ((2, 3), (3, 4), (3, 6))[trial % 3]
+        a = rng.normal(0, 1, (n, k))
+        r = np.zeros(n) if trial % 97 == 0 else rng.normal(0, 1, n)
+        if trial % 5 == 0:  # a residual along one column, as a loss makes it
+            r = rng.normal(0, 1) * a[:, trial % k] + rng.normal(0, 1e-3, n)
+        healthy = rng.random(k) > 0.15
+        sense = rng.choice([-1, 0, 1], k)
+        xi = rng.choice([-1.0, 0.0, 1.0], k) * rng.random(k)
+        tol = 0.2
+        expected = _column_fit_numpy(r, a, np.flatnonzero(healthy).tolist(), xi, sense, tol)
+        for fit in (isolate_by_column(r, a, healthy, xi, sense, tol),
+                    (lambda j, al, mi: None if j < 0 else (j, al, mi))(*column_fit.py_func(r, a, healthy, xi, sense, tol))):
+            assert fit == expected, (trial, fit, expected)
+        found += expected is not None
+    assert found > 300  # the comparison covers fits found, not only "none"

@@ -58,7 +58,7 @@ def test_slowed_down_clock_is_smooth_and_consistent():
     assert sl.clock(2.0)[1] == pytest.approx(0.4)
 
 
-def test_the_planner_leaves_toppras_logging_as_it_found_it(rrr3_arc):
+def test_the_planner_adds_no_log_handler_and_keeps_toppras_retry_notes_off_the_console(rrr3_arc):
     """Boot plans call toppra dozens of times: no call adds a console handler (each would
     print every later note once more), and toppra's notes of the retries it makes on a
     grid point just infeasible do not reach the user's console (errors still would)."""
