@@ -66,18 +66,18 @@ class LineDetection:
                                        predicted_counts, self.counts, self._line_state, self._detector_limits,
                                        self.timing.state, self.timing.score, self.timing.monitored)
         self.timing.end_cycle(gap, n_live > 0, self.t_s)
-        if alarms:
+        if alarms:  # (an isolation cycle: plain Python scalars, the threshold only for the text)
             age = self.timing.age_syncs
+            stuck, frozen, over = self.stuck_count.tolist(), self.frozen_count.tolist(), self.frozen_over.tolist()
             for i in np.flatnonzero(judged).tolist():
-                if self.stuck_count[i] >= fd.torque_stuck_cycles:
+                if stuck[i] >= fd.torque_stuck_cycles:
                     err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
                     found.append(Detection(i, "torque_stuck", cycle, LazyText("torque actual off the command by {:.4f} N m "
                                                                               "(TPDOs {} SYNCs old)", err, age)))
-                threshold = self.frozen_threshold_counts()[i]
-                if (self.frozen_count[i] >= fd.frozen_cycles and self.frozen_over[i] >= fd.frozen_confirm_cycles
-                        and not math.isnan(predicted_counts[i])):
+                if frozen[i] >= fd.frozen_cycles and over[i] >= fd.frozen_confirm_cycles and not math.isnan(predicted_counts[i]):
+                    threshold = float(self.frozen_threshold_counts()[i])
                     found.append(Detection(i, "encoder_frozen", cycle, LazyText("still for {} cycles, the other lines say {:.0f} counts off "
-                                                                                "(threshold {:.0f})", int(self.frozen_count[i]), float(self.frozen_motion[i]), float(threshold))))
+                                                                                "(threshold {:.0f})", int(frozen[i]), float(self.frozen_motion[i]), threshold)))
         return found
 
     def _unanswered_probes(self) -> list[int]:
@@ -168,7 +168,7 @@ class LineDetection:
         r_norm = math.sqrt(r @ r)
         if r_norm < self.torque_loss_floor_nm(a):
             return None
-        if np.any((self.frozen_count >= 2) & (self.frozen_over >= 1)):
+        if any(c >= 2 and o >= 1 for c, o in zip(self.frozen_count.tolist(), self.frozen_over.tolist())):
             # An encoder that stands still while the others move explains the residual
             # better than a torque loss: let the encoder detector decide.
             return None
@@ -184,13 +184,15 @@ class LineDetection:
         """Parity check of a torque-loss candidate: from the *other* lines (redundancy),
         is line j's mesh deflection still what its commanded torque would give?
         True = unloaded (a loss), False = loaded as commanded, None = cannot tell."""
-        others = self.healthy.copy()
-        others[j] = False
-        q_others = self._estimate_q(others, self.q, steps=1)
-        if q_others is None or self.bidirectional[j]:
+        if self.bidirectional[j]:
             return None
         load_deflection = abs(self.xi_cmd[j]) / self.stiffness[j]
         if load_deflection * self.counts_per_rad[j] < 8.0:
             return None  # a stiff mesh at a small torque: below what the encoders resolve
+        others = self.healthy.copy()
+        others[j] = False
+        q_others = self._estimate_q(others, self.q, steps=1)
+        if q_others is None:
+            return None
         deflection = self.sense[j] * (self.phi[j] - self.model.phi(q_others)[j])
         return bool(deflection < self.half_gap[j] + 0.5 * load_deflection)

@@ -16,8 +16,10 @@ from .scenario import SCENARIO_DIR, build, load_scenario
 
 # A still-redundant reaction with a flip (b3: s2's window over SDO), one with no plan
 # (b2: SAFE_STOP, five windows opened), one that leaves no spare line (arm2: two
-# windows opened, non-redundant tracking).
-SCENARIOS = ("rrr3_power_loss_b3", "rrr3_power_loss_b2", "arm2_power_loss_m1")
+# windows opened, non-redundant tracking); and arm2's other detectors' isolations (the
+# residual's column fit and parity check, the stuck and frozen detectors' alarms).
+SCENARIOS = ("rrr3_power_loss_b3", "rrr3_power_loss_b2", "arm2_power_loss_m1",
+             "arm2_torque_loss_m1", "arm2_torque_stuck_m1", "arm2_encoder_frozen_m1")
 REPEATS = {True: 1, False: 5}  # quick (structure only: one run keeps its noise) / full
 WINDOW_CYCLES = 25  # the isolation cycle and the 24 after it (50 ms at 500 Hz)
 
