@@ -4,9 +4,10 @@ tracks with the model at the low-passed state and the motor friction fed forward
 dozen numpy operations on 2..6 elements, ~1 us of call overhead apiece -- most of what made
 a degraded cycle longer than a redundant one. The redundant law runs through the same
 kernel (no friction fed forward), so the failure's first call of it is not a cold one.
-Tests hold each to its numpy formula; ``$HIL_SUPERVISOR_KERNEL=reference`` runs the
-tracking laws' numpy path (JointTracker.torque + the feed-forward) instead of
-``tracking_torque``."""
+The cycle's model at the joint estimate is one call too (``reflected_inertia_bias``).
+Tests hold each to its numpy formula; ``$HIL_SUPERVISOR_KERNEL=reference`` runs the numpy
+path of the tracking laws (JointTracker.torque + the feed-forward) and of the model
+(Mechanism.reflected_model) instead of ``tracking_torque`` and ``reflected_inertia_bias``."""
 from __future__ import annotations
 
 import math
@@ -19,7 +20,7 @@ from redundant_hil.mechanism.body_terms import body_mass_bias
 from .control import computed_torque_terms
 from .jit import compiled_lazily, kernel_helper
 
-KERNEL_ENV = "HIL_SUPERVISOR_KERNEL"  # "reference": the numpy path of the tracking laws
+KERNEL_ENV = "HIL_SUPERVISOR_KERNEL"  # "reference": the numpy path of the tracking laws and the model
 kernel_helper(body_mass_bias)
 
 
