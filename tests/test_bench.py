@@ -100,6 +100,11 @@ def test_lockstep_runs_are_sane(report):
         assert floor["logic_share_of_cycle"] == pytest.approx(floor["logic_us"] / run["wall_us_per_cycle"], abs=0.002)
         # the speed is the cycles': the boot's planning (the 3-RRR's failure plans) is apart
         assert run["timed_cycles"] >= 100 and run["whole_run_wall_s"] > run["timed_cycles"] * run["wall_us_per_cycle"] * 1e-6
+        # side by side in the same run: the supervisor's numpy path, against the same ceiling
+        ref = lock[name]["supervisor_reference"]
+        assert ref["passed"] == run["passed"] and ref["timed_cycles"] == run["timed_cycles"] and len(ref["real_time_factor_all_runs"]) == 5
+        assert ref["achieved_fraction_of_ceiling"] == pytest.approx(ref["real_time_factor"] / floor["ceiling_real_time_factor"], rel=0.02)
+        assert ref["logic_share_of_cycle"] == pytest.approx(1 - floor["total_us"] / ref["wall_us_per_cycle"], abs=0.002)
     # the replay carries the run's own traffic: SYNC + 3 RPDOs + 3 TPDOs per cycle, plus heartbeats
     assert 7.0 < lock["demo"]["floor_per_cycle"]["frames_per_cycle"] < 7.6
 

@@ -5,7 +5,8 @@ Sections:
   1 allocation   fast path vs plain cvxpy (supervisor.allocation.benchmark_allocation)
   -  plant       us per sub-step, numba kernel vs numpy reference (+ their agreement)
   2 lockstep     simulated seconds per wall second of whole scenarios (supervisor + rig),
-                 and the floor: the cycle's frames, allocation and plant replayed alone
+                 and the floor: the cycle's frames, allocation and plant replayed alone;
+                 beside each target's runs, the same with the supervisor's kernels off
   3 realtime     1 kHz across processes: `hil bus` + `hil rig` subprocesses, supervisor here,
                  and how late this host wakes an idle process for a 1 ms deadline
   4 bus_load     frames of a lockstep run on a passive node, bit-accurate worst-case length
@@ -74,22 +75,28 @@ def machine_info() -> dict:
 
 
 @contextmanager
-def _plant_kernel(choice: str | None):
-    """Force the plant kernel for the runs inside (plant.dynamics reads the variable per Plant)."""
-    from redundant_hil.plant.dynamics import KERNEL_ENV
-
-    old = os.environ.get(KERNEL_ENV)
+def _kernel_choice(variable: str, choice: str | None):
+    """Set the kernel switch ``variable`` to ``choice`` (None: unset) for the runs inside
+    (each part reads its switch when it is built: a Plant, a Supervisor)."""
+    old = os.environ.get(variable)
     if choice is None:
-        os.environ.pop(KERNEL_ENV, None)
+        os.environ.pop(variable, None)
     else:
-        os.environ[KERNEL_ENV] = choice
+        os.environ[variable] = choice
     try:
         yield
     finally:
         if old is None:
-            os.environ.pop(KERNEL_ENV, None)
+            os.environ.pop(variable, None)
         else:
-            os.environ[KERNEL_ENV] = old
+            os.environ[variable] = old
+
+
+def _plant_kernel(choice: str | None):
+    """Force the plant kernel for the runs inside."""
+    from redundant_hil.plant.dynamics import KERNEL_ENV
+
+    return _kernel_choice(KERNEL_ENV, choice)
 
 
 def _scenario(name: str, duration_s: float | None = None):
@@ -341,10 +348,16 @@ def bench_lockstep(quick: bool) -> dict:
     scenarios = {name: _scenario(name, 0.5 if quick else None) for name in LOCKSTEP_SCENARIOS if name in shipped}
     # Round robin (demo, arm2, rrr3, demo, ...): the machine's slow phases last seconds,
     # so the repetitions of one scenario should not all fall into the same one.
+    from redundant_hil.supervisor.line_kernels import KERNEL_ENV as SUPERVISOR_KERNEL_ENV
+
     runs = {name: [] for name in scenarios}
+    reference_runs = {name: [] for name in scenarios if _lockstep_target(name) is not None}
     for _ in range(LOCKSTEP_REPEATS):
         for name, sc in scenarios.items():
             runs[name].append(_lockstep_once(sc))
+            if name in reference_runs:  # side by side: the supervisor's numpy path (its kernels' reference)
+                with _kernel_choice(SUPERVISOR_KERNEL_ENV, "reference"):
+                    reference_runs[name].append(_lockstep_once(sc))
     for name in LOCKSTEP_SCENARIOS:
         if name not in shipped:
             out[name] = {"not_measured": f"scenario {name!r} is not shipped yet"}
@@ -357,7 +370,7 @@ def bench_lockstep(quick: bool) -> dict:
                 with _plant_kernel("reference"):  # the same run on the numpy plant: before / after
                     out[name]["reference"] = _lockstep(sc)
         rtf = out[name]["kernel"]["real_time_factor"]
-        target = 20.0 if name == DEMO_SCENARIO else 5.0 if name.startswith("rrr3") else None
+        target = _lockstep_target(name)
         if target is not None:
             out[name]["target_real_time_factor"] = target
             out[name]["target_met"] = rtf is not None and rtf >= target
@@ -368,7 +381,15 @@ def bench_lockstep(quick: bool) -> dict:
             floor["logic_share_of_cycle"] = _r((wall_us - floor["total_us"]) / wall_us, 3)
             floor["achieved_fraction_of_ceiling"] = _r(rtf / floor["ceiling_real_time_factor"], 3)
             floor["logic_budget_at_target_us"] = _r(sc.period_s * 1e6 / target - floor["total_us"], 1)
+            ref = out[name]["supervisor_reference"] = _fastest(reference_runs[name])
+            ref["logic_share_of_cycle"] = _r((ref["wall_us_per_cycle"] - floor["total_us"]) / ref["wall_us_per_cycle"], 3)
+            ref["achieved_fraction_of_ceiling"] = _r(ref["real_time_factor"] / floor["ceiling_real_time_factor"], 3)
     return out
+
+
+def _lockstep_target(name: str) -> float | None:
+    """The lockstep real-time target of a scenario (the demo 20x, the 3-RRR 5x), if any."""
+    return 20.0 if name == DEMO_SCENARIO else 5.0 if name.startswith("rrr3") else None
 
 
 # ---------------------------------------------------------------------------- 4 bus load

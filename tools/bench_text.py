@@ -54,6 +54,10 @@ def summary_text(report: dict) -> str:
                          f"{f['allocation_us']} + plant {f['plant_us']} = {f['total_us']} us, ceiling {f['ceiling_real_time_factor']}x; "
                          f"the rest (Python logic) {f['logic_us']} us now ({100 * f['logic_share_of_cycle']:.0f} % of the cycle), "
                          f"{f['logic_budget_at_target_us']} us at the target; achieved {100 * f['achieved_fraction_of_ceiling']:.0f} % of the ceiling")
+        if "supervisor_reference" in r:
+            ref = r["supervisor_reference"]
+            lines.append(f"  {'':<14} supervisor kernels off (HIL_SUPERVISOR_KERNEL=reference), same run: {ref['real_time_factor']:.2f}x, "
+                         f"{100 * ref['achieved_fraction_of_ceiling']:.0f} % of the ceiling, logic {100 * ref['logic_share_of_cycle']:.0f} % of the cycle")
     rt = s["realtime_cross_process"]
     lines.append(f"3 real time across processes ({rt['scenario']}, {rt['seconds']:g} s at {1 / rt['period_s']:g} Hz): "
                  f"{rt['achieved_rate_hz']} Hz achieved, cycle p50 / p99 / max {rt['cycle_time_us']['p50_us']} / "
