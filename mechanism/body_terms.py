@@ -1,6 +1,6 @@
 """The rigid body's M(q) and bias(q, qd) as plain arithmetic on arrays, for compiled code:
-numba compiles ``body_mass_bias`` into the kernels that call it (the supervisor's
-non-redundant law, ``supervisor.line_kernels``); this module imports no numba, so the
+numba compiles ``body_mass_bias`` into the kernels that call it (the supervisor's tracking
+laws and its model at the estimate, ``supervisor.line_kernels``); this module imports no numba, so the
 supervisor still imports without it. model.Planar2R / DiagonalInertia stay the reference.
 """
 from __future__ import annotations

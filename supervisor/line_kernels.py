@@ -63,15 +63,18 @@ def friction_terms(a, qd_ref, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
 friction_feedforward = compiled_lazily(friction_terms)
 
 
-@compiled_lazily
-def reflected_inertia_bias(body_kind, body_params, rotor_inertia_kgm2, q, qd):
-    """Mechanism.reflected_model of a machine with a constant A, but A, in one call: (M(q) +
-    A J_m A^T, bias(q, qd)), the same operations in their order."""
+@kernel_helper
+def reflected_terms(body_kind, body_params, rotor_inertia_kgm2, q, qd):
+    """Mechanism.reflected_model of a machine with a constant A, but A: (M(q) + A J_m A^T,
+    bias(q, qd)), the same operations in their order."""
     n = q.shape[0]
     m = np.empty((n, n))
     bias = np.empty(n)
     body_mass_bias(body_kind, body_params, q, qd, m, bias)
     return m + rotor_inertia_kgm2, bias
+
+
+reflected_inertia_bias = compiled_lazily(reflected_terms)
 
 
 @compiled_lazily
@@ -82,9 +85,6 @@ def tracking_torque(body_kind, body_params, rotor_inertia_kgm2, kp, kd, q, qd, q
     the motor friction fed forward at qd_ref (``friction_terms``; zero coefficients for the
     redundant law). Returns (tau, accel), the operations of JointTracker.torque and
     Supervisor._motor_friction_feedforward in their order."""
-    n = q.shape[0]
-    m = np.empty((n, n))
-    bias = np.empty(n)
-    body_mass_bias(body_kind, body_params, q, qd, m, bias)
-    tau, accel = computed_torque_terms(m + rotor_inertia_kgm2, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref)
+    m, bias = reflected_terms(body_kind, body_params, rotor_inertia_kgm2, q, qd)
+    tau, accel = computed_torque_terms(m, bias, kp, kd, q, qd, q_ref, qd_ref, qdd_ref)
     return tau + friction_terms(a, qd_ref, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s), accel
