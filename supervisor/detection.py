@@ -8,7 +8,8 @@ import math
 import numpy as np
 
 from . import small_linalg
-from .fdir import LIM_FROZEN_ARMED, Detection, frozen_threshold_counts, isolate_by_column, update_line_detectors
+from .fdir import (LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, frozen_threshold_counts, loss_candidate,
+                   update_line_detectors)
 from .master import PROBE_INDEX
 from .modes import REDUNDANT, SAFE_STOP, LazyText
 
@@ -18,6 +19,13 @@ def _sigma_max(a: np.ndarray) -> float:
     every = np.ones(a.shape[1], bool)
     return math.sqrt(max(small_linalg.gram_eigenvalue_range(a, every, np.ones(a.shape[0]), False)[1], 0.0))
 
+
+
+def torque_loss_text(n: int) -> str:
+    """The template of a torque-loss detection's text, for n joints (made once: the isolation
+    cycle only hands it the numbers)."""
+    residual = ", ".join(["{:.3f}"] * n)
+    return f"joint residual [{residual}] N m fits line {{}} (torque error {{:.4f}} N m, misfit {{:.2f}}){{}}"
 
 
 class LineDetection:
@@ -53,10 +61,9 @@ class LineDetection:
         # lines say it moved.
         n_live = np.count_nonzero(live)
         # Predictions from the start (the frozen detector learns their noise), alarms after it.
-        if n_live > self.n:
-            predicted_counts = self._leave_one_out_phi(live) * self.counts_per_rad
-        else:
-            predicted_counts = self._no_prediction
+        # (Kept for the torque-loss parity check later in the cycle, _mesh_unloaded.)
+        self._phi_from_others = self._leave_one_out_phi(live) if n_live > self.n else self._no_prediction
+        predicted_counts = self._phi_from_others * self.counts_per_rad
         self._detector_limits[LIM_FROZEN_ARMED] = 1.0 if self._started else 0.0
         judged = live
         if self._window_changing:  # lines whose new torque window the drive may not hold yet
@@ -66,16 +73,21 @@ class LineDetection:
                                        predicted_counts, self.counts, self._line_state, self._detector_limits,
                                        self.timing.state, self.timing.score, self.timing.monitored)
         self.timing.end_cycle(gap, n_live > 0, self.t_s)
-        if alarms:  # (an isolation cycle: plain Python scalars, the threshold only for the text)
+        if alarms:
+            # An isolation cycle: plain Python on lists. numpy calls that no other cycle makes
+            # (flatnonzero, reductions) cost 20-30 us each here, their code gone cold.
             age = self.timing.age_syncs
             stuck, frozen, over = self.stuck_count.tolist(), self.frozen_count.tolist(), self.frozen_over.tolist()
-            for i in np.flatnonzero(judged).tolist():
+            for i, judged_i in enumerate(judged.tolist()):
+                if not judged_i:
+                    continue
                 if stuck[i] >= fd.torque_stuck_cycles:
-                    err = float(np.min(np.abs(self.torque_actual[i] - expected[max(age - 1, 0):age + 2, i])))
+                    actual = float(self.torque_actual[i])
+                    err = min(abs(actual - e) for e in expected[max(age - 1, 0):age + 2, i].tolist())
                     found.append(Detection(i, "torque_stuck", cycle, LazyText("torque actual off the command by {:.4f} N m "
                                                                               "(TPDOs {} SYNCs old)", err, age)))
                 if frozen[i] >= fd.frozen_cycles and over[i] >= fd.frozen_confirm_cycles and not math.isnan(predicted_counts[i]):
-                    threshold = float(self.frozen_threshold_counts()[i])
+                    threshold = float(frozen_threshold(self._line_state, self._detector_limits, i))
                     found.append(Detection(i, "encoder_frozen", cycle, LazyText("still for {} cycles, the other lines say {:.0f} counts off "
                                                                                 "(threshold {:.0f})", int(frozen[i]), float(self.frozen_motion[i]), threshold)))
         return found
@@ -133,7 +145,7 @@ class LineDetection:
         if found is None:
             self.residual_count = self.residual_over_bound = 0
             return []
-        j, alpha, misfit, r_norm = found
+        j, alpha, misfit, r_norm, parity = found
         bound = self.loss_bounds.model_error_nm
         same = j == self.residual_line
         self.residual_count = self.residual_count + 1 if same else 1
@@ -147,52 +159,26 @@ class LineDetection:
         # bound for the whole debounce (the 3-RRR circle's start fits b2 for many cycles below it).
         if self.residual_count < fd.torque_cycles or r_norm < bound:
             return []
-        unloaded = self._mesh_unloaded(j)
-        if unloaded is False:
+        if parity == MESH_LOADED:
             # The residual looks like line j's torque, but its mesh is still loaded as
             # commanded: an unmodelled load on the machine, not a lost drive. Wait.
             self.unexplained_residual_cycles += 1
             return []
-        if unloaded is None and self.residual_over_bound < fd.torque_cycles:
+        if parity == MESH_UNKNOWN and self.residual_over_bound < fd.torque_cycles:
             return []
-        how = "" if unloaded is None else "; its mesh has unloaded"
-        return [Detection(j, "torque_loss", self.master.cycle, LazyText("joint residual {} N m fits line {} (torque error {:.4f} N m, misfit {:.2f}){}",
-                                                                       np.round(r, 3).tolist(), j + 1, alpha, misfit, how))]
+        how = "" if parity == MESH_UNKNOWN else "; its mesh has unloaded"
+        return [Detection(j, "torque_loss", self.master.cycle, LazyText(self._torque_loss_text, *r.tolist(), j + 1, alpha, misfit, how))]
 
-    def _torque_loss_candidate(self, r: np.ndarray) -> tuple[int, float, float, float] | None:
+    def _torque_loss_candidate(self, r: np.ndarray) -> tuple[int, float, float, float, int] | None:
         """The line whose loss the residual r fits this cycle, (line, torque error, misfit,
-        |r|), or None: r under the floor, an encoder standing still that explains it
-        better, no column fitting with the sign of a loss, or only part of the torque."""
+        |r|, parity verdict), or None: r under the floor, or no loss fits it (``fdir.loss_candidate``)."""
         fd = self.config.fdir
         a = self._a
         r_norm = math.sqrt(r @ r)
         if r_norm < self.torque_loss_floor_nm(a):
             return None
-        if any(c >= 2 and o >= 1 for c, o in zip(self.frozen_count.tolist(), self.frozen_over.tolist())):
-            # An encoder that stands still while the others move explains the residual
-            # better than a torque loss: let the encoder detector decide.
-            return None
-        best = isolate_by_column(r, a, self.healthy, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance)
-        if best is None:
-            return None
-        j, alpha, misfit = best
-        if abs(alpha) < fd.loss_fraction * abs(self.loss_bounds.xi_seen[j]):
-            return None  # only part of line j's torque missing: a model error or a transient, not a loss
-        return j, alpha, misfit, r_norm
-
-    def _mesh_unloaded(self, j: int) -> bool | None:
-        """Parity check of a torque-loss candidate: from the *other* lines (redundancy),
-        is line j's mesh deflection still what its commanded torque would give?
-        True = unloaded (a loss), False = loaded as commanded, None = cannot tell."""
-        if self.bidirectional[j]:
-            return None
-        load_deflection = abs(self.xi_cmd[j]) / self.stiffness[j]
-        if load_deflection * self.counts_per_rad[j] < 8.0:
-            return None  # a stiff mesh at a small torque: below what the encoders resolve
-        others = self.healthy.copy()
-        others[j] = False
-        q_others = self._estimate_q(others, self.q, steps=1)
-        if q_others is None:
-            return None
-        deflection = self.sense[j] * (self.phi[j] - self.model.phi(q_others)[j])
-        return bool(deflection < self.half_gap[j] + 0.5 * load_deflection)
+        j, alpha, misfit, parity = loss_candidate(r, a, self.healthy, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance,
+                                                  self.frozen_count, self.frozen_over, self.loss_bounds.xi_seen, fd.loss_fraction,
+                                                  self.bidirectional, self.stiffness, self.counts_per_rad, self._phi_from_others,
+                                                  self.phi, self._delta, self.sense, self.half_gap)
+        return None if j < 0 else (j, alpha, misfit, r_norm, parity)

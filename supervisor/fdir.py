@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .jit import compiled_lazily
+from .jit import compiled_lazily, kernel_helper
 from .modes import LazyText
 
 
@@ -307,7 +307,7 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
             if state[PREDICTION_VARIANCE, i] <= 0.0:  # first prediction: the prior
                 state[PREDICTION_BIAS, i] = err
                 state[PREDICTION_VARIANCE, i] = limits[LIM_FROZEN_COUNTS] ** 2
-            threshold = max(limits[LIM_FROZEN_COUNTS], limits[LIM_FROZEN_SIGMAS] * math.sqrt(state[PREDICTION_VARIANCE, i]))
+            threshold = frozen_threshold(state, limits, i)
             dev = err - state[PREDICTION_BIAS, i]
             over = abs(dev) > threshold
             if counts[i] == state[PREVIOUS_COUNTS, i]:
@@ -336,9 +336,16 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
     return alarms
 
 
+@kernel_helper
+def frozen_threshold(state, limits, i):
+    """Line i's encoder-frozen threshold T of ``update_line_detectors`` now (counts): the
+    floor, or ``frozen_sigmas`` standard deviations of the prediction's error."""
+    return max(limits[LIM_FROZEN_COUNTS], limits[LIM_FROZEN_SIGMAS] * math.sqrt(max(state[PREDICTION_VARIANCE, i], 0.0)))
+
+
 def frozen_threshold_counts(state, limits) -> np.ndarray:
-    """Per line, the encoder-frozen threshold T of ``update_line_detectors`` now (counts)."""
-    return np.maximum(limits[LIM_FROZEN_COUNTS], limits[LIM_FROZEN_SIGMAS] * np.sqrt(np.maximum(state[PREDICTION_VARIANCE], 0.0)))
+    """Per line, ``frozen_threshold`` (counts)."""
+    return np.array([frozen_threshold(state, limits, i) for i in range(state.shape[1])])
 
 
 class TpdoTiming:
@@ -483,9 +490,9 @@ def isolate_by_column(r: np.ndarray, a: np.ndarray, healthy: np.ndarray, xi: np.
     return None if j < 0 else (j, alpha, misfit)
 
 
-@compiled_lazily
-def column_fit(r, a, healthy, xi, sense, tol):
-    """``isolate_by_column`` in one call, (-1, 0, 0) for none: per healthy line j, alpha =
+@kernel_helper
+def fit_column(r, a, healthy, xi, sense, tol):
+    """``isolate_by_column`` in one call (``column_fit``), (-1, 0, 0) for none: per healthy line j, alpha =
     A_j.r / A_j.A_j and misfit = |r - alpha A_j| / |r|, plus 1 when alpha adds torque in the
     drive's own direction (sense, or the sign of its command where bidirectional); the
     least misfit, first on a tie, if within ``tol``. Dot products as loops, in numpy's order."""
@@ -519,3 +526,47 @@ def column_fit(r, a, healthy, xi, sense, tol):
     if best_j >= 0 and best_misfit <= tol:
         return best_j, best_alpha, best_misfit
     return -1, 0.0, 0.0
+
+
+column_fit = compiled_lazily(fit_column)
+
+# The parity check's verdicts (``mesh_unloaded``).
+MESH_UNKNOWN, MESH_LOADED, MESH_UNLOADED = -1, 0, 1
+
+
+@kernel_helper
+def mesh_unloaded(j, bidirectional, xi, stiffness_nm_per_rad, counts_per_rad, phi_from_others, phi, delta, sense, half_gap_rad):
+    """Parity check of a torque-loss candidate j: from the *other* lines (redundancy), is
+    line j's mesh deflection still what its commanded torque xi_j would give? The other
+    lines' word is their leave-one-out motor angle of line j (``phi_from_others``: h_j(q)
+    of their fit plus line j's expected deflection delta_j), so the mesh's deflection is
+    phi_j - h_j. MESH_UNLOADED (a loss), MESH_LOADED (loaded as commanded) or MESH_UNKNOWN:
+    a bidirectional line, a deflection below what the encoders resolve, no prediction."""
+    if bidirectional[j]:
+        return MESH_UNKNOWN
+    load_deflection = abs(xi[j]) / stiffness_nm_per_rad[j]
+    if load_deflection * counts_per_rad[j] < 8.0:
+        return MESH_UNKNOWN  # a stiff mesh at a small torque
+    if math.isnan(phi_from_others[j]):
+        return MESH_UNKNOWN  # the other live lines do not span the joints (or line j sent nothing)
+    deflection = sense[j] * (phi[j] - phi_from_others[j] + delta[j])
+    return MESH_UNLOADED if deflection < half_gap_rad[j] + 0.5 * load_deflection else MESH_LOADED
+
+
+@compiled_lazily
+def loss_candidate(r, a, healthy, xi, sense_kept, tol, frozen_cycles, frozen_over_cycles, xi_seen, loss_fraction,
+                   bidirectional, stiffness_nm_per_rad, counts_per_rad, phi_from_others, phi, delta, sense, half_gap_rad):
+    """A residual over the floor: the line whose loss it fits, (j, alpha, misfit, parity), or
+    j = -1. None when an encoder standing still explains r better (a line with 2 or more
+    still cycles, one over its threshold: the encoder detector decides), when no column fits
+    (``fit_column``, ``sense_kept`` the allocation's senses), or when only part of line j's
+    torque is missing (|alpha| < loss_fraction |xi_seen_j|: a model error or a transient).
+    ``parity``: ``mesh_unloaded`` for j. One call, as the isolation cycle makes it."""
+    for i in range(frozen_cycles.size):
+        if frozen_cycles[i] >= 2 and frozen_over_cycles[i] >= 1:
+            return -1, 0.0, 0.0, MESH_UNKNOWN
+    j, alpha, misfit = fit_column(r, a, healthy, xi, sense_kept, tol)
+    if j < 0 or abs(alpha) < loss_fraction * abs(xi_seen[j]):
+        return -1, 0.0, 0.0, MESH_UNKNOWN
+    return j, alpha, misfit, mesh_unloaded(j, bidirectional, xi, stiffness_nm_per_rad, counts_per_rad, phi_from_others, phi,
+                                           delta, sense, half_gap_rad)

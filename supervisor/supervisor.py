@@ -26,14 +26,14 @@ from redundant_hil.mechanism.body_terms import pack_body
 from redundant_hil.protocol import cia402, pdo, units
 
 from . import line_kernels, patterns
-from .detection import LineDetection
+from .detection import LineDetection, torque_loss_text
 from .modes import DEGRADED, REDUNDANT, SAFE_STOP, ModeEvent  # noqa: F401 (named here for the package's users)
 from .reaction import Reaction
 from .patterns import PlannedMotion
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
 from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES,
-                   Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming, column_fit)
+                   Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming, loss_candidate)
 from .jit import compiled_lazily
 from .master import CanopenMaster, MasterConfig
 from .stops import LinkLost, require_finite
@@ -215,6 +215,8 @@ class Supervisor(LineDetection, Reaction):
                                           fd.frozen_sigmas, fd.frozen_confirm_cycles, fd.frozen_noise_cycles, 0.0], float)
         assert self._detector_limits.size == DETECTOR_LIMITS
         self._no_prediction = np.full(self.k, np.nan)
+        self._phi_from_others = self._no_prediction  # this cycle's leave-one-out motor angles (detection.py)
+        self._torque_loss_text = torque_loss_text(self.n)
         self.residual_count = 0  # torque-loss debounce: cycles the residual has fitted residual_line's loss
         self.residual_over_bound = 0  # ... of them, the last ones in a row over the model-error bound
         self.residual_line = -1
@@ -302,9 +304,12 @@ class Supervisor(LineDetection, Reaction):
         with _ScratchCopy(self) as scratch:
             for c in (1, scratch.tracking, scratch.tracking + 1):  # start-up; tracking; the detectors once started
                 scratch.cycle(c)
-        # The torque-loss candidate's column fit runs only once a residual clears its floor.
-        column_fit(np.ones(self.n), self.model.structure_matrix(self.q), self.healthy, self.xi_cmd, self.allocation_sense(),
-                   self.config.fdir.fit_tolerance)
+        # The torque-loss candidate (column fit, parity check) runs only once a residual clears its floor.
+        fd = self.config.fdir
+        loss_candidate(np.ones(self.n), self.model.structure_matrix(self.q), self.healthy, self.xi_cmd, self.allocation_sense(),
+                       fd.fit_tolerance, self.frozen_count, self.frozen_over, self.loss_bounds.xi_seen, fd.loss_fraction,
+                       self.bidirectional, self.stiffness, self.counts_per_rad, self._phi_from_others, self.phi, self._delta,
+                       self.sense, self.half_gap)
 
     def _rehearse_reactions(self) -> None:
         """Once per line, on a scratch copy that has this boot's plans: the line falls silent,

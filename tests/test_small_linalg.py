@@ -250,3 +250,64 @@ def test_torque_loss_column_fit_compiled_equals_its_numpy_formula():
             assert fit == expected, (trial, fit, expected)
         found += expected is not None
     assert found > 300  # the comparison covers fits found, not only "none"
+
+
+def _loss_candidate_numpy(r, a, healthy, xi, sense_kept, tol, frozen, frozen_over, xi_seen, loss_fraction,
+                          bidirectional, stiffness, counts_per_rad, from_others, phi, delta, sense, half_gap):
+    """The torque-loss candidate written with numpy operations: the frozen-encoder veto, the
+    column fit, the partial-loss refusal, then the parity check of the line found."""
+    from redundant_hil.supervisor.fdir import MESH_LOADED, MESH_UNKNOWN, MESH_UNLOADED
+
+    if np.any((frozen >= 2) & (frozen_over >= 1)):
+        return None
+    best = _column_fit_numpy(r, a, np.flatnonzero(healthy).tolist(), xi, sense_kept, tol)
+    if best is None or abs(best[1]) < loss_fraction * abs(xi_seen[best[0]]):
+        return None
+    j = best[0]
+    load = abs(xi[j]) / stiffness[j]
+    if bidirectional[j] or load * counts_per_rad[j] < 8.0 or np.isnan(from_others[j]):
+        return best + (MESH_UNKNOWN,)
+    deflection = sense[j] * (phi[j] - (from_others[j] - delta[j]))  # phi_j - h_j(q) of the other lines' fit
+    return best + (MESH_UNLOADED if deflection < half_gap[j] + 0.5 * load else MESH_LOADED,)
+
+
+def test_torque_loss_candidate_compiled_equals_its_numpy_formula():
+    """fdir.loss_candidate, the isolation cycle's one call (veto, fit, refusal, parity), against
+    the same steps written with numpy: random residuals and states on arm2-, wrist3- and
+    rrr3-sized machines, frozen encoders, partial losses, bidirectional lines, stiff meshes at
+    small torques, lines the others cannot predict, meshes loaded and unloaded."""
+    from redundant_hil.supervisor.fdir import MESH_LOADED, MESH_UNLOADED, loss_candidate
+
+    rng = np.random.default_rng(12)
+    verdicts = {MESH_LOADED: 0, MESH_UNLOADED: 0}
+    for trial in range(3000):
+        n, k = ((2, 3), (3, 4), (3, 6))[trial % 3]
+        a = rng.normal(0, 1, (n, k))
+        j_lost = trial % k
+        xi = rng.choice([-1.0, 1.0], k) * rng.uniform(0.05, 2.0, k)
+        r = -xi[j_lost] * a[:, j_lost] * rng.uniform(0.3, 1.2) + rng.normal(0, 1e-3, n)
+        healthy = rng.random(k) > 0.1
+        sense = np.sign(xi).astype(int)
+        bidirectional = rng.random(k) < 0.15
+        sense_kept = np.where(bidirectional, 0, sense)
+        frozen = rng.choice([0.0, 1.0, 2.0, 3.0], k, p=[0.85, 0.05, 0.05, 0.05])
+        frozen_over = rng.choice([0.0, 1.0], k, p=[0.7, 0.3])
+        xi_seen = xi * rng.uniform(0.5, 1.5, k)
+        stiffness = rng.uniform(50.0, 5000.0, k)
+        counts_per_rad = np.full(k, 4096 / (2 * math.pi)) * rng.choice([1.0, 100.0], k)
+        half_gap = np.full(k, 1e-3)
+        phi = rng.normal(0, 1, k)
+        delta = sense * (half_gap + np.abs(xi) / stiffness)
+        # The other lines' prediction: the mesh deflected by its load, by nothing, or unknown.
+        unloaded = rng.random(k) < 0.5
+        from_others = phi + delta - sense * np.where(unloaded, 0.0, half_gap + np.abs(xi) / stiffness)
+        from_others[rng.random(k) < 0.05] = np.nan
+        args = (r, a, healthy, xi, sense_kept, 0.2, frozen, frozen_over, xi_seen, 0.5,
+                bidirectional, stiffness, counts_per_rad, from_others, phi, delta, sense, half_gap)
+        expected = _loss_candidate_numpy(*args)
+        for fit in (loss_candidate(*args), loss_candidate.py_func(*args)):
+            got = None if fit[0] < 0 else tuple(fit)
+            assert got == expected, (trial, got, expected)
+        if expected is not None and expected[3] in verdicts:
+            verdicts[expected[3]] += 1
+    assert min(verdicts.values()) > 100  # both verdicts compared, not only "cannot tell"
