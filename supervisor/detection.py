@@ -8,8 +8,7 @@ import math
 import numpy as np
 
 from . import small_linalg
-from .fdir import (LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, frozen_threshold_counts, loss_candidate,
-                   update_line_detectors)
+from .fdir import LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, loss_candidate, update_line_detectors
 from .master import PROBE_INDEX
 from .modes import REDUNDANT, SAFE_STOP, LazyText
 
@@ -114,16 +113,12 @@ class LineDetection:
             self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {t.unmonitored_s:.3f} s for steady TPDO timing "
                                   f"({t.gaps_unmonitored} measurement gaps since): the bus, the drives or this host miss the cycle")
 
-    def frozen_threshold_counts(self) -> np.ndarray:
-        """Per line, the counts the other lines' prediction must be off a still encoder
-        before it counts as frozen (fdir.update_line_detectors)."""
-        return frozen_threshold_counts(self._line_state, self._detector_limits)
-
-    def torque_loss_threshold_nm(self, a: np.ndarray) -> float:
+    def torque_loss_threshold_nm(self, a: np.ndarray, floor_nm: float | None = None) -> float:
         """The joint residual |r| a torque loss must exceed now (FdirConfig, torque loss):
         the floor (joint torque per unit drive torque x drive size), the share of the
-        commanded wrench, and what a model error of ``model_error_bound`` can leave."""
-        return max(self.torque_loss_floor_nm(a), self.loss_bounds.model_error_nm)
+        commanded wrench, and what a model error of ``model_error_bound`` can leave.
+        ``floor_nm``: ``torque_loss_floor_nm(a)`` where the caller has it already."""
+        return max(self.torque_loss_floor_nm(a) if floor_nm is None else floor_nm, self.loss_bounds.model_error_nm)
 
     def torque_loss_floor_nm(self, a: np.ndarray) -> float:
         """The floor and the commanded share of ``torque_loss_threshold_nm`` (no model error):

@@ -343,11 +343,6 @@ def frozen_threshold(state, limits, i):
     return max(limits[LIM_FROZEN_COUNTS], limits[LIM_FROZEN_SIGMAS] * math.sqrt(max(state[PREDICTION_VARIANCE, i], 0.0)))
 
 
-def frozen_threshold_counts(state, limits) -> np.ndarray:
-    """Per line, ``frozen_threshold`` (counts)."""
-    return np.array([frozen_threshold(state, limits, i) for i in range(state.shape[1])])
-
-
 class TpdoTiming:
     """How many SYNCs old the TPDOs are (a latency all drives share, acquired after every
     measurement gap by ``update_line_detectors``), and whether the timing has been steady

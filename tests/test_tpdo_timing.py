@@ -164,8 +164,8 @@ def test_a_frozen_encoder_whose_shaft_creeps_away_is_found_the_threshold_does_no
 
     for c in range(600):  # moving, the noise (s ~ 5 counts) learnt
         assert cycle(c, 0) == 0
-    threshold = fdir.frozen_threshold_counts(state, limits)[0]
+    threshold = fdir.frozen_threshold(state, limits, 0)
     assert 30.0 < threshold < 240.0  # learning down from the 30-count prior
     alarm = next(c for c in range(600, 1200) if cycle(c, 600) and state[fdir.FROZEN_OVER_CYCLES, 0] >= 3)
     assert alarm - 600 <= threshold / 3.0 + 8  # once the creep passes it, and 3 cycles over
-    assert fdir.frozen_threshold_counts(state, limits)[0] == pytest.approx(threshold, rel=0.05)
+    assert fdir.frozen_threshold(state, limits, 0) == pytest.approx(threshold, rel=0.05)

@@ -29,7 +29,7 @@ Observability criteria (from the run, against the detector's own threshold at th
   healthy drive's own lag would not have left it yet, cannot show;
 * ``encoder_frozen``: from the first cycle on which the line's true motor angle has left
   the frozen reading by more than the detector's threshold
-  (``Supervisor.frozen_threshold_counts``): a frozen encoder on a still line cannot show;
+  (``fdir.frozen_threshold``): a frozen encoder on a still line cannot show;
 * ``torque_loss``: as the detector counts, from the first cycle on which the lost torque
   seen at the joints, |xi_j| |A_j|, has exceeded the floor and the commanded share
   (``Supervisor.torque_loss_floor_nm``) for ``torque_cycles`` cycles in a row, the last of
@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from redundant_hil.protocol import units
+from redundant_hil.supervisor.fdir import frozen_threshold
 from redundant_hil.supervisor.modes import REDUNDANT
 
 from .evaluation import ACTUATOR_FAULTS, LATENCY_BUDGET_CYCLES
@@ -116,15 +117,16 @@ class ObservabilityProbe:
                 angle = float(self.rig.state.phi[j]) * self._cpr[j]
                 if self._ref[n] is None:
                     self._ref[n] = angle
-                over = abs(angle - self._ref[n]) > float(self.sv.frozen_threshold_counts()[j])
+                over = abs(angle - self._ref[n]) > float(frozen_threshold(self.sv._line_state, self.sv._detector_limits, j))
                 need = 1
             else:  # torque_loss, as the detector counts: over the floor, the last over the bound
                 a = self.sv._a
                 lost = abs(float(self.sv.xi_cmd[j])) * float(np.linalg.norm(a[:, j]))
-                over = mode == REDUNDANT and lost > self.sv.torque_loss_floor_nm(a)  # the detector needs redundancy
+                floor = self.sv.torque_loss_floor_nm(a)
+                over = mode == REDUNDANT and lost > floor  # the detector needs redundancy
                 need = fd.torque_cycles
             self._run[n] = self._run[n] + 1 if over else 0
-            if self._run[n] >= need and (f.kind != "torque_loss" or lost > self.sv.torque_loss_threshold_nm(a)):
+            if self._run[n] >= need and (f.kind != "torque_loss" or lost > self.sv.torque_loss_threshold_nm(a, floor)):
                 self.observable_s[n] = t_s - (need - 1) * self.sc.period_s
         self._healthy_before = self.sv.healthy.copy()
         self._applied_before = self.sv.lag.applied.copy()
