@@ -10,7 +10,7 @@ import numpy as np
 from . import small_linalg
 from .fdir import LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, loss_candidate, update_line_detectors
 from .master import PROBE_INDEX
-from .modes import REDUNDANT, SAFE_STOP, LazyText
+from .modes import REDUNDANT, SAFE_STOP, LazyText, LazyValue
 
 
 def _sigma_max(a: np.ndarray) -> float:
@@ -18,6 +18,12 @@ def _sigma_max(a: np.ndarray) -> float:
     every = np.ones(a.shape[1], bool)
     return math.sqrt(max(small_linalg.gram_eigenvalue_range(a, every, np.ones(a.shape[0]), False)[1], 0.0))
 
+
+
+def _nearest_off_nm(actual_nm: float, expected_by_age_nm: np.ndarray, age: int, i: int) -> float:
+    """How far line i's reported torque is off the nearest of those its healthy drive's lag
+    would report at the TPDO ages compared (``age`` and one SYNC either side)."""
+    return float(np.min(np.abs(actual_nm - expected_by_age_nm[max(age - 1, 0):age + 2, i])))
 
 
 def torque_loss_text(n: int) -> str:
@@ -81,10 +87,9 @@ class LineDetection:
                 if not judged_i:
                     continue
                 if stuck[i] >= fd.torque_stuck_cycles:
-                    actual = float(self.torque_actual[i])
-                    err = min(abs(actual - e) for e in expected[max(age - 1, 0):age + 2, i].tolist())
+                    off = LazyValue(_nearest_off_nm, float(self.torque_actual[i]), expected.copy(), age, i)
                     found.append(Detection(i, "torque_stuck", cycle, LazyText("torque actual off the command by {:.4f} N m "
-                                                                              "(TPDOs {} SYNCs old)", err, age)))
+                                                                              "(TPDOs {} SYNCs old)", off, age)))
                 if frozen[i] >= fd.frozen_cycles and over[i] >= fd.frozen_confirm_cycles and not math.isnan(predicted_counts[i]):
                     threshold = float(frozen_threshold(self._line_state, self._detector_limits, i))
                     found.append(Detection(i, "encoder_frozen", cycle, LazyText("still for {} cycles, the other lines say {:.0f} counts off "

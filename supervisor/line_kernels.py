@@ -44,6 +44,21 @@ def blended_deflection(xi_nm, sense, bidirectional, half_gap_rad, stiffness_nm_p
     return out
 
 
+@compiled_lazily
+def failed_lines_wrench(a, applied_by_failed, fresh, torque_actual_nm):
+    """The joint wrench A w that failed lines still apply while their drives stop: w_j their
+    reported torque where ``applied_by_failed`` and ``fresh``, 0 elsewhere
+    (``Supervisor._failed_lines_wrench``). Zero without any such line; for one, bit for bit
+    numpy's ``a @ w``; for more, the products summed in line order."""
+    n, k = a.shape
+    out = np.zeros(n)
+    for j in range(k):
+        if applied_by_failed[j] and fresh[j]:
+            for r in range(n):
+                out[r] += a[r, j] * torque_actual_nm[j]
+    return out
+
+
 @kernel_helper
 def friction_terms(a, qd_ref, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
     """Joint torque the model's motor friction takes at the joint velocity ``qd_ref``:

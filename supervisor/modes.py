@@ -27,6 +27,19 @@ class LazyText:
         return repr(str(self))
 
 
+class LazyValue:
+    """A number in a ``LazyText``, computed when the text is formatted: ``fn(*args)``, from
+    values taken when it is made (as LazyText's own ``args``)."""
+
+    __slots__ = ("_fn", "_args")
+
+    def __init__(self, fn, *args):
+        self._fn, self._args = fn, args
+
+    def __format__(self, spec: str) -> str:
+        return format(self._fn(*self._args), spec)
+
+
 class ModeEvent(NamedTuple):
     """A change of mode (or of how the mode is kept): when, the new mode, its cause, the
     line and node concerned (None: none), why (read as ``detail``). A named tuple, as

@@ -595,10 +595,7 @@ class Supervisor(LineDetection, Reaction):
         drive applies the torque it reports (0x6077) until its quick stop or fault reaction has
         ramped it out (20-50 ms on a slow drive); the healthy lines take it into account. Lines
         lost silently or with a lying encoder are not trusted (their report is not the torque)."""
-        trusted = self._applied_by_failed & fresh
-        if not np.count_nonzero(trusted):
-            return self._no_load
-        return a @ np.where(trusted, self.torque_actual, 0.0)
+        return line_kernels.failed_lines_wrench(a, self._applied_by_failed, fresh, self.torque_actual)
 
     def _check_link(self, alive: np.ndarray) -> None:
         """Every healthy drive silent for ``link_lost_syncs`` SYNCs in a row (in real time also

@@ -165,6 +165,27 @@ def test_degraded_line_kernels_match_their_numpy_formulas():
             np.testing.assert_allclose(g(a, qd, viscous, coulomb, 0.05), friction, rtol=1e-12, atol=1e-15)
 
 
+def test_failed_lines_wrench_kernel_equals_numpy():
+    """The wrench failed drives still apply (a stuck drive's reported torque, until it has
+    stopped) against numpy's A @ where(trusted, torque, 0): bit for bit with none or one such
+    line (a single failure), to rounding with more; strided A as a pose-dependent A(q) is."""
+    rng = np.random.default_rng(8)
+    for trial in range(600):
+        n, k = ((2, 3), (3, 4), (3, 6))[trial % 3]
+        a = rng.normal(0, 5, (k, n)).T  # a transposed (strided) view
+        torque = rng.normal(0, 1, k)
+        failed = np.zeros(k, bool)
+        failed[rng.choice(k, trial % 3, replace=False)] = True
+        fresh = rng.random(k) > 0.2
+        expected = a @ np.where(failed & fresh, torque, 0.0)
+        for f in (line_kernels.failed_lines_wrench, line_kernels.failed_lines_wrench.py_func):
+            got = f(a, failed, fresh, torque)
+            if np.count_nonzero(failed & fresh) <= 1:
+                assert np.array_equal(got, expected), (trial, got, expected)
+            else:
+                np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("name", ["arm2_power_loss_m1", "wrist3_baseline"])
 def test_tracking_law_kernel_equals_the_tracker_and_feed_forward_it_replaces(name, monkeypatch):
     """Both tracking laws in one call (line_kernels.tracking_torque) against the numpy path
