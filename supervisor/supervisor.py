@@ -594,7 +594,10 @@ class Supervisor(LineDetection, Reaction):
         """The wrench that failed lines still apply while their drives stop: a stuck or faulted
         drive applies the torque it reports (0x6077) until its quick stop or fault reaction has
         ramped it out (20-50 ms on a slow drive); the healthy lines take it into account. Lines
-        lost silently or with a lying encoder are not trusted (their report is not the torque)."""
+        lost silently or with a lying encoder are not trusted (their report is not the torque).
+        One compiled call in every cycle, zero without a failure: ~0.7 us more than a numpy
+        test would cost there, and the isolation cycle of a stuck torque finds it warm (a
+        first call there cost ~10 us more)."""
         return line_kernels.failed_lines_wrench(a, self._applied_by_failed, fresh, self.torque_actual)
 
     def _check_link(self, alive: np.ndarray) -> None:
