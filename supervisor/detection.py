@@ -66,7 +66,7 @@ class LineDetection:
         # lines say it moved.
         n_live = np.count_nonzero(live)
         # Predictions from the start (the frozen detector learns their noise), alarms after it.
-        # (Kept for the torque-loss parity check later in the cycle, _mesh_unloaded.)
+        # (Kept for the torque-loss parity check later in the cycle, fdir.mesh_unloaded.)
         self._phi_from_others = self._leave_one_out_phi(live) if n_live > self.n else self._no_prediction
         predicted_counts = self._phi_from_others * self.counts_per_rad
         self._detector_limits[LIM_FROZEN_ARMED] = 1.0 if self._started else 0.0

@@ -476,18 +476,11 @@ def momentum_observer_step(m, m_prev, qd, tau, bias, r, integral, p0, gain, peri
     return gain * (p - p0 - integral)
 
 
-def isolate_by_column(r: np.ndarray, a: np.ndarray, healthy: np.ndarray, xi: np.ndarray, sense: np.ndarray, tol: float):
-    """Which healthy line's column explains the residual r as missing torque?
-
-    Returns (line, alpha, misfit) for the best candidate, or None. alpha is the
-    torque error of that line (r = alpha A_j); a loss has sign(alpha) = -sign(xi_j)."""
-    j, alpha, misfit = column_fit(r, a, healthy, xi, sense, tol)
-    return None if j < 0 else (j, alpha, misfit)
-
-
 @kernel_helper
 def fit_column(r, a, healthy, xi, sense, tol):
-    """``isolate_by_column`` in one call (``column_fit``), (-1, 0, 0) for none: per healthy line j, alpha =
+    """Which healthy line's column explains the residual r as missing torque: (line, alpha,
+    misfit) of the best candidate, (-1, 0, 0) for none. alpha is that line's torque error
+    (r = alpha A_j; a loss has sign(alpha) = -sign(xi_j)). Per healthy line j, alpha =
     A_j.r / A_j.A_j and misfit = |r - alpha A_j| / |r|, plus 1 when alpha adds torque in the
     drive's own direction (sense, or the sign of its command where bidirectional); the
     least misfit, first on a tie, if within ``tol``. Dot products as loops, in numpy's order."""
@@ -522,8 +515,6 @@ def fit_column(r, a, healthy, xi, sense, tol):
         return best_j, best_alpha, best_misfit
     return -1, 0.0, 0.0
 
-
-column_fit = compiled_lazily(fit_column)
 
 # The parity check's verdicts (``mesh_unloaded``).
 MESH_UNKNOWN, MESH_LOADED, MESH_UNLOADED = -1, 0, 1

@@ -247,11 +247,12 @@ def _column_fit_numpy(r, a, candidates, xi, sense, tol):
     return None if best is None or best[2] > tol else best
 
 
-def test_torque_loss_column_fit_compiled_equals_its_numpy_formula():
-    """fdir.isolate_by_column (one compiled call, column_fit) against the numpy formula, bit
-    for bit: random residuals on arm2-, wrist3- and rrr3-sized A (columns strided views),
-    senses with bidirectional lines, commands of either sign or zero, failed lines, r = 0."""
-    from redundant_hil.supervisor.fdir import column_fit, isolate_by_column
+def test_torque_loss_column_fit_equals_its_numpy_formula():
+    """fdir.fit_column (the column fit as loops, which loss_candidate compiles) against the
+    numpy formula, bit for bit: random residuals on arm2-, wrist3- and rrr3-sized A (columns
+    strided views), senses with bidirectional lines, commands of either sign or zero, failed
+    lines, r = 0. (Compiled, inside loss_candidate, in the test below.)"""
+    from redundant_hil.supervisor.fdir import fit_column
 
     rng = np.random.default_rng(11)
     found = 0
@@ -266,9 +267,8 @@ def test_torque_loss_column_fit_compiled_equals_its_numpy_formula():
         xi = rng.choice([-1.0, 0.0, 1.0], k) * rng.random(k)
         tol = 0.2
         expected = _column_fit_numpy(r, a, np.flatnonzero(healthy).tolist(), xi, sense, tol)
-        for fit in (isolate_by_column(r, a, healthy, xi, sense, tol),
-                    (lambda j, al, mi: None if j < 0 else (j, al, mi))(*column_fit.py_func(r, a, healthy, xi, sense, tol))):
-            assert fit == expected, (trial, fit, expected)
+        j, alpha, misfit = fit_column(r, a, healthy, xi, sense, tol)
+        assert (None if j < 0 else (j, alpha, misfit)) == expected, (trial, j, alpha, misfit, expected)
         found += expected is not None
     assert found > 300  # the comparison covers fits found, not only "none"
 
