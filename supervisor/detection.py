@@ -91,7 +91,7 @@ class LineDetection:
                     found.append(Detection(i, "torque_stuck", cycle, LazyText("torque actual off the command by {:.4f} N m "
                                                                               "(TPDOs {} SYNCs old)", off, age)))
                 if frozen[i] >= fd.frozen_cycles and over[i] >= fd.frozen_confirm_cycles and not math.isnan(predicted_counts[i]):
-                    threshold = float(frozen_threshold(self._line_state, self._detector_limits, i))
+                    threshold = self.frozen_threshold_counts(i)
                     found.append(Detection(i, "encoder_frozen", cycle, LazyText("still for {} cycles, the other lines say {:.0f} counts off "
                                                                                 "(threshold {:.0f})", int(frozen[i]), float(self.frozen_motion[i]), threshold)))
         return found
@@ -117,6 +117,11 @@ class LineDetection:
         elif t.unmonitored_s > fd.max_unmonitored_s:
             self._enter_safe_stop(None, "TPDO timing", f"fault detection has waited {t.unmonitored_s:.3f} s for steady TPDO timing "
                                   f"({t.gaps_unmonitored} measurement gaps since): the bus, the drives or this host miss the cycle")
+
+    def frozen_threshold_counts(self, i: int) -> float:
+        """Line i's encoder-frozen threshold now (counts): how far the other lines' prediction
+        must be off its still encoder before it counts as frozen (``fdir.frozen_threshold``)."""
+        return float(frozen_threshold(self._line_state, self._detector_limits, i))
 
     def torque_loss_threshold_nm(self, a: np.ndarray, floor_nm: float | None = None) -> float:
         """The joint residual |r| a torque loss must exceed now (FdirConfig, torque loss):
@@ -172,13 +177,17 @@ class LineDetection:
     def _torque_loss_candidate(self, r: np.ndarray) -> tuple[int, float, float, float, int] | None:
         """The line whose loss the residual r fits this cycle, (line, torque error, misfit,
         |r|, parity verdict), or None: r under the floor, or no loss fits it (``fdir.loss_candidate``)."""
-        fd = self.config.fdir
         a = self._a
         r_norm = math.sqrt(r @ r)
         if r_norm < self.torque_loss_floor_nm(a):
             return None
-        j, alpha, misfit, parity = loss_candidate(r, a, self.healthy, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance,
-                                                  self.frozen_count, self.frozen_over, self.loss_bounds.xi_seen, fd.loss_fraction,
-                                                  self.bidirectional, self.stiffness, self.counts_per_rad, self._phi_from_others,
-                                                  self.phi, self._delta, self.sense, self.half_gap)
+        j, alpha, misfit, parity = self._loss_fit(r, a)
         return None if j < 0 else (j, alpha, misfit, r_norm, parity)
+
+    def _loss_fit(self, r: np.ndarray, a: np.ndarray) -> tuple[int, float, float, int]:
+        """``fdir.loss_candidate`` on this cycle's state: (line or -1, torque error, misfit, parity verdict)."""
+        fd = self.config.fdir
+        return loss_candidate(r, a, self.healthy, self.xi_cmd, self.allocation_sense(), fd.fit_tolerance,
+                              self.frozen_count, self.frozen_over, self.loss_bounds.xi_seen, fd.loss_fraction,
+                              self.bidirectional, self.stiffness, self.counts_per_rad, self._phi_from_others,
+                              self.phi, self._delta, self.sense, self.half_gap)

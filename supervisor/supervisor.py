@@ -33,7 +33,7 @@ from .patterns import PlannedMotion
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
 from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES,
-                   Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming, loss_candidate)
+                   Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming)
 from .jit import compiled_lazily
 from .master import CanopenMaster, MasterConfig
 from .stops import LinkLost, require_finite
@@ -305,11 +305,7 @@ class Supervisor(LineDetection, Reaction):
             for c in (1, scratch.tracking, scratch.tracking + 1):  # start-up; tracking; the detectors once started
                 scratch.cycle(c)
         # The torque-loss candidate (column fit, parity check) runs only once a residual clears its floor.
-        fd = self.config.fdir
-        loss_candidate(np.ones(self.n), self.model.structure_matrix(self.q), self.healthy, self.xi_cmd, self.allocation_sense(),
-                       fd.fit_tolerance, self.frozen_count, self.frozen_over, self.loss_bounds.xi_seen, fd.loss_fraction,
-                       self.bidirectional, self.stiffness, self.counts_per_rad, self._phi_from_others, self.phi, self._delta,
-                       self.sense, self.half_gap)
+        self._loss_fit(np.ones(self.n), self.model.structure_matrix(self.q))
 
     def _rehearse_reactions(self) -> None:
         """Once per line, on a scratch copy that has this boot's plans: the line falls silent,

@@ -29,7 +29,7 @@ Observability criteria (from the run, against the detector's own threshold at th
   healthy drive's own lag would not have left it yet, cannot show;
 * ``encoder_frozen``: from the first cycle on which the line's true motor angle has left
   the frozen reading by more than the detector's threshold
-  (``fdir.frozen_threshold``): a frozen encoder on a still line cannot show;
+  (``Supervisor.frozen_threshold_counts``): a frozen encoder on a still line cannot show;
 * ``torque_loss``: as the detector counts, from the first cycle on which the lost torque
   seen at the joints, |xi_j| |A_j|, has exceeded the floor and the commanded share
   (``Supervisor.torque_loss_floor_nm``) for ``torque_cycles`` cycles in a row, the last of
@@ -51,7 +51,6 @@ from pathlib import Path
 import numpy as np
 
 from redundant_hil.protocol import units
-from redundant_hil.supervisor.fdir import frozen_threshold
 from redundant_hil.supervisor.modes import REDUNDANT
 
 from .evaluation import ACTUATOR_FAULTS, LATENCY_BUDGET_CYCLES
@@ -117,7 +116,7 @@ class ObservabilityProbe:
                 angle = float(self.rig.state.phi[j]) * self._cpr[j]
                 if self._ref[n] is None:
                     self._ref[n] = angle
-                over = abs(angle - self._ref[n]) > float(frozen_threshold(self.sv._line_state, self.sv._detector_limits, j))
+                over = abs(angle - self._ref[n]) > self.sv.frozen_threshold_counts(j)
                 need = 1
             else:  # torque_loss, as the detector counts: over the floor, the last over the bound
                 a = self.sv._a
