@@ -63,15 +63,19 @@ def one_line(exc: BaseException) -> str:
     return text.split("\n", 1)[0].split("  Traceback", 1)[0].strip() or type(exc).__name__
 
 
-def require_finite(quantity: str, values) -> None:
-    """Raise ``NonFiniteValue`` naming ``quantity`` when any of ``values`` is NaN or infinite.
-    One sum per call in the common case (a NaN or an infinity makes the sum non-finite; a
-    finite overflow to inf is as unusable)."""
-    a = np.asarray(values, float)
-    if math.isfinite(float(a.sum())):
+def require_finite(quantity: str, *arrays: np.ndarray) -> None:
+    """Raise ``NonFiniteValue`` naming ``quantity`` when any element of ``arrays`` is NaN or
+    infinite. One sum per array in the common case (a NaN or an infinity makes the sum
+    non-finite; a finite overflow to inf is as unusable), over a list: for the cycle's few
+    elements Python's sum costs a fifth of numpy's reduction."""
+    for a in arrays:
+        if not math.isfinite(sum(a.ravel().tolist())):
+            break
+    else:
         return
-    bad = np.flatnonzero(~np.isfinite(a.ravel())).tolist()
-    shown = np.round(a.ravel(), 6).tolist() if a.size <= 12 else f"{a.size} values"
+    a = np.concatenate([np.ravel(np.asarray(v, float)) for v in arrays])
+    bad = np.flatnonzero(~np.isfinite(a)).tolist()
+    shown = np.round(a, 6).tolist() if a.size <= 12 else f"{a.size} values"
     raise NonFiniteValue(f"{quantity} is not finite at element(s) {bad or 'sum overflow'}: {shown}")
 
 

@@ -377,12 +377,12 @@ class Supervisor(LineDetection, Reaction):
                 continue
             fresh[i] = True
             self.counts[i] = tp.position_actual_counts
+            # Floor-quantized counts: the shaft is somewhere in [c, c+1); take the middle.
+            self.phi[i] = (tp.position_actual_counts + 0.5) / self.counts_per_rad[i]
             self.torque_actual[i] = units.permille_to_torque_nm(tp.torque_actual_permille, link.rated_torque_nm)
             state = cia402.decode_statusword(tp.statusword)
             if state in _FAULT_STATES and self.healthy[i]:
                 self.device_faults.setdefault(i, f"statusword 0x{tp.statusword:04X} ({state.value})")
-        # Floor-quantized counts: the shaft is somewhere in [c, c+1); take the middle.
-        self.phi = np.where(fresh, (self.counts + 0.5) / self.counts_per_rad, self.phi)
         return fresh, alive, late
 
     def _motor_friction_nm(self, phid: np.ndarray) -> np.ndarray:
@@ -519,7 +519,7 @@ class Supervisor(LineDetection, Reaction):
         else:  # the same, in one compiled call
             a = self._a_constant
             m, bias = line_kernels.reflected_inertia_bias(*self._law_body, self.q, self.qd)
-        require_finite("model (A, M, bias) at the estimate", (a.sum(), m.sum(), bias.sum()))
+        require_finite("model (A, M, bias) at the estimate", a, m, bias)
         self._a, self._m, self._bias = a, m, bias
         planned = self._no_load if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
         if self.mode == REDUNDANT:  # the residual and its bounds serve the torque-loss detector alone, which needs redundancy

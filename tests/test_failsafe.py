@@ -371,6 +371,22 @@ def test_a_non_finite_number_in_the_supervisor_stops_before_it_reaches_a_drive(t
     assert result.criteria["completed"]["passed"] is False
 
 
+def test_a_non_finite_element_is_named_in_the_arrays_checked_together():
+    """The cycle checks the model (A, M, bias) in one call: the error names the element in
+    their concatenation; a sum that overflows from finite elements is refused as well."""
+    import numpy as np
+
+    from redundant_hil.supervisor.stops import NonFiniteValue, require_finite
+
+    a, m, bias = np.ones((2, 3)), np.eye(2), np.zeros(2)
+    require_finite("model", a, m, bias)  # finite: no error
+    m[1, 0] = float("inf")
+    with pytest.raises(NonFiniteValue, match=r"^model is not finite at element\(s\) \[8\]"):
+        require_finite("model", a, m, bias)
+    with pytest.raises(NonFiniteValue, match=r"sum overflow"):
+        require_finite("torque setpoints xi", np.array([1e308, 1e308]))
+
+
 def test_the_normal_end_brakes_then_stops_each_node(tmp_path):
     from redundant_hil.tools.recording import RunRecorder
     from redundant_hil.tools.runner import run_with_logs

@@ -281,7 +281,8 @@ class Rig:
         tau_ext = None if self.config.load is None else np.asarray(self.config.load(self.t_s), float)
         self.plant.step_period(self.state, xi_rows_nm, tau_ext, dt_s)
         st = self.state
-        if not math.isfinite(float(st.q.sum() + st.qd.sum() + st.phi.sum() + st.phid.sum())):
+        # Sums over lists: for a few elements Python's sum costs a fifth of numpy's reduction.
+        if not math.isfinite(sum(st.q.tolist()) + sum(st.qd.tolist()) + sum(st.phi.tolist()) + sum(st.phid.tolist())):
             self._plant_failed()
             return
         self._update_encoders()
