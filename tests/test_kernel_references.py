@@ -10,8 +10,10 @@ allocation to 1e-12 of the torque scale (tests/test_allocation_kernel.py).
 
 The plant's kernel is not part of it: it agrees with its reference to 1e-9 over a second in
 open loop (tests/test_plant_kernel.py), not bit for bit, and inside the plant nothing rounds
-a difference away: runs through open meshes differ in their later digits
-(docs/performance.md, which gives the commands for every shipped scenario)."""
+a difference away. Over the shipped scenarios its runs have the same events, detections and
+verdicts as the reference's, but not the same numbers where the motion is sensitive (after a
+failure has opened the meshes, or by the 3-RRR's folded leg): docs/performance.md, with the
+commands for every shipped scenario."""
 from __future__ import annotations
 
 import json
