@@ -430,7 +430,9 @@ class TorqueLossBounds:
         return self.factor * self.dynamic_peak_nm
 
     def update(self, m: np.ndarray, accel: np.ndarray, bias: np.ndarray, xi_cmd: np.ndarray) -> None:
-        dynamic = float(np.linalg.norm(m @ accel)) + float(np.linalg.norm(bias))
+        m_accel = m @ accel
+        # |x| as np.linalg.norm computes it for a vector (sqrt of x . x), without its Python-level checks.
+        dynamic = math.sqrt(m_accel @ m_accel) + math.sqrt(bias @ bias)
         self.dynamic_peak_nm = max(dynamic, self.dynamic_peak_nm * self.decay)
         self.xi_seen += (1.0 - self.decay) * (xi_cmd - self.xi_seen)
 
