@@ -1,9 +1,9 @@
 """`hil bench`, the failure reaction's cycle: is the cycle that isolates a failure, or any of
 those after it, longer than the longest cycle without a failure in the same run?
 
-Each scenario runs in lockstep several times with the supervisor warmed up first (its
-compiled kernels loaded, as a real-time run does); every ``Supervisor.step`` is timed
-(``compute_times``). A lockstep run repeats the same work cycle for cycle, so each cycle's
+Each scenario runs in lockstep several times, round robin with the others, with the
+supervisor warmed up first (its compiled kernels loaded, as a real-time run does); every
+``Supervisor.step`` is timed (``compute_times``). A lockstep run repeats the same work cycle for cycle, so each cycle's
 time is the minimum over the repeats: what the cycle costs, without the machine's own
 interruptions (timeit's rule). Fault-free part: the cycles before the fault's onset
 (after the first); reaction: the isolation cycle and the ``WINDOW_CYCLES`` after it.
@@ -48,7 +48,12 @@ def step_times(sc) -> tuple[dict[int, float], int]:
 
 def reaction_times(sc, repeats: int) -> dict:
     """The reaction's longest cycle against the fault-free part's (module doc), in us."""
-    runs = [step_times(sc) for _ in range(repeats)]
+    return reaction_figures(sc, [step_times(sc) for _ in range(repeats)])
+
+
+def reaction_figures(sc, runs: list[tuple[dict[int, float], int]]) -> dict:
+    """``reaction_times`` from runs of ``sc`` already made (``step_times``)."""
+    repeats = len(runs)
     isolation = runs[0][1]
     if isolation < 0 or any(r[1] != isolation for r in runs):
         return {"error": f"isolation cycles {[r[1] for r in runs]}: expected the same failure isolated in every run"}
@@ -79,7 +84,16 @@ def reaction_times(sc, repeats: int) -> dict:
 
 
 def bench_reaction(quick: bool) -> dict:
-    return {name: reaction_times(load_scenario(SCENARIO_DIR / f"{name}.toml"), REPEATS[quick]) for name in SCENARIOS}
+    """Section 7. The repeats go round robin over the scenarios (as the lockstep section's do):
+    the host's slow phases last seconds, and one that covered a scenario's repeats in a row
+    would raise its every cycle's minimum (one run's fault-free median at 278 us against
+    171-186 otherwise)."""
+    scenarios = {name: load_scenario(SCENARIO_DIR / f"{name}.toml") for name in SCENARIOS}
+    runs: dict[str, list] = {name: [] for name in SCENARIOS}
+    for _ in range(REPEATS[quick]):
+        for name, sc in scenarios.items():
+            runs[name].append(step_times(sc))
+    return {name: reaction_figures(scenarios[name], runs[name]) for name in SCENARIOS}
 
 
 def reaction_text(section: dict) -> list[str]:
