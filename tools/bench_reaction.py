@@ -3,10 +3,11 @@ those after it, longer than the longest cycle without a failure in the same run?
 
 Each scenario runs in lockstep several times, round robin with the others, with the
 supervisor warmed up first (its compiled kernels loaded, as a real-time run does); every
-``Supervisor.step`` is timed (``compute_times``). A lockstep run repeats the same work cycle for cycle, so each cycle's
-time is the minimum over the repeats: what the cycle costs, without the machine's own
-interruptions (timeit's rule). Fault-free part: the cycles before the fault's onset
-(after the first); reaction: the isolation cycle and the ``WINDOW_CYCLES`` after it.
+``Supervisor.step`` is timed (``compute_times``). A lockstep run repeats the same work
+cycle for cycle, so each cycle's time is the minimum over the repeats: what the cycle
+costs, without the machine's own interruptions (timeit's rule). Fault-free part: the
+cycles before the fault's onset (after the first); reaction: the isolation cycle and the
+``WINDOW_CYCLES`` after it. ``reaction_times`` measures one scenario alone.
 """
 from __future__ import annotations
 
