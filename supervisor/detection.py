@@ -8,7 +8,8 @@ import math
 import numpy as np
 
 from . import small_linalg
-from .fdir import LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, loss_candidate, update_line_detectors
+from .fdir import (FRICTION_SMOOTHING_RAD_S, LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, loss_candidate,
+                   torque_loss_step, update_line_detectors)
 from .master import PROBE_INDEX
 from .modes import REDUNDANT, SAFE_STOP, LazyText, LazyValue
 
@@ -139,14 +140,15 @@ class LineDetection:
         return max(fd.torque_residual_floor * a_norm * self._mean_max_torque_nm,
                    fd.torque_residual_threshold * math.sqrt(commanded @ commanded))
 
-    def _detect_torque_loss(self, r: np.ndarray) -> list[Detection]:
+    def _detect_torque_loss(self, a: np.ndarray, m: np.ndarray, bias: np.ndarray, planned: np.ndarray) -> list[Detection]:
+        """The torque-loss detector's cycle, while REDUNDANT, with the model (a, m, bias) at
+        the estimate and the planned load: its numbers (``_torque_loss_numbers``), the debounce."""
         fd = self.config.fdir
-        self.loss_bounds.update(self._m, self.tracker.accel, self._bias, self.xi_cmd)
+        found = self._torque_loss_numbers(a, m, bias, planned)
         # Needs redundancy: with n bidirectional drives every torque reversal crosses a
         # gap, during which the mesh carries nothing -- indistinguishable from a loss.
-        if not self._started or self.mode != REDUNDANT:
+        if not self._started:
             return []
-        found = self._torque_loss_candidate(r) if self.timing.monitored else None  # a stall's transient is not a loss
         if found is None:
             self.residual_count = self.residual_over_bound = 0
             return []
@@ -172,7 +174,33 @@ class LineDetection:
         if parity == MESH_UNKNOWN and self.residual_over_bound < fd.torque_cycles:
             return []
         how = "" if parity == MESH_UNKNOWN else "; its mesh has unloaded"
-        return [Detection(j, "torque_loss", self.master.cycle, LazyText(self._torque_loss_text, *r.tolist(), j + 1, alpha, misfit, how))]
+        return [Detection(j, "torque_loss", self.master.cycle,
+                          LazyText(self._torque_loss_text, *self.observer.r.tolist(), j + 1, alpha, misfit, how))]
+
+    def _torque_loss_numbers(self, a: np.ndarray, m: np.ndarray, bias: np.ndarray, planned: np.ndarray) -> tuple | None:
+        """The momentum residual r of this cycle (the observer fed A (mesh torque estimate) -
+        planned load), the loss bounds, and the line whose loss r fits (``_torque_loss_candidate``),
+        judged once started with steady TPDO timing (a stall's transient is not a loss):
+        (line, torque error, misfit, |r|, parity) or None. One compiled call
+        (``fdir.torque_loss_step``) where the kernels are selected and the observer runs."""
+        obs = self.observer
+        judge = self._started and self.timing.monitored
+        if not self._loss_kernel or obs.p0 is None or obs.m_prev is None:
+            r = obs.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, bias)
+            self.loss_bounds.update(m, self.tracker.accel, bias, self.xi_cmd)
+            return self._torque_loss_candidate(r) if judge else None
+        fd, bounds = self.config.fdir, self.loss_bounds
+        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
+        obs.r, bounds.dynamic_peak_nm, r_norm, j, alpha, misfit, parity = torque_loss_step(
+            a, m, obs.m_prev, self.qd, bias, self.tracker.accel, planned, self.healthy, self.torque_actual, self.xi_cmd,
+            self.viscous, self.coulomb, FRICTION_SMOOTHING_RAD_S,
+            obs.r, obs.integral, obs.p0, obs.gain, obs.period,
+            bounds.xi_seen, bounds.dynamic_peak_nm, bounds.decay, fd.torque_residual_floor * a_norm * self._mean_max_torque_nm,
+            fd.torque_residual_threshold, judge,
+            self.allocation_sense(), fd.fit_tolerance, self.frozen_count, self.frozen_over, fd.loss_fraction, self.bidirectional,
+            self.stiffness, self.counts_per_rad, self._phi_from_others, self.phi, self._delta, self.sense, self.half_gap)
+        obs.m_prev = m
+        return None if j < 0 else (j, alpha, misfit, r_norm, parity)
 
     def _torque_loss_candidate(self, r: np.ndarray) -> tuple[int, float, float, float, int] | None:
         """The line whose loss the residual r fits this cycle, (line, torque error, misfit,

@@ -33,6 +33,8 @@ import numpy as np
 from .jit import compiled_lazily, kernel_helper
 from .modes import LazyText
 
+FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c tanh(w / this)
+
 
 @dataclass(frozen=True)
 class FdirConfig:
@@ -463,8 +465,8 @@ class MomentumObserver:
         return self.r
 
 
-@compiled_lazily
-def momentum_observer_step(m, m_prev, qd, tau, bias, r, integral, p0, gain, period):
+@kernel_helper
+def momentum_observer_terms(m, m_prev, qd, tau, bias, r, integral, p0, gain, period):
     """One period of MomentumObserver: ``integral`` += (tau - bias + M' qd + r) T (in place),
     returns the new r = K (M qd - p0 - integral); M' qd by the difference of M over the period."""
     n = qd.size
@@ -476,6 +478,9 @@ def momentum_observer_step(m, m_prev, qd, tau, bias, r, integral, p0, gain, peri
             mdot_qd[i] += (m[i, j] - m_prev[i, j]) * qd[j]
     integral += (tau - bias + mdot_qd / period + r) * period
     return gain * (p - p0 - integral)
+
+
+momentum_observer_step = compiled_lazily(momentum_observer_terms)
 
 
 @kernel_helper
@@ -541,9 +546,9 @@ def mesh_unloaded(j, bidirectional, xi, stiffness_nm_per_rad, counts_per_rad, ph
     return MESH_UNLOADED if deflection < half_gap_rad[j] + 0.5 * load_deflection else MESH_LOADED
 
 
-@compiled_lazily
-def loss_candidate(r, a, healthy, xi, sense_kept, tol, frozen_cycles, frozen_over_cycles, xi_seen, loss_fraction,
-                   bidirectional, stiffness_nm_per_rad, counts_per_rad, phi_from_others, phi, delta, sense, half_gap_rad):
+@kernel_helper
+def loss_candidate_terms(r, a, healthy, xi, sense_kept, tol, frozen_cycles, frozen_over_cycles, xi_seen, loss_fraction,
+                         bidirectional, stiffness_nm_per_rad, counts_per_rad, phi_from_others, phi, delta, sense, half_gap_rad):
     """A residual over the floor: the line whose loss it fits, (j, alpha, misfit, parity), or
     j = -1. None when an encoder standing still explains r better (a line with 2 or more
     still cycles, one over its threshold: the encoder detector decides), when no column fits
@@ -558,3 +563,77 @@ def loss_candidate(r, a, healthy, xi, sense_kept, tol, frozen_cycles, frozen_ove
         return -1, 0.0, 0.0, MESH_UNKNOWN
     return j, alpha, misfit, mesh_unloaded(j, bidirectional, xi, stiffness_nm_per_rad, counts_per_rad, phi_from_others, phi,
                                            delta, sense, half_gap_rad)
+
+
+loss_candidate = compiled_lazily(loss_candidate_terms)
+
+
+@kernel_helper
+def mesh_torque_terms(a, qd, healthy, torque_actual_nm, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s):
+    """``Supervisor._mesh_torque_estimate``: each healthy line's reported torque less the
+    model's motor friction at its motor speed A_j^T qd (Coulomb smoothed by tanh), 0 elsewhere."""
+    n, k = a.shape
+    out = np.zeros(k)
+    for j in range(k):
+        if healthy[j]:
+            w = 0.0
+            for i in range(n):
+                w += a[i, j] * qd[i]
+            out[j] = torque_actual_nm[j] - (viscous_nms_per_rad[j] * w + coulomb_nm[j] * math.tanh(w / smoothing_rad_s))
+    return out
+
+
+@kernel_helper
+def loss_bounds_terms(m, accel, bias, xi_cmd, xi_seen, peak_nm, decay):
+    """``TorqueLossBounds.update``: the new decayed peak of |M accel| + |bias| (returned) and
+    ``xi_seen`` (in place) through the observer's bandwidth."""
+    n = bias.size
+    ma2 = 0.0
+    bb = 0.0
+    for i in range(n):
+        mai = 0.0
+        for j in range(n):
+            mai += m[i, j] * accel[j]
+        ma2 += mai * mai
+        bb += bias[i] * bias[i]
+    xi_seen += (1.0 - decay) * (xi_cmd - xi_seen)
+    return max(math.sqrt(ma2) + math.sqrt(bb), peak_nm * decay)
+
+
+@compiled_lazily
+def torque_loss_step(a, m, m_prev, qd, bias, accel, planned_nm, healthy, torque_actual_nm, xi_cmd,
+                     viscous_nms_per_rad, coulomb_nm, smoothing_rad_s,
+                     r, integral, p0, gain_per_s, period_s,
+                     xi_seen, peak_nm, decay, floor_nm, threshold, judge,
+                     sense_kept, tol, frozen_cycles, frozen_over_cycles, loss_fraction, bidirectional,
+                     stiffness_nm_per_rad, counts_per_rad, phi_from_others, phi, delta, sense, half_gap_rad):
+    """A REDUNDANT cycle of the torque-loss detector's numbers in one call, as
+    ``LineDetection._torque_loss_numbers`` makes them one by one: the momentum observer fed
+    A (mesh torque estimate) - planned load (``mesh_torque_terms``, ``momentum_observer_terms``),
+    the loss bounds (``loss_bounds_terms``), the threshold max(floor_nm, threshold |A xi_cmd|)
+    and, where ``judge`` and |r| clears it, the candidate (``loss_candidate_terms``). Returns
+    (r, peak_nm, |r|, j, alpha, misfit, parity), j = -1 for no candidate. ``integral`` and
+    ``xi_seen`` in place."""
+    n, k = a.shape
+    mesh = mesh_torque_terms(a, qd, healthy, torque_actual_nm, viscous_nms_per_rad, coulomb_nm, smoothing_rad_s)
+    tau = np.zeros(n)
+    for i in range(n):
+        for j in range(k):
+            tau[i] += a[i, j] * mesh[j]
+    r_new = momentum_observer_terms(m, m_prev, qd, tau - planned_nm, bias, r, integral, p0, gain_per_s, period_s)
+    peak = loss_bounds_terms(m, accel, bias, xi_cmd, xi_seen, peak_nm, decay)
+    rr = 0.0
+    cc = 0.0
+    for i in range(n):
+        rr += r_new[i] * r_new[i]
+        ci = 0.0
+        for j in range(k):
+            ci += a[i, j] * xi_cmd[j]
+        cc += ci * ci
+    r_norm = math.sqrt(rr)
+    if not judge or r_norm < max(floor_nm, threshold * math.sqrt(cc)):
+        return r_new, peak, r_norm, -1, 0.0, 0.0, MESH_UNKNOWN
+    j, alpha, misfit, parity = loss_candidate_terms(r_new, a, healthy, xi_cmd, sense_kept, tol, frozen_cycles, frozen_over_cycles,
+                                                    xi_seen, loss_fraction, bidirectional, stiffness_nm_per_rad, counts_per_rad,
+                                                    phi_from_others, phi, delta, sense, half_gap_rad)
+    return r_new, peak, r_norm, j, alpha, misfit, parity

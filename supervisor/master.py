@@ -348,7 +348,11 @@ class CanopenMaster:
         goes first, so until both are confirmed the drive accepts the old setpoint sign and the
         new one, never neither. A newer window replaces the writes not sent yet. An abort, or
         no answer within ``waits.sdo_s``, is raised by the next ``send_sync``."""
-        frames = self._window_frames.get((nid, negative_nm, positive_nm)) or self.prepare_torque_window(nid, negative_nm, positive_nm)
+        self.queue_window_frames(nid, self._window_frames.get((nid, negative_nm, positive_nm))
+                                 or self.prepare_torque_window(nid, negative_nm, positive_nm))
+
+    def queue_window_frames(self, nid: int, frames: tuple) -> None:
+        """``queue_torque_window`` with the window's frames made already (``prepare_torque_window``)."""
         # A limit already at its value (as last written) is not written again.
         held = self._window_permille.setdefault(nid, {})
         writes: deque = deque()

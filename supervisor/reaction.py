@@ -4,6 +4,7 @@ chosen, the mode events, the controlled stop."""
 from __future__ import annotations
 
 import itertools
+from typing import NamedTuple
 
 import numpy as np
 
@@ -13,6 +14,18 @@ from .modes import DEGRADED, SAFE_STOP, LazyText, ModeEvent
 
 # Failures after which the drive's reported torque is the torque it applies while it stops.
 TORQUE_REPORTED_FAULTS = ("torque_stuck", "drive_fault")
+
+
+class LineReaction(NamedTuple):
+    """What losing a line does to the rest, decided ahead (``Reaction._line_reaction``): the
+    lines left, the remainder's conditioning (None where A depends on the pose: taken at the
+    failure), the lines whose torque windows then open both ways (a non-redundant remainder)
+    with their window's SDO frames, and the mode event's note. Made at boot for every
+    single failure, so that the isolation cycle only applies one."""
+    remaining: int
+    conditioning: float | None
+    opens: tuple[tuple[int, tuple | None], ...]  # (line, frames of its (m, m) window; None before boot)
+    note: str
 
 
 class Reaction:
@@ -45,6 +58,33 @@ class Reaction:
             self.allocator.prepare(np.where(healthy, 0, self.sense), healthy)  # non-redundant
             self.allocator.prepare(np.zeros(self.k, int), healthy)  # SAFE_STOP
 
+    def _ready_line_reactions(self) -> None:
+        """Every single failure's ``LineReaction`` from the boot state, once the drives'
+        rated torques (and so the windows' frames) are known."""
+        self._line_reactions = {}
+        for j in range(self.k):
+            healthy = np.ones(self.k, bool)
+            healthy[j] = False
+            self._line_reactions[j] = self._line_reaction(healthy, self._remainder_conditioning.get(j))
+
+    def _line_reaction(self, healthy: np.ndarray, conditioning: float | None = None) -> LineReaction:
+        """The reaction to a failure that leaves the lines ``healthy`` (``LineReaction``)."""
+        remaining = int(np.count_nonzero(healthy))
+        opens = self._openings(healthy) if remaining == self.n else ()  # no antagonism left: the drives must push both ways
+        spare = remaining - self.n
+        note = f"still redundant: {spare} spare line(s), preload kept" if spare > 0 else "non-redundant: remaining drives bidirectional"
+        return LineReaction(remaining, conditioning, opens, note)
+
+    def _openings(self, healthy: np.ndarray) -> tuple[tuple[int, tuple | None], ...]:
+        """(line, its torque window open both ways as SDO frames; None before the boot) for
+        each line of ``healthy`` not open both ways yet."""
+        opens = []
+        for i in range(self.k):
+            if healthy[i] and not self.bidirectional[i]:
+                m = self.model.lines[i].max_torque_nm
+                opens.append((i, self.master.prepare_torque_window(self.nodes[i], m, m) if self._booted else None))
+        return tuple(opens)
+
     def _set_mode(self, mode: str, cause: str, line: int | None, detail: str | LazyText = "") -> None:
         self.mode = mode
         ev = ModeEvent(self.t_s, mode, cause, line, None if line is None else self.nodes[line], detail)
@@ -53,30 +93,29 @@ class Reaction:
             self.on_event(ev)
 
     def _fail(self, det: Detection) -> None:
-        if not self.healthy[det.line]:
+        j = det.line
+        if not self.healthy[j]:
             return
+        first = not self.detections  # every line healthy until now
         self.detections.append(det)
-        self.healthy[det.line] = False
-        self._applied_by_failed[det.line] = det.kind in TORQUE_REPORTED_FAULTS  # (the momentum residual stops with REDUNDANT)
-        remaining = int(np.count_nonzero(self.healthy))
-        conditioning = self._remainder_conditioning.get(det.line) if remaining == self.k - 1 else None
+        self.healthy[j] = False
+        self._applied_by_failed[j] = det.kind in TORQUE_REPORTED_FAULTS  # (the momentum residual stops with REDUNDANT)
+        reaction = (self._line_reactions.get(j) if first else None) or \
+            self._line_reaction(self.healthy, self._remainder_conditioning.get(j) if first else None)
+        conditioning = reaction.conditioning
         if conditioning is None:
             conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)
-        if remaining < self.n or conditioning < self.config.fdir.min_remainder_conditioning:
+        if reaction.remaining < self.n or conditioning < self.config.fdir.min_remainder_conditioning:
             # Too few lines, or a remainder close to rank loss: one joint direction is
             # (almost) out of reach; stop under control.
-            self._enter_safe_stop(Detection(det.line, det.kind, det.cycle, LazyText("{}; remaining lines: sigma_min/sigma_max = {:.3f}", det.reason, conditioning)))
+            self._enter_safe_stop(Detection(j, det.kind, det.cycle, LazyText("{}; remaining lines: sigma_min/sigma_max = {:.3f}", det.reason, conditioning)))
             return
-        if remaining == self.n:
-            # No antagonism left: the remaining drives must push both ways.
-            self._open_healthy_both_ways()
-        spare = remaining - self.n
-        note = LazyText("still redundant: {} spare line(s), preload kept", spare) if spare > 0 else "non-redundant: remaining drives bidirectional"
-        self._set_mode(DEGRADED, det.kind, det.line, LazyText("{}; {}", det.reason, note))
-        if spare > 0:
-            plan = self.failure_plans.get(det.line) if np.count_nonzero(~self.healthy) == 1 else None
+        self._open_healthy_both_ways(reaction.opens)
+        self._set_mode(DEGRADED, det.kind, j, LazyText("{}; {}", det.reason, reaction.note))
+        if reaction.remaining > self.n:
+            plan = self.failure_plans.get(j) if first else None
             if plan is None:
-                self._choose_sign_pattern(f"{self.model.lines[det.line].name} lost")
+                self._choose_sign_pattern(f"{self.model.lines[j].name} lost")
             else:
                 self._apply_failure_plan(plan)
 
@@ -95,12 +134,12 @@ class Reaction:
             self._send_window(i)
         self._set_mode(self.mode, plan.cause, None, plan.event)
 
-    def _open_healthy_both_ways(self) -> None:
-        """Open the torque window of every healthy line both ways."""
-        for i, (healthy, both_ways) in enumerate(zip(self.healthy.tolist(), self.bidirectional.tolist())):
-            if healthy and not both_ways:
-                self.bidirectional[i] = True
-                self._send_window(i)
+    def _open_healthy_both_ways(self, opens: tuple | None = None) -> None:
+        """Open the torque window of every healthy line both ways; ``opens``: those lines
+        and their windows' frames where a reaction has them ready (``LineReaction``)."""
+        for i, frames in self._openings(self.healthy) if opens is None else opens:
+            self.bidirectional[i] = True
+            self._send_window(i, frames)
 
     def _enter_safe_stop(self, det: Detection | None, cause: str = "", detail: str = "") -> None:
         self.safe_stop_since = self.t_s

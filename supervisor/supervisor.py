@@ -32,7 +32,7 @@ from .reaction import Reaction
 from .patterns import PlannedMotion
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
-from .fdir import (DETECTOR_LIMITS, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES,
+from .fdir import (DETECTOR_LIMITS, FRICTION_SMOOTHING_RAD_S, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES,
                    Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming)
 from .jit import compiled_lazily
 from .master import CanopenMaster, MasterConfig
@@ -44,7 +44,6 @@ CW_ENABLE = cia402.CMD_ENABLE_OPERATION
 CW_QUICK_STOP = cia402.CMD_QUICK_STOP
 DEVICE_ERROR_CLASSES = range(0x2, 0x8)  # EMCY classes that mean the drive itself failed
 _FAULT_STATES = (cia402.State402.FAULT, cia402.State402.FAULT_REACTION_ACTIVE)
-FRICTION_SMOOTHING_RAD_S = 0.05  # Coulomb friction of the model taken as F_c tanh(w / this)
 # A torque computed from the TPDOs sampled at SYNC k becomes effective at SYNC k + 1 and is held
 # until SYNC k + 2: on average it acts 1.5 periods after the measurement. With a pose-dependent
 # A(q) the allocation is made for that pose: the internal preload (A xi = 0) is a wrench of
@@ -174,6 +173,8 @@ class Supervisor(LineDetection, Reaction):
         if (line_kernels.kernels_selected() and isinstance(model.transmission, LinearTransmission)
                 and isinstance(model.body, (Planar2R, DiagonalInertia)) and not self.tracker.has_integral):
             self._law_body = (*pack_body(model.body, model.n), model.constant_rotor_inertia_kgm2)
+        # The torque-loss detector's numbers in one compiled call (detection.py, fdir.torque_loss_step).
+        self._loss_kernel = line_kernels.kernels_selected()
         self._no_friction = np.zeros(self.k)  # the redundant law feeds no friction forward (the preload hides it)
         self._a_constant = model.structure_matrix() if self._law_body is not None else None
         self.healthy = np.ones(self.k, bool)
@@ -184,6 +185,7 @@ class Supervisor(LineDetection, Reaction):
         self.trajectory = config.trajectory  # re-timed (patterns.SlowedDown) by a failure plan
         self.failure_plans: dict = {}  # line -> patterns.FailurePlan, made at boot
         self._remainder_conditioning: dict = {}  # line -> sigma ratio of the rest, made at boot (constant A)
+        self._line_reactions: dict = {}  # line -> reaction.LineReaction to its loss from the boot state, made at boot
         self._legs = getattr(model.transmission, "leg_singularity", None)
         self.mode = REDUNDANT if self.k > self.n else DEGRADED
         self.events: list[ModeEvent] = [ModeEvent(0.0, self.mode, "start", None, None)]
@@ -286,6 +288,7 @@ class Supervisor(LineDetection, Reaction):
             for window in ((0.0, m), (m, 0.0), (m, m)):
                 self.master.prepare_torque_window(nid, *window)
         self._booted = True
+        self._ready_line_reactions()
 
     @property
     def booted(self) -> bool:
@@ -321,9 +324,10 @@ class Supervisor(LineDetection, Reaction):
                 for c in range(c, c + 2):
                     scratch.cycle(c, silent=j)
 
-    def _send_window(self, i: int) -> None:
+    def _send_window(self, i: int, frames: tuple | None = None) -> None:
         """Line i's torque window (0x60E0/0x60E1) over SDO, not waited for in the cycle
-        (``CanopenMaster.queue_torque_window``); before boot, boot sends them all."""
+        (``CanopenMaster.queue_torque_window``); before boot, boot sends them all.
+        ``frames``: the window's SDO frames where a reaction made ready has them."""
         if not self._booted:
             return
         # The write that opens goes first, ahead of this cycle's RPDO: the drive accepts the new
@@ -331,7 +335,10 @@ class Supervisor(LineDetection, Reaction):
         # its reported torque is not judged until the window is confirmed and its torque loop
         # has followed (WINDOW_HOLD_CYCLES).
         self._window_changing[i] = WINDOW_HOLD_CYCLES
-        self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
+        if frames is None:
+            self.master.queue_torque_window(self.nodes[i], *self._window_nm(i))
+        else:
+            self.master.queue_window_frames(self.nodes[i], frames)
 
     def allocation_sense(self) -> np.ndarray:
         """The sign each line's setpoint must keep: its preload sense, 0 where bidirectional."""
@@ -523,8 +530,7 @@ class Supervisor(LineDetection, Reaction):
         self._a, self._m, self._bias = a, m, bias
         planned = self._no_load if cfg.planned_load is None else np.asarray(cfg.planned_load(self.t_s), float)
         if self.mode == REDUNDANT:  # the residual and its bounds serve the torque-loss detector alone, which needs redundancy
-            r = self.observer.update(m, self.qd, a @ self._mesh_torque_estimate(a) - planned, bias)
-            for det in self._detect_torque_loss(r):
+            for det in self._detect_torque_loss(a, m, bias, planned):
                 if self.mode != SAFE_STOP:
                     self._fail(det)
 
@@ -741,6 +747,7 @@ class _ScratchCopy:
             scratch.failure_plans = sv.failure_plans
             scratch._prepare_reactions()
             scratch._booted = True
+            scratch._ready_line_reactions()
 
     def cycle(self, c: int, silent: int | None = None) -> None:
         """Cycle ``c`` with every drive's TPDO at the start pose (none from line ``silent``)."""

@@ -332,3 +332,76 @@ def test_torque_loss_candidate_compiled_equals_its_numpy_formula():
         if expected is not None and expected[3] in verdicts:
             verdicts[expected[3]] += 1
     assert min(verdicts.values()) > 100  # both verdicts compared, not only "cannot tell"
+
+
+def test_torque_loss_step_equals_the_detectors_steps_one_by_one():
+    """fdir.torque_loss_step, a REDUNDANT cycle's torque-loss numbers in one call, against the
+    reference's steps (LineDetection._torque_loss_numbers without the kernel): the mesh torque
+    estimate, MomentumObserver.update, TorqueLossBounds.update, the threshold, loss_candidate.
+    Random machines and states; residuals over and under the threshold, judged or not."""
+    from redundant_hil.supervisor.fdir import (FRICTION_SMOOTHING_RAD_S, FdirConfig, MomentumObserver, TorqueLossBounds,
+                                               loss_candidate, torque_loss_step)
+
+    rng = np.random.default_rng(13)
+    fd = FdirConfig()
+    candidates = under = 0
+    for trial in range(1500):
+        n, k = ((2, 3), (3, 4), (3, 6))[trial % 3]
+        a = rng.normal(0, 1, (n, k))
+        m = rng.normal(0, 1, (n, n)) + 3 * np.eye(n)
+        m_prev = m + rng.normal(0, 1e-3, (n, n))
+        qd, bias, accel, planned = rng.normal(0, 1, (4, n))
+        healthy = rng.random(k) > 0.1
+        torque = rng.normal(0, 1, k)
+        xi_cmd = rng.normal(0, 1, k)
+        viscous, coulomb = rng.uniform(0, 0.01, (2, k))
+        sense = rng.choice([-1, 1], k)
+        bidirectional = rng.random(k) < 0.15
+        frozen = rng.choice([0.0, 2.0], k, p=[0.95, 0.05])
+        frozen_over = rng.choice([0.0, 1.0], k, p=[0.7, 0.3])
+        stiffness = rng.uniform(50.0, 5000.0, k)
+        counts_per_rad = np.full(k, 4096 / (2 * math.pi)) * 100
+        half_gap = np.full(k, 1e-3)
+        phi, from_others = rng.normal(0, 1, (2, k))
+        delta = sense * (half_gap + np.abs(torque) / stiffness)
+        floor_nm = rng.choice([0.0, 0.5, 1.0, 1e3])
+        judge = bool(trial % 4)
+
+        phid = a.T @ qd
+        mesh = np.where(healthy, torque - (viscous * phid + coulomb * np.tanh(phid / FRICTION_SMOOTHING_RAD_S)), 0.0)
+        obs = MomentumObserver(n, fd.observer_gain_per_s, 1e-3)
+        obs.r, obs.integral, obs.m_prev = rng.normal(0, 1, n), rng.normal(0, 1, n), m_prev
+        # p0 such that |r| is of the order of the threshold (0.25 |A xi_cmd|, or the floor)
+        integral_next = obs.integral + (a @ mesh - planned - bias + (m - m_prev) @ qd / 1e-3 + obs.r) * 1e-3
+        obs.p0 = m @ qd - integral_next - rng.normal(0, 0.01, n)
+        bounds = TorqueLossBounds(k, fd, 1e-3)
+        bounds.dynamic_peak_nm = float(rng.uniform(0, 5))
+        bounds.xi_seen = rng.normal(0, 1, k)
+        r0, integral0, xi_seen0, peak0 = obs.r.copy(), obs.integral.copy(), bounds.xi_seen.copy(), bounds.dynamic_peak_nm
+
+        r = obs.update(m, qd, a @ mesh - planned, bias)
+        bounds.update(m, accel, bias, xi_cmd)
+        r_norm = math.sqrt(r @ r)
+        commanded = a @ xi_cmd
+        expected = (-1, 0.0, 0.0, -1)
+        if judge and r_norm >= max(floor_nm, fd.torque_residual_threshold * math.sqrt(commanded @ commanded)):
+            expected = tuple(loss_candidate.py_func(r, a, healthy, xi_cmd, np.where(bidirectional, 0, sense), fd.fit_tolerance, frozen,
+                                                    frozen_over, bounds.xi_seen, fd.loss_fraction, bidirectional, stiffness,
+                                                    counts_per_rad, from_others, phi, delta, sense, half_gap))
+        for f in (torque_loss_step, torque_loss_step.py_func):
+            integral, xi_seen = integral0.copy(), xi_seen0.copy()
+            got = f(a, m, m_prev, qd, bias, accel, planned, healthy, torque, xi_cmd, viscous, coulomb, FRICTION_SMOOTHING_RAD_S,
+                    r0, integral, obs.p0, obs.gain, obs.period, xi_seen, peak0, bounds.decay, floor_nm, fd.torque_residual_threshold,
+                    judge, np.where(bidirectional, 0, sense), fd.fit_tolerance, frozen, frozen_over, fd.loss_fraction, bidirectional,
+                    stiffness, counts_per_rad, from_others, phi, delta, sense, half_gap)
+            r_got, peak, norm, j, alpha, misfit, parity = got
+            np.testing.assert_allclose(r_got, r, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(integral, obs.integral, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(xi_seen, bounds.xi_seen, rtol=1e-15)
+            assert peak == pytest.approx(bounds.dynamic_peak_nm, rel=1e-12) and norm == pytest.approx(r_norm, rel=1e-12)
+            assert (j, parity) == (expected[0], expected[3]), trial
+            assert (alpha, misfit) == pytest.approx(expected[1:3], rel=1e-9, abs=1e-12)
+        candidates += expected[0] >= 0
+        under += judge and r_norm < max(floor_nm, fd.torque_residual_threshold * math.sqrt(commanded @ commanded)) and r_norm >= floor_nm
+    assert candidates > 100  # candidates compared, not only "under the threshold"
+    assert under > 50  # ... and residuals over the floor but under the commanded share
