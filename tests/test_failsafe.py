@@ -80,7 +80,14 @@ class Sniffer:
         except Exception:
             pass
 
-    def after(self, t: float) -> list[can.Message]:
+    def after(self, t: float, quiet_s: float = 0.3, timeout_s: float = 10.0) -> list[can.Message]:
+        """The frames that arrived from ``t`` on, once the hub has forwarded what it still holds
+        (no new frame for ``quiet_s``; the senders have ended by now, a loaded host delays the tail)."""
+        deadline = time.monotonic() + timeout_s
+        seen = -1
+        while len(self.frames) != seen and time.monotonic() < deadline:
+            seen = len(self.frames)
+            time.sleep(quiet_s)
         return [m for at, m in self.frames if at >= t]
 
 
