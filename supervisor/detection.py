@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from . import small_linalg
-from .fdir import (FRICTION_SMOOTHING_RAD_S, LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, loss_candidate,
+from .fdir import (ALARM_FROZEN, ALARM_STUCK, FRICTION_SMOOTHING_RAD_S, LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, loss_candidate,
                    torque_loss_step, update_line_detectors)
 from .master import PROBE_INDEX
 from .modes import REDUNDANT, SAFE_STOP, LazyText, LazyValue
@@ -55,7 +55,6 @@ class LineDetection:
         for i, why in list(self.device_faults.items()):
             if self.healthy[i]:
                 found.append(Detection(i, "drive_fault", cycle, why))
-        fd = self.config.fdir
         expected = self.lag.sync()
         # In a measurement gap (every drive silent, or late frames caught up) the
         # samples' timing is unknown: the comparison detectors hold their counts.
@@ -80,21 +79,20 @@ class LineDetection:
                                        self.timing.state, self.timing.score, self.timing.monitored)
         self.timing.end_cycle(gap, n_live > 0, self.t_s)
         if alarms:
-            # An isolation cycle: plain Python on lists. numpy calls that no other cycle makes
-            # (flatnonzero, reductions) cost 20-30 us each here, their code gone cold.
+            # An isolation cycle: the kernel's alarm bits decide, and the texts take numbers
+            # only (numpy calls no other cycle makes cost 20-30 us each here, their code gone cold).
             age = self.timing.age_syncs
-            stuck, frozen, over = self.stuck_count.tolist(), self.frozen_count.tolist(), self.frozen_over.tolist()
-            for i, judged_i in enumerate(judged.tolist()):
-                if not judged_i:
-                    continue
-                if stuck[i] >= fd.torque_stuck_cycles:
+            for i in range(self.k):
+                line_alarms = alarms >> (2 * i)
+                if line_alarms & ALARM_STUCK:
                     off = LazyValue(_nearest_off_nm, float(self.torque_actual[i]), expected.copy(), age, i)
                     found.append(Detection(i, "torque_stuck", cycle, LazyText("torque actual off the command by {:.4f} N m "
                                                                               "(TPDOs {} SYNCs old)", off, age)))
-                if frozen[i] >= fd.frozen_cycles and over[i] >= fd.frozen_confirm_cycles and not math.isnan(predicted_counts[i]):
+                if line_alarms & ALARM_FROZEN:
                     threshold = self.frozen_threshold_counts(i)
                     found.append(Detection(i, "encoder_frozen", cycle, LazyText("still for {} cycles, the other lines say {:.0f} counts off "
-                                                                                "(threshold {:.0f})", int(frozen[i]), float(self.frozen_motion[i]), threshold)))
+                                                                                "(threshold {:.0f})", int(self.frozen_count[i]),
+                                                                                float(self.frozen_motion[i]), threshold)))
         return found
 
     def _unanswered_probes(self) -> list[int]:

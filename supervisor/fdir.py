@@ -207,6 +207,8 @@ DETECTOR_LIMITS = 11
 # The TPDO-age state: the age taken (-1: being acquired), cycles spent acquiring, and the
 # provisional age meanwhile (the best fit so far).
 AGE_TAKEN, AGE_ACQUIRING_CYCLES, AGE_PROVISIONAL = range(3)
+# The alarms ``update_line_detectors`` returns: these bits shifted by 2 x the line's index.
+ALARM_STUCK, ALARM_FROZEN = 1, 2
 MISFIT_CAP = 2.0  # one line adds at most this squared to an age's misfit score (a stuck line)
 
 
@@ -215,8 +217,8 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
                           predicted_counts, counts, state, limits, age, age_score, monitor):
     """One SYNC of the ``torque_stuck`` and ``encoder_frozen`` debounce counters, for the
     lines with ``live`` (fresh TPDO, healthy, no measurement gap); ``state`` (rows above)
-    is updated in place. Returns how many counters are at their threshold (0: nothing to
-    report).
+    is updated in place. Returns the alarms, ``ALARM_STUCK`` and ``ALARM_FROZEN`` of line i
+    shifted by 2 i (0: nothing to report).
 
     TPDO age: a TPDO is taken for the SYNC in whose window it arrived, but a latency that
     all drives share (a USB adapter, a loaded host, a rig that runs behind) makes each one
@@ -302,7 +304,7 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
         if taken >= 0:
             state[STUCK_CYCLES, i] = state[STUCK_CYCLES, i] + 1.0 if off[i] else 0.0
         if state[STUCK_CYCLES, i] >= limits[2]:
-            alarms += 1
+            alarms |= ALARM_STUCK << (2 * i)
         predicted = predicted_counts[i]
         if not math.isnan(predicted):
             err = predicted - counts[i]
@@ -333,7 +335,7 @@ def update_line_detectors(live, torque_nm, expected_by_age_nm, applied_nm, quant
                 state[PREDICTION_VARIANCE, i] += beta * (d * d - state[PREDICTION_VARIANCE, i])
             if (limits[LIM_FROZEN_ARMED] > 0.0 and state[FROZEN_CYCLES, i] >= limits[LIM_FROZEN_CYCLES]
                     and state[FROZEN_OVER_CYCLES, i] >= limits[LIM_FROZEN_CONFIRM]):
-                alarms += 1
+                alarms |= ALARM_FROZEN << (2 * i)
         state[PREVIOUS_COUNTS, i] = counts[i]
     return alarms
 

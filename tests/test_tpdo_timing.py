@@ -114,9 +114,16 @@ def test_one_line_alone_cannot_make_the_tpdos_look_older():
     limits = np.array([3.0, 0.05, 2.0, 6.0, 30.0, 4.0, 50.0, 8.0, 3.0, 500.0, 1.0])
     args = (np.ones(k, bool), torque, expected, expected[0], np.full(k, 0.001), np.full(k, np.nan), np.zeros(k), state, limits,
             age, np.zeros(rows - 1), True)
-    fdir.update_line_detectors(*args)
+    assert fdir.update_line_detectors(*args) == 0  # one cycle off: counting, no alarm yet (limits[2] = 2)
     assert age[fdir.AGE_TAKEN] == 0
     assert state[fdir.STUCK_CYCLES].tolist() == [1.0, 0.0, 0.0]
+    torque[0], torque[2] = expected[3, 0], expected[0, 2]  # line 0 off again: its stuck alarm, and only its
+    assert fdir.update_line_detectors(*args) == fdir.ALARM_STUCK << 0
+    state[:] = 0.0
+    torque[0], torque[2] = expected[0, 0], expected[3, 2] - 0.1  # now line 2, twice
+    fdir.update_line_detectors(*args)
+    assert fdir.update_line_detectors(*args) == fdir.ALARM_STUCK << 4
+    torque[0], torque[2] = expected[3, 0], expected[0, 2]
     # The same staleness on two lines is a shared latency: the age is acquired anew, nothing counts.
     torque[1] = expected[3, 1]
     state[:] = 0.0
