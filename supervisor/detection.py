@@ -8,10 +8,10 @@ import math
 import numpy as np
 
 from . import small_linalg
-from .fdir import (ALARM_FROZEN, ALARM_STUCK, FRICTION_SMOOTHING_RAD_S, LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection, frozen_threshold, loss_candidate,
-                   torque_loss_step, update_line_detectors)
+from .fdir import (ALARM_FROZEN, ALARM_STUCK, FRICTION_SMOOTHING_RAD_S, LIM_FROZEN_ARMED, MESH_LOADED, MESH_UNKNOWN, Detection,
+                   frozen_threshold, loss_candidate, torque_loss_step, update_line_detectors)
 from .master import PROBE_INDEX
-from .modes import REDUNDANT, SAFE_STOP, LazyText, LazyValue
+from .modes import SAFE_STOP, LazyText, LazyValue
 
 
 def _sigma_max(a: np.ndarray) -> float:
@@ -139,12 +139,12 @@ class LineDetection:
                    fd.torque_residual_threshold * math.sqrt(commanded @ commanded))
 
     def _detect_torque_loss(self, a: np.ndarray, m: np.ndarray, bias: np.ndarray, planned: np.ndarray) -> list[Detection]:
-        """The torque-loss detector's cycle, while REDUNDANT, with the model (a, m, bias) at
-        the estimate and the planned load: its numbers (``_torque_loss_numbers``), the debounce."""
+        """The torque-loss detector's cycle, with the model (a, m, bias) at the estimate and
+        the planned load: its numbers (``_torque_loss_numbers``), the debounce. Called while
+        REDUNDANT only: with n bidirectional drives every torque reversal crosses a gap,
+        during which the mesh carries nothing -- indistinguishable from a loss."""
         fd = self.config.fdir
         found = self._torque_loss_numbers(a, m, bias, planned)
-        # Needs redundancy: with n bidirectional drives every torque reversal crosses a
-        # gap, during which the mesh carries nothing -- indistinguishable from a loss.
         if not self._started:
             return []
         if found is None:

@@ -32,8 +32,9 @@ from .reaction import Reaction
 from .patterns import PlannedMotion
 from .allocation import STATUS_NOT_ALLOCATABLE, STATUS_SATURATED, TorqueAllocator
 from .control import JointTracker, Trajectory
-from .fdir import (DETECTOR_LIMITS, FRICTION_SMOOTHING_RAD_S, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LINE_STATE_ROWS, STUCK_CYCLES,
-                   Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds, TpdoTiming)
+from .fdir import (DETECTOR_LIMITS, FRICTION_SMOOTHING_RAD_S, FROZEN_CYCLES, FROZEN_MOTION_COUNTS, FROZEN_OVER_CYCLES, LINE_STATE_ROWS,
+                   STUCK_CYCLES, Detection, FdirConfig, MomentumObserver, SilenceDetector, TorqueLagModel, TorqueLossBounds,
+                   TpdoTiming)
 from .jit import compiled_lazily
 from .master import CanopenMaster, MasterConfig
 from .stops import LinkLost, require_finite
