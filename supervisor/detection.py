@@ -132,11 +132,14 @@ class LineDetection:
     def torque_loss_floor_nm(self, a: np.ndarray) -> float:
         """The floor and the commanded share of ``torque_loss_threshold_nm`` (no model error):
         what the residual must exceed on each cycle the debounce counts."""
-        fd = self.config.fdir
-        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
         commanded = a @ self.xi_cmd
-        return max(fd.torque_residual_floor * a_norm * self._mean_max_torque_nm,
-                   fd.torque_residual_threshold * math.sqrt(commanded @ commanded))
+        return max(self._residual_floor_nm(a), self.config.fdir.torque_residual_threshold * math.sqrt(commanded @ commanded))
+
+    def _residual_floor_nm(self, a: np.ndarray) -> float:
+        """The floor alone: ``torque_residual_floor`` x joint torque per unit drive torque
+        (sigma_max(A)) x the mean drive size."""
+        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
+        return self.config.fdir.torque_residual_floor * a_norm * self._mean_max_torque_nm
 
     def _detect_torque_loss(self, a: np.ndarray, m: np.ndarray, bias: np.ndarray, planned: np.ndarray) -> list[Detection]:
         """The torque-loss detector's cycle, with the model (a, m, bias) at the estimate and
@@ -188,12 +191,11 @@ class LineDetection:
             self.loss_bounds.update(m, self.tracker.accel, bias, self.xi_cmd)
             return self._torque_loss_candidate(r) if judge else None
         fd, bounds = self.config.fdir, self.loss_bounds
-        a_norm = self._a_norm if not self._pose_dependent else _sigma_max(a)
         obs.r, bounds.dynamic_peak_nm, r_norm, j, alpha, misfit, parity = torque_loss_step(
             a, m, obs.m_prev, self.qd, bias, self.tracker.accel, planned, self.healthy, self.torque_actual, self.xi_cmd,
             self.viscous, self.coulomb, FRICTION_SMOOTHING_RAD_S,
             obs.r, obs.integral, obs.p0, obs.gain, obs.period,
-            bounds.xi_seen, bounds.dynamic_peak_nm, bounds.decay, fd.torque_residual_floor * a_norm * self._mean_max_torque_nm,
+            bounds.xi_seen, bounds.dynamic_peak_nm, bounds.decay, self._residual_floor_nm(a),
             fd.torque_residual_threshold, judge,
             self.allocation_sense(), fd.fit_tolerance, self.frozen_count, self.frozen_over, fd.loss_fraction, self.bidirectional,
             self.stiffness, self.counts_per_rad, self._phi_from_others, self.phi, self._delta, self.sense, self.half_gap)

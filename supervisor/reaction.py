@@ -100,8 +100,9 @@ class Reaction:
         self.detections.append(det)
         self.healthy[j] = False
         self._applied_by_failed[j] = det.kind in TORQUE_REPORTED_FAULTS  # (the momentum residual stops with REDUNDANT)
-        reaction = (self._line_reactions.get(j) if first else None) or \
-            self._line_reaction(self.healthy, self._remainder_conditioning.get(j) if first else None)
+        reaction = self._line_reactions.get(j) if first else None  # made after the boot
+        if reaction is None:
+            reaction = self._line_reaction(self.healthy)
         conditioning = reaction.conditioning
         if conditioning is None:
             conditioning = self.conditioning(self.model.structure_matrix(self.q), self.healthy)

@@ -117,8 +117,7 @@ def test_one_line_alone_cannot_make_the_tpdos_look_older():
     assert fdir.update_line_detectors(*args) == 0  # one cycle off: counting, no alarm yet (limits[2] = 2)
     assert age[fdir.AGE_TAKEN] == 0
     assert state[fdir.STUCK_CYCLES].tolist() == [1.0, 0.0, 0.0]
-    torque[0], torque[2] = expected[3, 0], expected[0, 2]  # line 0 off again: its stuck alarm, and only its
-    assert fdir.update_line_detectors(*args) == fdir.ALARM_STUCK << 0
+    assert fdir.update_line_detectors(*args) == fdir.ALARM_STUCK << 0  # a second cycle off: line 0's stuck alarm, and only its
     state[:] = 0.0
     torque[0], torque[2] = expected[0, 0], expected[3, 2] - 0.1  # now line 2, twice
     fdir.update_line_detectors(*args)
